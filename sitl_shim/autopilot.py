@@ -127,38 +127,61 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("NAV_DLL_ACT", 0, "int32", 0, 6, "", "GCS link loss action (0: none)"),
     ParamSpec("COM_RCL_EXCEPT", 4, "int32", 0, 31, "", "RC loss exceptions (4: offboard)"),
 )
-_SPECS_BY_NAME = {spec.name: spec for spec in PARAM_SPECS}
 
 
 class ParamStore:
-    """The autopilot's parameter values, validated against :data:`PARAM_SPECS`."""
+    """The autopilot's parameter values, validated against :data:`PARAM_SPECS` plus
+    ``extra_specs`` (the parameters of the pairing's position controller and airframe)."""
 
-    def __init__(self, overrides: dict[str, float] | None = None) -> None:
-        self._values = {spec.name: float(spec.default) for spec in PARAM_SPECS}
+    def __init__(
+        self,
+        overrides: dict[str, float] | None = None,
+        extra_specs: tuple[ParamSpec, ...] = (),
+    ) -> None:
+        specs = list(PARAM_SPECS)
+        known = {spec.name for spec in specs}
+        for spec in extra_specs:
+            if spec.name in known:
+                raise ValueError(f"parameter {spec.name} is defined twice")
+            specs.append(spec)
+            known.add(spec.name)
+        self._specs = tuple(specs)
+        self._by_name = {spec.name: spec for spec in self._specs}
+        self._names = [spec.name for spec in self._specs]
+        self._values = {spec.name: float(spec.default) for spec in self._specs}
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
+    @property
+    def specs(self) -> tuple[ParamSpec, ...]:
+        return self._specs
+
     def names(self) -> list[str]:
-        return [spec.name for spec in PARAM_SPECS]
+        return list(self._names)
 
     def spec(self, name: str) -> ParamSpec:
         try:
-            return _SPECS_BY_NAME[name]
+            return self._by_name[name]
         except KeyError:
-            raise KeyError(f"unknown parameter {name!r}") from None
+            raise KeyError(
+                f"unknown parameter {name!r}; known: {', '.join(sorted(self._names))}"
+            ) from None
 
     def index(self, name: str) -> int:
         self.spec(name)
-        return self.names().index(name)
+        return self._names.index(name)
 
     def __contains__(self, name: object) -> bool:
-        return name in _SPECS_BY_NAME
+        return name in self._by_name
 
     def __getitem__(self, name: str) -> float:
         try:
             return self._values[name]
         except KeyError:
             raise KeyError(f"unknown parameter {name!r}") from None
+
+    def get(self, name: str, default: float) -> float:
+        return self._values.get(name, default)
 
     def set(self, name: str, value: float) -> float:
         """Set a value (int32 parameters are rounded); ValueError names the accepted range."""
@@ -199,12 +222,33 @@ class PositionTarget:
 
 
 @dataclass(frozen=True)
+class TrajectorySetpoint:
+    """PX4's trajectory_setpoint: NED position, velocity and acceleration, NaN = not given."""
+
+    position_ned: np.ndarray
+    velocity_ned: np.ndarray
+    acceleration_ned: np.ndarray
+
+    @classmethod
+    def velocity(cls, velocity_ned) -> TrajectorySetpoint:
+        nan3 = np.full(3, np.nan)
+        return cls(nan3, np.asarray(velocity_ned, dtype=np.float64).reshape(3), nan3.copy())
+
+
+@dataclass(frozen=True)
 class AutopilotOutput:
-    """The demand for the inner controller; when not armed the motors are off."""
+    """The demand for the inner controller; when not armed the motors are off.
+
+    ``velocity_ned`` is the velocity demand (what the cascade pairings fly). ``trajectory``,
+    set only by an autopilot built with ``px4_setpoints=True``, is the setpoint as PX4 v1.16's
+    position controller receives it (offboard fields by type mask, Hold's braking trajectory);
+    ``None`` means "the velocity demand, velocity only".
+    """
 
     armed: bool
     velocity_ned: np.ndarray
     yaw_rate_radps: float
+    trajectory: TrajectorySetpoint | None = None
 
 
 @dataclass(frozen=True)
@@ -263,8 +307,58 @@ def _yaw_rotation(yaw_rad: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+class BrakeProfile:
+    """A jerk-limited stop along one direction, as PX4's auto modes brake (Hold).
+
+    From speed ``v0`` the deceleration ramps up at ``jerk`` to ``accel`` (or to
+    sqrt(v0 jerk) if the speed is too low to reach it), holds, and ramps down to reach zero
+    speed with zero deceleration. Its length is v0^2 / (2 a) + v0 a / (2 j) (PX4 v1.16 SIH: a
+    5.8-6.3 m hold point ahead at 5 m/s with MPC_ACC_HOR 3, MPC_JERK_AUTO 4; this gives 6.0).
+    """
+
+    def __init__(self, v0_mps: float, accel_mps2: float, jerk_mps3: float) -> None:
+        v0 = max(0.0, float(v0_mps))
+        j = float(jerk_mps3)
+        a = min(float(accel_mps2), math.sqrt(v0 * j)) if v0 > 0 else 0.0
+        self.v0_mps = v0
+        self._j = j
+        self._a = a
+        self._t1 = a / j if a > 0 else 0.0
+        self._t2 = (v0 - a * a / j) / a if a > 0 else 0.0
+        t1 = self._t1
+        self._v1 = v0 - j * t1 * t1 / 2.0
+        self._s1 = v0 * t1 - j * t1**3 / 6.0
+        self._v2 = self._v1 - a * self._t2
+        self._s2 = self._s1 + self._v1 * self._t2 - a * self._t2**2 / 2.0
+        self.duration_s = 2.0 * t1 + self._t2
+        self.length_m = self.at(self.duration_s)[0]
+
+    def at(self, t_s: float) -> tuple[float, float, float]:
+        """(distance m, speed m/s, acceleration m/s^2 along the direction) ``t_s`` after start."""
+        j, a, t1, t2 = self._j, self._a, self._t1, self._t2
+        t = max(0.0, float(t_s))
+        if a <= 0.0:
+            return 0.0, 0.0, 0.0
+        if t < t1:
+            return self.v0_mps * t - j * t**3 / 6.0, self.v0_mps - j * t * t / 2.0, -j * t
+        t -= t1
+        if t < t2:
+            return self._s1 + self._v1 * t - a * t * t / 2.0, self._v1 - a * t, -a
+        t -= t2
+        t = min(t, t1)
+        s = self._s2 + self._v2 * t - a * t * t / 2.0 + j * t**3 / 6.0
+        return s, max(0.0, self._v2 - a * t + j * t * t / 2.0), -a + j * t
+
+
 class Autopilot:
-    """PX4-like mode logic over a position P law; see the module docstring for the rules."""
+    """PX4-like mode logic over a position P law; see the module docstring for the rules.
+
+    ``px4_setpoints=True`` (the px4-v1.16 pairing) also emits, in :class:`AutopilotOutput`,
+    the trajectory setpoint that PX4 v1.16's position controller would receive: offboard
+    setpoints field by field (position, velocity, acceleration feed-forward; NaN where the
+    type mask ignores them), and in Hold a jerk-limited braking trajectory (MPC_ACC_HOR,
+    MPC_JERK_AUTO) to the point where it ends, then that point.
+    """
 
     def __init__(
         self,
@@ -272,6 +366,7 @@ class Autopilot:
         position_law: PositionLaw | None = None,
         *,
         yaw_gain_per_s: float = 2.0,
+        px4_setpoints: bool = False,
     ) -> None:
         if position_law is None:
             from sitl_shim.control import PositionHold
@@ -302,6 +397,10 @@ class Autopilot:
         self._has_flown = False
         self._landed_since_t_s: float | None = None
         self._statustexts: list[tuple[int, str]] = []
+        self.px4_setpoints = bool(px4_setpoints)
+        self._trajectory: TrajectorySetpoint | None = None
+        # Hold's braking trajectory: (start time s, start position, unit direction, profile).
+        self._hold_brake: tuple[float, np.ndarray, np.ndarray, BrakeProfile] | None = None
 
     # ----------------------------------------------------------------- status
     @property
@@ -460,8 +559,9 @@ class Autopilot:
             return AutopilotOutput(False, np.zeros(3), 0.0)
         if not estimate.landed:
             self._has_flown = True
+        self._trajectory = None
         v, yaw_rate = self._demand(t_s)
-        return AutopilotOutput(True, v, yaw_rate)
+        return AutopilotOutput(True, v, yaw_rate, self._trajectory)
 
     # ----------------------------------------------------------------- internals
     def _arm_check(self, t_s: float, ignore_armed: bool = False) -> str | None:
@@ -516,10 +616,41 @@ class Autopilot:
         est = self._estimate
         if est is None:
             return
-        if target_ned is None:
+        self._hold_brake = None
+        if target_ned is None and self.px4_setpoints and not est.landed:
+            target_ned = self._start_hold_brake(est)
+        elif target_ned is None:
             target_ned = self._stop_point(est)
         self._hold_target = np.array(target_ned, dtype=np.float64)
         self._hold_yaw_rad = est.yaw_rad
+
+    def _start_hold_brake(self, est: Estimate) -> np.ndarray:
+        """PX4 Hold: brake along the horizontal velocity with a jerk-limited profile; the hold
+        point is where it ends, at the current altitude."""
+        p0 = np.array(est.position_ned, dtype=np.float64)
+        v_xy = np.asarray(est.velocity_ned[:2], dtype=np.float64)
+        speed = math.hypot(v_xy[0], v_xy[1])
+        if speed < 1e-3:
+            return p0
+        direction = np.array([v_xy[0] / speed, v_xy[1] / speed, 0.0])
+        profile = BrakeProfile(speed, self.params["MPC_ACC_HOR"], self._jerk_auto())
+        self._hold_brake = (self._t_s, p0, direction, profile)
+        return p0 + direction * profile.length_m
+
+    def _jerk_auto(self) -> float:
+        return self.params.get("MPC_JERK_AUTO", 4.0)
+
+    def _hold_trajectory(self) -> TrajectorySetpoint:
+        assert self._hold_target is not None
+        brake = self._hold_brake
+        target = self._hold_target
+        if brake is None or self._t_s - brake[0] >= brake[3].duration_s:
+            return TrajectorySetpoint(target.copy(), np.zeros(3), np.zeros(3))
+        t0, p0, u, profile = brake
+        s, v, a = profile.at(self._t_s - t0)
+        pos = p0 + u * s
+        pos[2] = target[2]
+        return TrajectorySetpoint(pos, u * v, u * a)
 
     def _stop_point(self, est: Estimate) -> np.ndarray:
         """Where braking at MPC_ACC_HOR ends (PX4 navigator's pre-projected stop point)."""
@@ -643,6 +774,8 @@ class Autopilot:
         if est.landed and not self._has_flown:
             # Armed on the ground in Hold: idle, as PX4 keeps the motors at idle until takeoff.
             return np.array([0.0, 0.0, 0.5]), 0.0
+        if self.px4_setpoints:
+            self._trajectory = self._hold_trajectory()
         return self._limit(
             self._position_demand(self._hold_target), self.params["MPC_XY_CRUISE"]
         ), (self._hold_heading())
@@ -693,6 +826,10 @@ class Autopilot:
         sp = self._setpoint
         assert est is not None
         assert sp is not None
+        if self.px4_setpoints:
+            self._trajectory = TrajectorySetpoint(
+                sp.position_ned.copy(), sp.velocity_ned.copy(), sp.acceleration_ned.copy()
+            )
         if sp.velocity_only:
             v = self._limit(sp.velocity_ned, self.params["MPC_XY_VEL_MAX"])
             return v, self._offboard_yaw_rate(sp)
@@ -815,4 +952,5 @@ __all__ = [
     "ParamSpec",
     "ParamStore",
     "PositionTarget",
+    "TrajectorySetpoint",
 ]

@@ -2,14 +2,20 @@
 
     sitl-shim [--world NAME|FILE] [--seed N] [--start N,E,D] [--speed-factor X]
               [--lidar vlp16|depth|none] [--lidar-noise M] [--lidar-dropout P]
-              [--disturbance SPEC] [--estimator-noise POS,VEL]
+              [--disturbance SPEC] [--estimator ideal|px4-sih|POS,VEL,TAU]
+              [--estimator-noise POS,VEL]
               [--mavlink-latency-ms MS] [--mavlink-loss P] [--drop-stream NAME ...]
               [--zenoh-listen ENDPOINT] [--zenoh-connect ENDPOINT] [--no-zenoh]
               [--api-port 14540] [--api-bind-port 14580] [--gcs-port 14550]
               [--gcs-bind-port 18570] [--no-gcs] [--param NAME=VALUE ...]
-              [--summary FILE] [--duration S] [--gains px4|paper]
+              [--summary FILE] [--duration S] [--pairing px4|paper|px4-v1.16]
     sitl-shim world-info NAME [--seed N]
     sitl-shim bench [--json]
+
+``--pairing`` chooses the vehicle (``sitl_shim.pairings``): ``px4`` (default), ``paper``, or
+``px4-v1.16`` (PX4 v1.16's position control, SIH drag and the px4-sih estimator); ``--gains``
+is its older name. ``--estimator`` overrides the pairing's estimator; ``--estimator-noise
+POS,VEL`` is ``--estimator POS,VEL,1``.
 
 Ports as PX4 SITL (``px4-rc.mavlink``): the API/offboard link binds 14580 and sends to 14540
 (MAVSDK ``udpin://0.0.0.0:14540``, MAVROS), the GCS link binds 18570 and sends to 14550
@@ -60,6 +66,8 @@ def _param(text: str) -> tuple[str, float]:
 
 
 def _run_parser() -> argparse.ArgumentParser:
+    from sitl_shim.pairings import PAIRINGS
+
     p = argparse.ArgumentParser(
         prog="sitl-shim",
         description="A PX4-like simulated quadrotor over MAVLink, lidar over Zenoh.",
@@ -74,7 +82,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--lidar-noise", type=float, default=None, metavar="M", help="range std, m")
     p.add_argument("--lidar-dropout", type=float, default=None, metavar="P")
     p.add_argument("--disturbance", default="none", metavar="SPEC")
-    p.add_argument("--estimator-noise", type=_pair, default=(0.0, 0.0), metavar="POS,VEL")
+    p.add_argument("--estimator", default=None, metavar="ideal|px4-sih|POS,VEL,TAU")
+    p.add_argument("--estimator-noise", type=_pair, default=None, metavar="POS,VEL")
     p.add_argument("--mavlink-latency-ms", type=float, default=0.0, metavar="MS")
     p.add_argument("--mavlink-loss", type=float, default=0.0, metavar="P")
     p.add_argument("--drop-stream", action="append", default=[], metavar="NAME", nargs="+")
@@ -92,7 +101,7 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE")
     p.add_argument("--summary", default=None, metavar="FILE")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds")
-    p.add_argument("--gains", choices=("px4", "paper"), default="px4")
+    p.add_argument("--pairing", "--gains", dest="pairing", choices=tuple(PAIRINGS), default="px4")
     p.add_argument("--physics-rate-hz", type=float, default=1000.0)
     return p
 
@@ -122,21 +131,28 @@ def _zenoh_config(args) -> dict:
 
 def _build_simulation(args):
     from sitl_shim.disturbance import DisturbanceProfile
-    from sitl_shim.params import PAPER_GAINS, PX4_LIKE_GAINS
+    from sitl_shim.estimator import EstimatorModel
+    from sitl_shim.pairings import pairing
     from sitl_shim.sim import Simulation
     from sitl_shim.worlds import load_world
 
+    if args.estimator is not None and args.estimator_noise is not None:
+        raise ValueError("give --estimator or --estimator-noise, not both")
+    estimator = None
+    if args.estimator is not None:
+        estimator = EstimatorModel.from_spec(args.estimator)
+    elif args.estimator_noise is not None:
+        estimator = EstimatorModel.isotropic(*args.estimator_noise, 1.0)
     world = load_world(args.world, seed=args.seed, start_ned=args.start)
     disturbance = DisturbanceProfile.from_spec(args.disturbance)
     if disturbance.kind == "none":
         disturbance = None
     return Simulation(
         world,
-        gains=PX4_LIKE_GAINS if args.gains == "px4" else PAPER_GAINS,
+        **pairing(args.pairing).simulation_kwargs(estimator),
         physics_rate_hz=args.physics_rate_hz,
         lidar=_lidar_config(args),
         disturbance=disturbance,
-        estimator_noise=args.estimator_noise,
         seed=args.seed,
         params=dict(args.param),
         mavlink=False,
@@ -158,7 +174,8 @@ def _run(argv: list[str]) -> int:
         latency_s = float(args.mavlink_latency_ms) / 1000.0
         sim = _build_simulation(args)
     except (ValueError, KeyError, OSError) as exc:
-        print(f"sitl-shim: {exc}", file=sys.stderr)
+        text = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"sitl-shim: {text}", file=sys.stderr)
         return 2
 
     def faults(seed: int, drop=()) -> LinkFaults:
@@ -213,7 +230,12 @@ def _run(argv: list[str]) -> int:
         speed_factor=args.speed_factor,
         duration_s=args.duration,
         summary_path=args.summary,
-        extra_summary={"world": sim.world.name, "seed": args.seed},
+        extra_summary={
+            "world": sim.world.name,
+            "seed": args.seed,
+            "pairing": args.pairing,
+            "estimator": sim.estimator.model.name,
+        },
     )
     runner = RealtimeRunner(sim, links, options, zenoh)
     runner.install_signal_handlers()

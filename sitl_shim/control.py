@@ -207,6 +207,13 @@ def _checked_velocity_control(x, v_des, yaw_rate_des, dt, G, P, mem, out, att_ou
     return 0
 
 
+def thrust_voltage_v(airframe: AirframeParams, thrust_n: float) -> float:
+    """The per-motor voltage u_z whose steady thrust, eqs. (15a) and (16), is ``thrust_n`` in
+    total (shared equally by the four motors): the ESC command for a collective thrust."""
+    w = math.sqrt(max(float(thrust_n), 0.0) / (4.0 * airframe.k_f_n_per_radps2))
+    return airframe.steady_voltage_v(w)
+
+
 def wrap_angle_rad(angle_rad: float) -> float:
     """Angle in (-pi, pi]."""
     return math.atan2(math.sin(angle_rad), math.cos(angle_rad))

@@ -108,6 +108,7 @@ ONBOARD_RATES_HZ = {
     "VFR_HUD": 10.0,
     "BATTERY_STATUS": 1.0,
     "GPS_RAW_INT": 5.0,
+    "POSITION_TARGET_LOCAL_NED": 10.0,
 }
 NORMAL_RATES_HZ = {
     "HEARTBEAT": 1.0,
@@ -123,6 +124,7 @@ NORMAL_RATES_HZ = {
     "VFR_HUD": 4.0,
     "BATTERY_STATUS": 0.5,
     "GPS_RAW_INT": 1.0,
+    "POSITION_TARGET_LOCAL_NED": 1.5,
 }
 STREAM_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in ONBOARD_RATES_HZ}
 _ID_TO_STREAM = {v: k for k, v in STREAM_IDS.items()}
@@ -140,8 +142,11 @@ class VehicleState:
     velocity_ned: np.ndarray
     euler_rad: np.ndarray  # roll, pitch, yaw
     body_rates_frd: np.ndarray
-    position_std_m: float = 0.0
-    velocity_std_mps: float = 0.0
+    position_std_m: float | tuple[float, float, float] = 0.0  # per NED axis, or one for all
+    velocity_std_mps: float | tuple[float, float, float] = 0.0  # per body FRD axis, or one
+    # The position controller's own setpoint (POSITION_TARGET_LOCAL_NED): position, velocity,
+    # acceleration (NED; NaN where not controlled); None while it does not run (disarmed).
+    position_target: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     throttle: float = 0.0  # 0..1
     battery_voltage_v: float = 16.2
     battery_remaining_pct: int = 100
@@ -322,7 +327,9 @@ class MavlinkVehicle:
     # ----------------------------------------------------------------- internals
     def _append_built(self, out: list, msg_id: int, snapshot: VehicleState, t_s: float) -> None:
         try:
-            out.append(self._build(msg_id, snapshot, t_s))
+            frame = self._build(msg_id, snapshot, t_s)
+            if frame is not None:
+                out.append(frame)
         except (ValueError, OverflowError, struct.error):  # a state no field can carry
             self.counters.errors += 1
 
@@ -636,11 +643,31 @@ class MavlinkVehicle:
         pass  # peers' heartbeats need no answer; PX4 uses them for link-loss only
 
     # Builders ------------------------------------------------------------
-    def _build(self, msg_id: int, s: VehicleState, t_s: float) -> bytes:
+    def _build(self, msg_id: int, s: VehicleState, t_s: float) -> bytes | None:
+        """The encoded message, or None when there is nothing to send (as PX4 sends
+        POSITION_TARGET_LOCAL_NED only while its position controller runs)."""
         name = _ID_TO_STREAM.get(msg_id)
         if name is None:
             name = next(k for k, v in _ONE_SHOT.items() if v == msg_id)
-        return self._encode(getattr(self, f"_msg_{name.lower()}")(s, t_s))
+        msg = getattr(self, f"_msg_{name.lower()}")(s, t_s)
+        return None if msg is None else self._encode(msg)
+
+    def _msg_position_target_local_ned(self, s: VehicleState, t_s: float):
+        if s.position_target is None:
+            return None
+        values = [float(v) for part in s.position_target for v in part]
+        mask = 0
+        for i, value in enumerate(values):
+            if not math.isfinite(value):
+                mask |= 1 << i  # IGNORE_PX ... IGNORE_AZ are bits 0-8 in field order
+        return mavlink.MAVLink_position_target_local_ned_message(
+            self._boot_ms(t_s),
+            mavlink.MAV_FRAME_LOCAL_NED,
+            mask | 0x0800,  # yaw rate is not reported
+            *values,
+            float(s.euler_rad[2]),
+            0.0,
+        )
 
     def _boot_ms(self, t_s: float) -> int:
         return int(t_s * 1000.0) & 0xFFFFFFFF
@@ -745,15 +772,17 @@ class MavlinkVehicle:
         roll, pitch, yaw = (float(a) for a in s.euler_rad)
         rot = rotation_ned_from_frd(roll, pitch, yaw)
         v_body = rot.T @ np.asarray(s.velocity_ned, dtype=float)
-        pos_var = max(float(s.position_std_m) ** 2, 1e-6)
-        vel_var = max(float(s.velocity_std_mps) ** 2, 1e-6)
+        pos_var = [max(v * v, 1e-6) for v in np.broadcast_to(s.position_std_m, 3).tolist()]
+        vel_var = [max(v * v, 1e-6) for v in np.broadcast_to(s.velocity_std_mps, 3).tolist()]
         att_var = 1e-4
-        # Upper-right triangle, row-major, of the 6x6 (x, y, z, roll, pitch, yaw) covariance.
+        # Upper-right triangle, row-major, of the 6x6 (x, y, z, roll, pitch, yaw) covariance;
+        # the velocity block is in the child frame (body FRD), where the estimator's velocity
+        # error is modelled.
         pose_cov = [0.0] * 21
         vel_cov = [0.0] * 21
         for k, idx in enumerate((0, 6, 11, 15, 18, 20)):
-            pose_cov[idx] = pos_var if k < 3 else att_var
-            vel_cov[idx] = vel_var if k < 3 else att_var
+            pose_cov[idx] = pos_var[k] if k < 3 else att_var
+            vel_cov[idx] = vel_var[k] if k < 3 else att_var
         rates = s.body_rates_frd
         return mavlink.MAVLink_odometry_message(
             int(t_s * 1e6),

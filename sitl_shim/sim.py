@@ -7,9 +7,13 @@ can fly it as fast as the CPU allows:
   (``VelocityController``, eqs. (17)-(21)) at ``physics_rate_hz`` (default 1 kHz);
 - the PX4-like autopilot (``Autopilot``: modes, offboard rules, position hold) at
   ``autopilot_rate_hz`` (default 250 Hz, PX4's multicopter position controller rate class);
-- the estimator: truth plus first-order Gauss-Markov errors (correlation time 1 s) of the
-  configured position and velocity standard deviations; the autopilot flies on the estimate,
-  and ODOMETRY reports those variances as its covariance;
+- the position controller: ``position_control="cascade"`` (the autopilot's velocity demand
+  flown by the paper's cascade, ``VelocityController``) or ``"px4-v1.16"`` (PX4 v1.16's
+  position and velocity PID, ``sitl_shim.px4_position_control``, at the autopilot rate,
+  commanding attitude and thrust to the inner attitude loop at the physics rate);
+- the estimator (``sitl_shim.estimator``): truth plus Gauss-Markov errors, the velocity error
+  per body axis and the position error per NED axis; the autopilot flies on the estimate, and
+  ODOMETRY reports those variances as its covariance;
 - lidar scans at the lidar's rate (``on_scan`` callbacks, ``last_scan``);
 - truth (``TruthRecorder``) at every physics step while the vehicle is airborne: below
   ``body_radius_m + hard_margin_m`` above the ground plane (lift-off and touch-down) it is not
@@ -38,8 +42,10 @@ from sitl_shim.autopilot import (
     Estimate,
     ParamStore,
     PositionTarget,
+    TrajectorySetpoint,
 )
-from sitl_shim.control import PositionHold, VelocityController
+from sitl_shim.control import PositionHold, VelocityController, thrust_voltage_v
+from sitl_shim.estimator import Estimator, EstimatorModel
 from sitl_shim.mavlink_vehicle import MavlinkVehicle, VehicleState
 from sitl_shim.params import DEFAULT_AIRFRAME, DEFAULT_GAINS, AirframeParams, ControllerGains
 from sitl_shim.physics import QuadrotorPhysics, rotation_ned_from_frd
@@ -47,7 +53,8 @@ from sitl_shim.px4_modes import FlightMode
 from sitl_shim.udp_link import LinkFaults
 
 VELOCITY_TYPE_MASK = 0x05C7  # ignore position, acceleration and yaw: velocity + yaw rate
-_ESTIMATOR_TAU_S = 1.0
+_ESTIMATOR_TAU_S = 1.0  # of the legacy ``estimator_noise`` pair
+POSITION_CONTROLS = ("cascade", "px4-v1.16")
 _MAX_OUTBOX = 20000
 _CLIENT_SETPOINT_RATE_HZ = 50.0
 
@@ -102,6 +109,8 @@ class Simulation:
         lidar=None,
         disturbance=None,
         estimator_noise: tuple[float, float] = (0.0, 0.0),
+        estimator: EstimatorModel | None = None,
+        position_control: str = "cascade",
         seed: int = 0,
         hard_margin_m: float = 0.2,
         params: dict[str, float] | None = None,
@@ -123,6 +132,14 @@ class Simulation:
                 f"estimator_noise = {estimator_noise!r}: two std devs (position m, velocity m/s) "
                 "in [0, 10]"
             )
+        if position_control not in POSITION_CONTROLS:
+            raise ValueError(
+                f"position_control = {position_control!r}: one of {', '.join(POSITION_CONTROLS)}"
+            )
+        if estimator is None:
+            estimator = EstimatorModel.isotropic(noise[0], noise[1], _ESTIMATOR_TAU_S)
+        elif any(noise):
+            raise ValueError("give estimator or estimator_noise, not both")
         self.world = world if world is not None else open_world()
         start = np.array(
             self.world.start_ned if start_ned is None else start_ned, dtype=np.float64
@@ -130,6 +147,21 @@ class Simulation:
         if not np.all(np.isfinite(start)):
             raise ValueError(f"start_ned = {start_ned!r} must be finite")
         yaw0 = float(self.world.start_yaw_rad if start_yaw_rad is None else start_yaw_rad)
+        self.position_control = position_control
+        extra_specs = ()
+        if position_control == "px4-v1.16":
+            from sitl_shim.px4_position_control import POSITION_CONTROL_SPECS, airframe_specs
+
+            extra_specs = POSITION_CONTROL_SPECS + airframe_specs(airframe)
+        param_store = ParamStore(params, extra_specs)
+        if position_control == "px4-v1.16":
+            # SIH reads its airframe parameters at start; so does the shim.
+            airframe = replace(
+                airframe,
+                drag_linear_xy_n_per_mps=param_store["SIH_KDV"],
+                drag_linear_z_n_per_mps=param_store["SIH_KDV"],
+                drag_quadratic_n_per_mps2=param_store["SIM_KDV_QUAD"],
+            )
         # The physics' ground plane is where the vehicle starts.
         self.airframe = replace(airframe, ground_z_ned_m=float(start[2])).validate()
         self.gains = gains.validate()
@@ -138,16 +170,26 @@ class Simulation:
         self.physics = QuadrotorPhysics(self.airframe)
         self.physics.reset(start, yaw_rad=yaw0, on_ground=True)
         self.controller = VelocityController(self.airframe, self.gains)
-        self.autopilot = Autopilot(ParamStore(params), PositionHold(self.gains))
+        self.autopilot = Autopilot(
+            param_store,
+            PositionHold(self.gains),
+            px4_setpoints=position_control == "px4-v1.16",
+        )
+        self.px4_control = None
+        if position_control == "px4-v1.16":
+            from sitl_shim.px4_position_control import Px4PositionControl
+
+            self.px4_control = Px4PositionControl(param_store)
+        self.last_control = None  # the px4 controller's last ControlOutput (telemetry)
+        self._attitude_target = (0.0, 0.0)
+        self._thrust_voltage_v = 0.0
         self.disturbance = disturbance
         self.hard_margin_m = float(hard_margin_m)
         self.seed = int(seed)
         self.t_s = 0.0
         self._step_index = 0
-        self._rng = np.random.default_rng([self.seed, 0xE57])
-        self._pos_std_m, self._vel_std_mps = noise
-        self._pos_err = np.zeros(3)
-        self._vel_err = np.zeros(3)
+        self.estimator = Estimator(estimator, self.seed)
+        self._vel_err_ned = np.zeros(3)
         self._estimate_state = self.physics.state
         self._output_v = np.zeros(3)
         self._output_yaw_rate = 0.0
@@ -155,8 +197,7 @@ class Simulation:
         self._last_volts = np.zeros(4)
         self._zero4 = np.zeros(4)
         self._zero3 = np.zeros(3)
-        self._client_velocity: np.ndarray | None = None
-        self._client_yaw_rate = 0.0
+        self._client_target: PositionTarget | None = None
         self._client_next_t = 0.0
         # Truth.
         self.truth = None
@@ -258,28 +299,34 @@ class Simulation:
         """Stream a velocity setpoint (LOCAL_NED, mask 0x05C7) at 50 Hz, as a client would;
         ``None`` stops the stream (and so, after COM_OF_LOSS_T, trips the failsafe)."""
         if velocity_ned is None:
-            self._client_velocity = None
+            self.set_offboard_target(None)
             return
         v = np.asarray(velocity_ned, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(v)) or not math.isfinite(yaw_rate_radps):
             raise ValueError(f"velocity_ned = {velocity_ned!r} must be 3 finite numbers")
-        self._client_velocity = v
-        self._client_yaw_rate = float(yaw_rate_radps)
-        self._client_next_t = self.t_s
-        self._send_client_setpoint()
+        self.set_offboard_target(
+            PositionTarget(
+                FRAME_LOCAL_NED,
+                VELOCITY_TYPE_MASK,
+                velocity_ned=(float(v[0]), float(v[1]), float(v[2])),
+                yaw_rate_radps=float(yaw_rate_radps),
+            )
+        )
+
+    def set_offboard_target(self, target: PositionTarget | None) -> None:
+        """Stream any SET_POSITION_TARGET_LOCAL_NED at 50 Hz, as a client would (``None``
+        stops the stream); the autopilot applies PX4's type-mask rules to it."""
+        self._client_target = target
+        if target is not None:
+            self._client_next_t = self.t_s
+            self._send_client_setpoint()
 
     def start_offboard(self) -> CommandOutcome:
         return self.autopilot.set_mode(self.t_s, FlightMode.OFFBOARD)
 
     def _send_client_setpoint(self) -> None:
-        v = self._client_velocity
-        assert v is not None
-        target = PositionTarget(
-            FRAME_LOCAL_NED,
-            VELOCITY_TYPE_MASK,
-            velocity_ned=(float(v[0]), float(v[1]), float(v[2])),
-            yaw_rate_radps=self._client_yaw_rate,
-        )
+        target = self._client_target
+        assert target is not None
         self.autopilot.offboard_setpoint(self.t_s, target)
         self._client_next_t = self.t_s + 1.0 / _CLIENT_SETPOINT_RATE_HZ
 
@@ -310,10 +357,21 @@ class Simulation:
             velocity_ned=x[3:6].copy(),
             euler_rad=x[6:9].copy(),
             body_rates_frd=x[9:12].copy(),
-            position_std_m=self._pos_std_m,
-            velocity_std_mps=self._vel_std_mps,
+            position_std_m=self.estimator.model.position_std_m,
+            velocity_std_mps=self.estimator.model.velocity_std_mps,
             throttle=throttle,
+            position_target=self._position_target(),
         )
+
+    def _position_target(self):
+        """The position controller's setpoint as PX4 reports it (POSITION_TARGET_LOCAL_NED)."""
+        if not self._output_armed:
+            return None
+        ctl = self.last_control
+        if ctl is not None:
+            return (ctl.position_sp_ned, ctl.velocity_sp_ned, ctl.acceleration_sp_ned)
+        nan3 = np.full(3, np.nan)
+        return (nan3, np.array(self._output_v, dtype=np.float64), nan3)
 
     def truth_record(self) -> dict:
         """The ``sim/truth`` record (true pose, velocity, clearance, counts) at the current time."""
@@ -384,19 +442,21 @@ class Simulation:
 
     # ----------------------------------------------------------------- internals
     def _update_estimate(self, dt_s: float) -> None:
+        est = self.estimator
+        if est.is_ideal:
+            self._estimate_state = self.physics.state
+            return
+        est.advance(dt_s)
         x = self.physics.state
-        if self._pos_std_m > 0.0 or self._vel_std_mps > 0.0:
-            a = math.exp(-dt_s / _ESTIMATOR_TAU_S)
-            b = math.sqrt(1.0 - a * a)
-            w = self._rng.standard_normal(6)
-            self._pos_err = a * self._pos_err + b * self._pos_std_m * w[0:3]
-            self._vel_err = a * self._vel_err + b * self._vel_std_mps * w[3:6]
-            x[0:3] += self._pos_err
-            x[3:6] += self._vel_err
+        rotation = rotation_ned_from_frd(float(x[6]), float(x[7]), float(x[8]))
+        self._vel_err_ned = est.velocity_error_ned(rotation)
+        x[0:3] += est.position_error_ned
+        x[3:6] += self._vel_err_ned
         self._estimate_state = x
 
     def _tick_autopilot(self) -> None:
-        self._update_estimate(self.dt_s * self._ap_every)
+        dt_ap = self.dt_s * self._ap_every
+        self._update_estimate(dt_ap)
         x = self._estimate_state
         est = Estimate(
             position_ned=x[0:3],
@@ -411,6 +471,8 @@ class Simulation:
         self._output_yaw_rate = out.yaw_rate_radps
         if out.armed and not was_armed:
             self.controller.reset(x[3:6])
+        if self.px4_control is not None:
+            self._tick_px4_control(out, est, dt_ap, out.armed and not was_armed)
         texts = self.autopilot.drain_statustexts()
         for link in self.links:
             if link.incoming_faults is not None:
@@ -429,18 +491,42 @@ class Simulation:
                     link.outbox.popleft()
                     link.dropped += 1
 
+    def _tick_px4_control(self, out, est: Estimate, dt_s: float, just_armed: bool) -> None:
+        """PX4's position controller on the estimate; its attitude and thrust are held until
+        the next tick (PX4's mc_pos_control -> vehicle_attitude_setpoint)."""
+        ctl = self.px4_control
+        assert ctl is not None
+        if just_armed or est.landed:
+            ctl.reset()  # PX4 resets the integrals on arming and while landed
+        if not out.armed:
+            self.last_control = None
+            return
+        setpoint = out.trajectory
+        if setpoint is None:
+            setpoint = TrajectorySetpoint.velocity(out.velocity_ned)
+        result = ctl.update(dt_s, est.position_ned, est.velocity_ned, est.yaw_rad, setpoint)
+        self.last_control = result
+        self._attitude_target = (result.roll_rad, result.pitch_rad)
+        thrust_n = result.collective_thrust * 4.0 * self.autopilot.params["SIH_T_MAX"]
+        self._thrust_voltage_v = thrust_voltage_v(self.airframe, thrust_n)
+
     def _physics_step(self) -> None:
         dt = self.dt_s
-        if self._client_velocity is not None and self.t_s >= self._client_next_t:
+        if self._client_target is not None and self.t_s >= self._client_next_t:
             self._send_client_setpoint()
         if self._step_index % self._ap_every == 0 and self._step_index > 0:
             self._tick_autopilot()
         phys = self.physics
-        if self._output_armed:
+        if self._output_armed and self.px4_control is not None:
+            roll, pitch = self._attitude_target
+            volts = self.controller.attitude_voltages(
+                phys._x, roll, pitch, self._output_yaw_rate, self._thrust_voltage_v
+            )
+        elif self._output_armed:
             state = phys._x
-            if self._pos_std_m > 0.0 or self._vel_std_mps > 0.0:
+            if not self.estimator.is_ideal:
                 state = phys.state
-                state[3:6] += self._vel_err
+                state[3:6] += self._vel_err_ned
             volts = self.controller.voltages(state, self._output_v, self._output_yaw_rate, dt)
         else:
             volts = self._zero4

@@ -38,6 +38,14 @@ def test_world_info_prints_the_world_as_json(capsys):
         (["--disturbance", "bogus:1"], "bogus"),
         (["--estimator-noise=-1,0"], "POS,VEL"),
         (["--param", "MPC_XY_VEL_MAX=999"], "MPC_XY_VEL_MAX"),
+        (["--pairing", "px4-v1.16", "--param", "MPC_XY_VEL_I_ACC=99"], "[0.0, 60.0]"),
+        (["--pairing", "px4-v1.16", "--param", "NO_SUCH_PARAM=1"], "NO_SUCH_PARAM"),
+        (["--param", "MPC_XY_VEL_P_ACC=1.8"], "MPC_XY_VEL_P_ACC"),  # not in the px4 pairing
+        (["--estimator=-0.1,0.2,1"], ">= 0"),
+        (["--estimator", "0.1,0.2,0"], "correlation time"),
+        (["--estimator", "kalman"], "px4-sih"),
+        (["--estimator", "px4-sih", "--estimator-noise", "1,1"], "not both"),
+        (["--pairing", "px4-v2"], "px4-v1.16"),
         (["world-info", "no-such-world"], "no-such-world"),
     ],
 )

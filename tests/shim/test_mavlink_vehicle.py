@@ -414,6 +414,38 @@ def test_odometry_reports_the_estimator_noise_covariance():
     assert abs(odo.x - sim.position_ned[0]) < 2.0
 
 
+def test_px4_pairing_reports_its_loop_and_its_per_axis_estimator_covariance():
+    # GIVEN the px4-v1.16 pairing with its px4-sih estimator, flying offboard at 3 m/s north
+    from sitl_shim.estimator import PX4_SIH
+    from sitl_shim.pairings import pairing
+
+    sim = Simulation(truth=False, **pairing("px4-v1.16").simulation_kwargs())
+    client = MavClient(sim)
+    client.command_long(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    client.command_long(m.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7))
+    client.run(6.0)
+    client.run(0.3, setpoint=(3.0, 0.0, 0.0))
+    client.command_long(m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    out = client.run(5.0, setpoint=(3.0, 0.0, 0.0))
+    # THEN POSITION_TARGET_LOCAL_NED streams the controller's own velocity and acceleration
+    # setpoints (the acceleration includes the integral that carries the drag), position unset
+    targets = client.of_type("POSITION_TARGET_LOCAL_NED", out)
+    assert len(targets) >= 40  # 10 Hz on the onboard link
+    last = targets[-1]
+    assert last.coordinate_frame == m.MAV_FRAME_LOCAL_NED
+    assert last.type_mask & 0x7 == 0x7  # no position controlled
+    assert (last.vx, last.vy, last.vz) == pytest.approx((3.0, 0.0, 0.0), abs=1e-6)
+    ctl = sim.last_control
+    assert last.afx == pytest.approx(ctl.acceleration_sp_ned[0], abs=0.5)
+    assert last.afx > 1.0  # drag at 3 m/s is 3 m/s^2; the integral is carrying most of it
+    # AND ODOMETRY's covariance is the estimator's, per axis (velocity in body FRD)
+    odo = client.of_type("ODOMETRY", out)[-1]
+    pos_var = [odo.pose_covariance[i] for i in (0, 6, 11)]
+    vel_var = [odo.velocity_covariance[i] for i in (0, 6, 11)]
+    assert pos_var == pytest.approx([s * s for s in PX4_SIH.position_std_m], rel=1e-5)
+    assert vel_var == pytest.approx([s * s for s in PX4_SIH.velocity_std_mps], rel=1e-5)
+
+
 def test_return_to_launch_flies_home_and_lands(client):
     # GIVEN a vehicle hovering 6 m north of home
     sim = client.sim

@@ -39,7 +39,7 @@ class EstimatorModel:
 
     name: str = "ideal"
     position_std_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # per NED axis
-    position_tau_s: float = 1.0
+    position_tau_s: float | tuple[float, float, float] = 1.0  # one, or per NED axis
     velocity_std_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # per body FRD axis
     velocity_tau_s: float = 1.0
 
@@ -57,14 +57,16 @@ class EstimatorModel:
                         f"estimator {label} = {values!r}: each sigma must be in [0, {_SIGMA_MAX}]"
                     )
         low, high = _TAU_RANGE_S
-        for label, tau in (
+        for label, taus in (
             ("position_tau_s", self.position_tau_s),
             ("velocity_tau_s", self.velocity_tau_s),
         ):
-            if not (math.isfinite(tau) and low <= tau <= high):
-                raise ValueError(
-                    f"estimator {label} = {tau!r}: a correlation time must be in [{low}, {high}] s"
-                )
+            for tau in np.broadcast_to(np.asarray(taus, dtype=np.float64), 3).tolist():
+                if not (math.isfinite(tau) and low <= tau <= high):
+                    raise ValueError(
+                        f"estimator {label} = {taus!r}: a correlation time must be in "
+                        f"[{low}, {high}] s"
+                    )
         return self
 
     @property
@@ -108,15 +110,21 @@ class EstimatorModel:
 
 IDEAL = EstimatorModel().validate()
 
-# PX4 v1.16 EKF2 on SIH (tests/data/px4_sih_v1.16_velocity_v2.csv and the position-brake runs):
-# velocity error rms per body axis and its correlation time, position error rms per NED axis.
-# Fitted by sitl_shim.px4_replay (the fit table is in the README).
+# PX4 v1.16 EKF2 on SIH, estimate - truth over tests/data/px4_sih_v1.16_velocity_v2.csv
+# (sitl_shim.px4_recordings.estimator_error_stats): velocity rms per body axis 0.134 / 0.375 /
+# 0.164 m/s, correlation times 4.5 / 3.0 / 3.6 s; position rms per NED axis 0.13 / 0.26 /
+# 0.24 m, correlation times 6.8 / 3.8 / 5.4 s. One velocity correlation time for all axes, one
+# position correlation time per NED axis. The
+# correlation time measured on a record as long as the recording (~200 s) comes out ~0.7 of the
+# process's own (the sample mean eats the slow part), so the model's are set so that the shim,
+# measured the same way, lands inside +-30 % of every axis's. The fit table is in the README
+# (python -m sitl_shim.px4_replay).
 PX4_SIH = EstimatorModel(
     name="px4-sih",
-    position_std_m=(0.15, 0.15, 0.15),
-    position_tau_s=3.0,
-    velocity_std_mps=(0.13, 0.33, 0.18),
-    velocity_tau_s=4.0,
+    position_std_m=(0.13, 0.26, 0.24),
+    position_tau_s=(14.0, 5.5, 7.5),
+    velocity_std_mps=(0.13, 0.36, 0.17),
+    velocity_tau_s=4.3,
 ).validate()
 
 PRESETS = {"ideal": IDEAL, "px4-sih": PX4_SIH}
@@ -130,11 +138,13 @@ class Estimator:
         self._rng = np.random.default_rng([int(seed), 0xE57])
         self._pos_std = np.array(model.position_std_m, dtype=np.float64)
         self._vel_std = np.array(model.velocity_std_mps, dtype=np.float64)
+        self._pos_tau = np.broadcast_to(np.asarray(model.position_tau_s, dtype=np.float64), 3)
         # Stationary start: the error already has its long-run spread at t = 0.
         self.position_error_ned = self._pos_std * self._rng.standard_normal(3)
         self.velocity_error_frd = self._vel_std * self._rng.standard_normal(3)
         self._dt_cached = -1.0
-        self._a_pos = self._b_pos = self._a_vel = self._b_vel = 0.0
+        self._a_pos = self._b_pos = np.zeros(3)
+        self._a_vel = self._b_vel = 0.0
 
     @property
     def is_ideal(self) -> bool:
@@ -142,8 +152,8 @@ class Estimator:
 
     def _coefficients(self, dt_s: float) -> None:
         if dt_s != self._dt_cached:
-            self._a_pos = math.exp(-dt_s / self.model.position_tau_s)
-            self._b_pos = math.sqrt(1.0 - self._a_pos * self._a_pos)
+            self._a_pos = np.exp(-dt_s / self._pos_tau)
+            self._b_pos = np.sqrt(1.0 - self._a_pos * self._a_pos)
             self._a_vel = math.exp(-dt_s / self.model.velocity_tau_s)
             self._b_vel = math.sqrt(1.0 - self._a_vel * self._a_vel)
             self._dt_cached = dt_s
@@ -173,4 +183,48 @@ class Estimator:
         return x
 
 
-__all__ = ["IDEAL", "PRESETS", "PX4_SIH", "Estimator", "EstimatorModel"]
+class PlaybackEstimator(Estimator):
+    """Plays back a recorded estimate error (estimate - truth, NED) instead of drawing one.
+
+    For replaying a recording (``sitl_shim.px4_replay``): the shim's vehicle then flies on the
+    truth plus the *recorded* error at the same moment of the recording, so its true motion can
+    be compared with the recorded truth brake by brake (a drawn error has the right statistics
+    but not the recorded sample path). ``t0_s`` is the recording time at simulated time 0; the
+    error is interpolated linearly and held at the ends.
+    """
+
+    def __init__(self, t_s, position_error_ned, velocity_error_ned, t0_s: float = 0.0) -> None:
+        self._t_rec = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        self._pos = np.asarray(position_error_ned, dtype=np.float64).reshape(-1, 3)
+        self._vel = np.asarray(velocity_error_ned, dtype=np.float64).reshape(-1, 3)
+        n = self._t_rec.size
+        if n < 2 or self._pos.shape[0] != n or self._vel.shape[0] != n:
+            raise ValueError("playback needs >= 2 samples of time, position and velocity error")
+        if not (np.all(np.isfinite(self._pos)) and np.all(np.isfinite(self._vel))):
+            raise ValueError("playback errors must be finite")
+        if np.any(np.diff(self._t_rec) < 0):
+            raise ValueError("playback times must not decrease")
+        self.model = EstimatorModel(name="playback")
+        self._t_s = float(t0_s)
+        self._now()
+
+    @property
+    def is_ideal(self) -> bool:
+        return False
+
+    def _now(self) -> None:
+        t = self._t_s
+        self.position_error_ned = np.array(
+            [np.interp(t, self._t_rec, self._pos[:, i]) for i in range(3)]
+        )
+        self._vel_ned = np.array([np.interp(t, self._t_rec, self._vel[:, i]) for i in range(3)])
+
+    def advance(self, dt_s: float) -> None:
+        self._t_s += float(dt_s)
+        self._now()
+
+    def velocity_error_ned(self, rotation_ned_from_frd: np.ndarray) -> np.ndarray:
+        return self._vel_ned.copy()
+
+
+__all__ = ["IDEAL", "PRESETS", "PX4_SIH", "Estimator", "EstimatorModel", "PlaybackEstimator"]

@@ -109,7 +109,7 @@ class Simulation:
         lidar=None,
         disturbance=None,
         estimator_noise: tuple[float, float] = (0.0, 0.0),
-        estimator: EstimatorModel | None = None,
+        estimator: EstimatorModel | Estimator | None = None,
         position_control: str = "cascade",
         seed: int = 0,
         hard_margin_m: float = 0.2,
@@ -188,7 +188,9 @@ class Simulation:
         self.seed = int(seed)
         self.t_s = 0.0
         self._step_index = 0
-        self.estimator = Estimator(estimator, self.seed)
+        self.estimator = (
+            estimator if isinstance(estimator, Estimator) else Estimator(estimator, self.seed)
+        )
         self._vel_err_ned = np.zeros(3)
         self._estimate_state = self.physics.state
         self._output_v = np.zeros(3)

@@ -41,7 +41,7 @@ def test_velocity_error_has_the_configured_rms_and_correlation_time_per_body_axi
 
 
 def test_position_error_is_its_own_process_not_the_integral_of_the_velocity_error():
-    pos, vel = _series(PX4_SIH, seconds=2000.0)
+    pos, vel = _series(PX4_SIH, seconds=6000.0)
     assert np.sqrt((pos**2).mean(axis=0)) == pytest.approx(PX4_SIH.position_std_m, rel=0.12)
     # the integral of a 0.33 m/s bias over 2000 s would wander by tens of metres
     assert np.abs(pos).max() < 6 * max(PX4_SIH.position_std_m)

@@ -307,16 +307,31 @@ def _yaw_rotation(yaw_rad: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+# PX4's navigator pre-projects Hold's stop point with an acceleration delay of 0.6 MPC_JERK_AUTO,
+# i.e. 0.6 s of travel at the current speed on top of v^2 / (2 MPC_ACC_HOR).
+HOLD_POINT_DELAY_S = 0.6
+
+
+def hold_point_distance_m(speed_mps: float, accel_mps2: float) -> float:
+    """How far ahead PX4 v1.16 puts Hold's point: v (v / (2 a) + 0.6 s) (navigator; in the SIH
+    recordings 0.65-0.78 m at 1 m/s, 2.76-2.92 m at 2.2-2.7 m/s, 5.76-6.28 m at 4.2-4.6 m/s)."""
+    v = max(0.0, float(speed_mps))
+    return v * (v / (2.0 * float(accel_mps2)) + HOLD_POINT_DELAY_S)
+
+
 class BrakeProfile:
     """A jerk-limited stop along one direction, as PX4's auto modes brake (Hold).
 
     From speed ``v0`` the deceleration ramps up at ``jerk`` to ``accel`` (or to
     sqrt(v0 jerk) if the speed is too low to reach it), holds, and ramps down to reach zero
-    speed with zero deceleration. Its length is v0^2 / (2 a) + v0 a / (2 j) (PX4 v1.16 SIH: a
-    5.8-6.3 m hold point ahead at 5 m/s with MPC_ACC_HOR 3, MPC_JERK_AUTO 4; this gives 6.0).
+    speed with zero deceleration: v0^2 / (2 a) + v0 a / (2 j) long. Given a longer
+    ``length_m`` (PX4's pre-projected hold point is farther, see :func:`hold_point_distance_m`)
+    it first cruises at ``v0`` for the difference, so that it ends there.
     """
 
-    def __init__(self, v0_mps: float, accel_mps2: float, jerk_mps3: float) -> None:
+    def __init__(
+        self, v0_mps: float, accel_mps2: float, jerk_mps3: float, length_m: float | None = None
+    ) -> None:
         v0 = max(0.0, float(v0_mps))
         j = float(jerk_mps3)
         a = min(float(accel_mps2), math.sqrt(v0 * j)) if v0 > 0 else 0.0
@@ -330,15 +345,25 @@ class BrakeProfile:
         self._s1 = v0 * t1 - j * t1**3 / 6.0
         self._v2 = self._v1 - a * self._t2
         self._s2 = self._s1 + self._v1 * self._t2 - a * self._t2**2 / 2.0
-        self.duration_s = 2.0 * t1 + self._t2
+        self._cruise_s = 0.0
+        natural_m = self.at(2.0 * t1 + self._t2)[0]
+        if length_m is not None and v0 > 0.0 and length_m > natural_m:
+            self._cruise_s = (float(length_m) - natural_m) / v0
+        self.duration_s = self._cruise_s + 2.0 * t1 + self._t2
         self.length_m = self.at(self.duration_s)[0]
 
     def at(self, t_s: float) -> tuple[float, float, float]:
         """(distance m, speed m/s, acceleration m/s^2 along the direction) ``t_s`` after start."""
-        j, a, t1, t2 = self._j, self._a, self._t1, self._t2
-        t = max(0.0, float(t_s))
-        if a <= 0.0:
+        if self._a <= 0.0:
             return 0.0, 0.0, 0.0
+        t = max(0.0, float(t_s))
+        if t < self._cruise_s:
+            return self.v0_mps * t, self.v0_mps, 0.0
+        s, v, a = self._brake_at(t - self._cruise_s)
+        return s + self.v0_mps * self._cruise_s, v, a
+
+    def _brake_at(self, t: float) -> tuple[float, float, float]:
+        j, a, t1, t2 = self._j, self._a, self._t1, self._t2
         if t < t1:
             return self.v0_mps * t - j * t**3 / 6.0, self.v0_mps - j * t * t / 2.0, -j * t
         t -= t1
@@ -357,7 +382,8 @@ class Autopilot:
     the trajectory setpoint that PX4 v1.16's position controller would receive: offboard
     setpoints field by field (position, velocity, acceleration feed-forward; NaN where the
     type mask ignores them), and in Hold a jerk-limited braking trajectory (MPC_ACC_HOR,
-    MPC_JERK_AUTO) to the point where it ends, then that point.
+    MPC_JERK_AUTO) to PX4's pre-projected stop point (:func:`hold_point_distance_m`), then
+    that point.
     """
 
     def __init__(
@@ -625,15 +651,18 @@ class Autopilot:
         self._hold_yaw_rad = est.yaw_rad
 
     def _start_hold_brake(self, est: Estimate) -> np.ndarray:
-        """PX4 Hold: brake along the horizontal velocity with a jerk-limited profile; the hold
-        point is where it ends, at the current altitude."""
+        """PX4 Hold: the hold point is PX4's pre-projected stop point along the horizontal
+        velocity, at the current altitude, reached by a jerk-limited profile."""
         p0 = np.array(est.position_ned, dtype=np.float64)
         v_xy = np.asarray(est.velocity_ned[:2], dtype=np.float64)
         speed = math.hypot(v_xy[0], v_xy[1])
         if speed < 1e-3:
             return p0
         direction = np.array([v_xy[0] / speed, v_xy[1] / speed, 0.0])
-        profile = BrakeProfile(speed, self.params["MPC_ACC_HOR"], self._jerk_auto())
+        accel = self.params["MPC_ACC_HOR"]
+        profile = BrakeProfile(
+            speed, accel, self._jerk_auto(), length_m=hold_point_distance_m(speed, accel)
+        )
         self._hold_brake = (self._t_s, p0, direction, profile)
         return p0 + direction * profile.length_m
 

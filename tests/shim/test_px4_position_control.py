@@ -16,6 +16,7 @@ from sitl_shim.autopilot import (
     FRAME_LOCAL_NED,
     BrakeProfile,
     ParamStore,
+    hold_point_distance_m,
     PositionTarget,
     TrajectorySetpoint,
 )
@@ -181,9 +182,9 @@ def test_hold_brakes_along_a_jerk_limited_profile_to_its_end_point():
     assert sim.hold().accepted
     sim.run_for(0.01)
     hold_x = float(sim.autopilot._hold_target[0])
-    # THEN the hold point is the profile's length ahead: v0^2 / 2a + v0 a / 2j
-    a, j = 3.0, 4.0
-    assert hold_x - p0 == pytest.approx(v0 * v0 / (2 * a) + v0 * a / (2 * j), rel=0.02)
+    # THEN the hold point is PX4's pre-projected stop point, v0 (v0 / 2a + 0.6 s)
+    a = 3.0
+    assert hold_x - p0 == pytest.approx(v0 * (v0 / (2 * a) + 0.6), rel=0.02)
     # AND the vehicle stops near it, braking gently (PX4 Hold: <= ~3 m/s^2)
     speeds = []
     for _ in range(100):
@@ -195,8 +196,16 @@ def test_hold_brakes_along_a_jerk_limited_profile_to_its_end_point():
 
 
 @pytest.mark.parametrize("v0", [0.3, 1.0, 2.25, 5.0])
-def test_brake_profile_ends_at_rest_with_continuous_speed(v0):
-    profile = BrakeProfile(v0, 3.0, 4.0)
+@pytest.mark.parametrize("to_hold_point", [False, True])
+def test_brake_profile_ends_at_rest_with_continuous_speed(v0, to_hold_point):
+    length = hold_point_distance_m(v0, 3.0) if to_hold_point else None
+    profile = BrakeProfile(v0, 3.0, 4.0, length_m=length)
+    if to_hold_point:
+        assert profile.length_m == pytest.approx(length)
+    elif v0 >= 3.0**2 / 4.0:  # reaches MPC_ACC_HOR: ramp, hold, ramp
+        assert profile.length_m == pytest.approx(v0 * v0 / 6.0 + v0 * 3.0 / 8.0, rel=1e-9)
+    else:  # too slow to reach it: a triangular deceleration peaking at sqrt(v0 j)
+        assert profile.length_m == pytest.approx(v0 * math.sqrt(v0 / 4.0), rel=1e-9)
     t = np.linspace(0.0, profile.duration_s, 2001)
     s, v, a = np.array([profile.at(x) for x in t]).T
     assert v[0] == pytest.approx(v0)

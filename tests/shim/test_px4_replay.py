@@ -27,13 +27,9 @@ KNOWN_MISSES = {
     ("velocity truth", "brake_y_1: distance in 5 s (m)"): "0.40 m recorded, 1.00 shim",
     ("velocity est", "brake_x_1: distance in 5 s (m)"): "1.24 m recorded, 1.44 shim",
     ("velocity est", "brake_y_1: distance in 5 s (m)"): "0.69 m recorded, 1.29 shim",
-    # PX4 Hold brakes more gently than the shim's jerk-limited profile at low speed: PX4's hold
-    # point is 0.65-0.78 m ahead at 1 m/s and 2.76-2.92 m at 3 m/s, the profile's 0.5 m and
-    # 2.6 m (it matches at 5 m/s: 6.0 m against 5.8-6.3), so the shim's forward motion ends
-    # sooner; the excursions are within 20 %.
-    ("position brakes truth", "c 1 m/s: t_fwd median (s)"): "1.42 s recorded, 0.92 shim",
-    ("position brakes truth", "c 3 m/s: t_fwd median (s)"): "3.81 s recorded, 2.83 shim",
-    ("position brakes est", "c 1 m/s: t_fwd median (s)"): "2.42 s recorded, 1.00 shim",
+    # PX4 Hold from 1 m/s, estimate rows: PX4's estimate creeps on below 0.1 m/s for longer
+    # (2.42 s median); the truth rows of the same brakes are within 20 % (1.42 / 1.17 s).
+    ("position brakes est", "c 1 m/s: t_fwd median (s)"): "2.42 s recorded, 1.29 shim",
     # 1 m/s truth rows: the 0.1 m/s threshold of "forward motion ended" is within the
     # estimator's error; the estimate rows of the same brakes are within 20 %.
     ("position brakes truth", "b 1 m/s: t_fwd median (s)"): "1.50 s recorded, 1.17 shim",

@@ -16,9 +16,9 @@ from sitl_shim.autopilot import (
     FRAME_LOCAL_NED,
     BrakeProfile,
     ParamStore,
-    hold_point_distance_m,
     PositionTarget,
     TrajectorySetpoint,
+    hold_point_distance_m,
 )
 from sitl_shim.estimator import IDEAL
 from sitl_shim.pairings import SIH_AIRFRAME, pairing

@@ -149,6 +149,7 @@ class ParamStore:
         self._by_name = {spec.name: spec for spec in self._specs}
         self._names = [spec.name for spec in self._specs]
         self._values = {spec.name: float(spec.default) for spec in self._specs}
+        self.version = 0  # counts changes, so readers can cache values
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
@@ -195,6 +196,7 @@ class ParamStore:
         if spec.kind == "int32":
             value = float(int(round(value)))
         self._values[name] = value
+        self.version += 1
         return value
 
 

@@ -319,6 +319,7 @@ def bench(sim_seconds: float = 10.0) -> dict:
     """In-process steps/s and real-time factor at 1 kHz physics, without and with lidar."""
     from sitl_shim._bench_lidar import bench_lidar
     from sitl_shim.lidar import vlp16
+    from sitl_shim.pairings import pairing
     from sitl_shim.sim import Simulation
     from sitl_shim.worlds import load_world
 
@@ -326,6 +327,11 @@ def bench(sim_seconds: float = 10.0) -> dict:
     wall = load_world("wall")
     result["no_lidar"] = _time_sim(Simulation(wall, mavlink=False), sim_seconds)
     result["no_lidar_with_mavlink"] = _time_sim(Simulation(wall, mavlink=True), sim_seconds)
+    # The px4-v1.16 pairing (PX4's position control and the px4-sih estimator), which becomes
+    # the default once Backstop is safe against it.
+    result["no_lidar_px4_v1_16"] = _time_sim(
+        Simulation(wall, mavlink=False, **pairing("px4-v1.16").simulation_kwargs()), sim_seconds
+    )
     for name in ("cave-small", "pillars"):
         world = load_world(name, seed=0)
         result[f"lidar_10hz_{name.replace('-', '_')}"] = _time_sim(

@@ -316,16 +316,23 @@ class VelocityController:
             u_z = float(thrust_voltage_v)
         else:
             raise ValueError(f"thrust_voltage_v must be finite, got {thrust_voltage_v!r}")
+        return self.attitude_voltages_unchecked(
+            x, float(roll_des_rad), float(pitch_des_rad), float(yaw_rate_des_radps), u_z
+        ).copy()
+
+    def attitude_voltages_unchecked(
+        self, state: np.ndarray, roll_des_rad, pitch_des_rad, yaw_rate_des_radps, u_z_v
+    ) -> np.ndarray:
+        """:meth:`attitude_voltages` for the simulation's 1 kHz loop: no input checks (the
+        caller passes a finite float64 (16,) state and finite targets) and the result is an
+        internal buffer, valid until the next call."""
         lim = self.gains.max_tilt_rad
-        roll = max(-lim, min(lim, float(roll_des_rad)))
-        pitch = max(-lim, min(lim, float(pitch_des_rad)))
-        rate = max(
-            -self.gains.max_yaw_rate_radps,
-            min(self.gains.max_yaw_rate_radps, float(yaw_rate_des_radps)),
-        )
-        out = np.zeros(4)
-        _attitude_mix(x, roll, pitch, rate, u_z, self._g, self._p, out)
-        return out
+        roll = max(-lim, min(lim, roll_des_rad))
+        pitch = max(-lim, min(lim, pitch_des_rad))
+        r_max = self.gains.max_yaw_rate_radps
+        rate = max(-r_max, min(r_max, yaw_rate_des_radps))
+        _attitude_mix(state, roll, pitch, rate, u_z_v, self._g, self._p, self._out)
+        return self._out
 
     @property
     def last_attitude_target(self) -> tuple[float, float, float]:

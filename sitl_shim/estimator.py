@@ -28,9 +28,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 _SIGMA_MAX = 10.0
 _TAU_RANGE_S = (0.01, 1000.0)
+_NORMAL_BLOCK = 1024
 
 
 @dataclass(frozen=True)
@@ -130,6 +132,33 @@ PX4_SIH = EstimatorModel(
 PRESETS = {"ideal": IDEAL, "px4-sih": PX4_SIH}
 
 
+@njit(cache=True)
+def _advance_errors(pos_err, vel_err_frd, a_pos, bs_pos, a_vel, bs_vel, w):
+    """One exact Gauss-Markov step of both errors (bs_* = sqrt(1 - a^2) sigma), in place."""
+    for i in range(3):
+        pos_err[i] = a_pos[i] * pos_err[i] + bs_pos[i] * w[i]
+        vel_err_frd[i] = a_vel * vel_err_frd[i] + bs_vel[i] * w[3 + i]
+
+
+@njit(cache=True)
+def _estimate_from_truth(x_true, pos_err, vel_err_frd, x_est, vel_err_ned):
+    """x_est = x_true with the position error and the body-frame velocity error rotated to NED
+    by the true attitude (R = Rz(yaw) Ry(pitch) Rx(roll)) added; vel_err_ned receives the
+    rotated error."""
+    cr, sr = math.cos(x_true[6]), math.sin(x_true[6])
+    cp, sp = math.cos(x_true[7]), math.sin(x_true[7])
+    cy, sy = math.cos(x_true[8]), math.sin(x_true[8])
+    ex, ey, ez = vel_err_frd[0], vel_err_frd[1], vel_err_frd[2]
+    vel_err_ned[0] = cy * cp * ex + (cy * sp * sr - sy * cr) * ey + (cy * sp * cr + sy * sr) * ez
+    vel_err_ned[1] = sy * cp * ex + (sy * sp * sr + cy * cr) * ey + (sy * sp * cr - cy * sr) * ez
+    vel_err_ned[2] = -sp * ex + cp * sr * ey + cp * cr * ez
+    for i in range(x_true.shape[0]):
+        x_est[i] = x_true[i]
+    for i in range(3):
+        x_est[i] += pos_err[i]
+        x_est[3 + i] += vel_err_ned[i]
+
+
 class Estimator:
     """Produces the estimate from the truth; call :meth:`update` once per estimator tick."""
 
@@ -142,9 +171,11 @@ class Estimator:
         # Stationary start: the error already has its long-run spread at t = 0.
         self.position_error_ned = self._pos_std * self._rng.standard_normal(3)
         self.velocity_error_frd = self._vel_std * self._rng.standard_normal(3)
+        self._block = np.empty((0, 6))
+        self._block_index = 0
         self._dt_cached = -1.0
-        self._a_pos = self._b_pos = np.zeros(3)
-        self._a_vel = self._b_vel = 0.0
+        self._a_pos = self._bs_pos = self._bs_vel = np.zeros(3)
+        self._a_vel = 0.0
 
     @property
     def is_ideal(self) -> bool:
@@ -153,9 +184,9 @@ class Estimator:
     def _coefficients(self, dt_s: float) -> None:
         if dt_s != self._dt_cached:
             self._a_pos = np.exp(-dt_s / self._pos_tau)
-            self._b_pos = np.sqrt(1.0 - self._a_pos * self._a_pos)
+            self._bs_pos = np.sqrt(1.0 - self._a_pos * self._a_pos) * self._pos_std
             self._a_vel = math.exp(-dt_s / self.model.velocity_tau_s)
-            self._b_vel = math.sqrt(1.0 - self._a_vel * self._a_vel)
+            self._bs_vel = math.sqrt(1.0 - self._a_vel * self._a_vel) * self._vel_std
             self._dt_cached = dt_s
 
     def advance(self, dt_s: float) -> None:
@@ -163,24 +194,37 @@ class Estimator:
         if self.is_ideal:
             return
         self._coefficients(float(dt_s))
-        w = self._rng.standard_normal(6)
-        self.position_error_ned = self._a_pos * self.position_error_ned + (
-            self._b_pos * self._pos_std * w[0:3]
+        _advance_errors(
+            self.position_error_ned,
+            self.velocity_error_frd,
+            self._a_pos,
+            self._bs_pos,
+            self._a_vel,
+            self._bs_vel,
+            self._next_normals(),
         )
-        self.velocity_error_frd = self._a_vel * self.velocity_error_frd + (
-            self._b_vel * self._vel_std * w[3:6]
+
+    def estimate_into(self, true_state: np.ndarray, out_state: np.ndarray) -> np.ndarray:
+        """Write the estimated state (16,) of ``true_state`` into ``out_state``; returns the
+        velocity error in NED (the simulation's hot path: no allocation but that)."""
+        vel_err_ned = np.empty(3)
+        _estimate_from_truth(
+            true_state, self.position_error_ned, self.velocity_error_frd, out_state, vel_err_ned
         )
+        return vel_err_ned
+
+    def _next_normals(self) -> np.ndarray:
+        """Six standard normals; drawn in blocks (one generator call per tick costs more than
+        the arithmetic it feeds)."""
+        if self._block_index >= len(self._block):
+            self._block = self._rng.standard_normal((_NORMAL_BLOCK, 6))
+            self._block_index = 0
+        w = self._block[self._block_index]
+        self._block_index += 1
+        return w
 
     def velocity_error_ned(self, rotation_ned_from_frd: np.ndarray) -> np.ndarray:
         return rotation_ned_from_frd @ self.velocity_error_frd
-
-    def apply(self, true_state: np.ndarray, rotation_ned_from_frd: np.ndarray) -> np.ndarray:
-        """The estimated state: a copy of ``true_state`` (16,) with the current errors added."""
-        x = np.array(true_state, dtype=np.float64)
-        if not self.is_ideal:
-            x[0:3] += self.position_error_ned
-            x[3:6] += self.velocity_error_ned(rotation_ned_from_frd)
-        return x
 
 
 class PlaybackEstimator(Estimator):
@@ -224,6 +268,12 @@ class PlaybackEstimator(Estimator):
         self._now()
 
     def velocity_error_ned(self, rotation_ned_from_frd: np.ndarray) -> np.ndarray:
+        return self._vel_ned.copy()
+
+    def estimate_into(self, true_state: np.ndarray, out_state: np.ndarray) -> np.ndarray:
+        out_state[:] = true_state
+        out_state[0:3] += self.position_error_ned
+        out_state[3:6] += self._vel_ned
         return self._vel_ned.copy()
 
 

@@ -36,6 +36,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from sitl_shim.autopilot import ParamSpec, TrajectorySetpoint
 
@@ -105,42 +106,223 @@ class ControlOutput:
     velocity_integral_mps2: np.ndarray
 
 
-def _nan_to_zero(x: float) -> float:
-    return x if math.isfinite(x) else 0.0
+# Packed configuration of the kernel (one float64 array, built from the parameters).
+_CONFIG_PARAMS = (
+    "MPC_XY_P",
+    "MPC_Z_P",
+    "MPC_XY_VEL_P_ACC",
+    "MPC_XY_VEL_I_ACC",
+    "MPC_XY_VEL_D_ACC",
+    "MPC_Z_VEL_P_ACC",
+    "MPC_Z_VEL_I_ACC",
+    "MPC_Z_VEL_D_ACC",
+    "MPC_VELD_LP",
+    "MPC_TILTMAX_AIR",
+    "MPC_THR_HOVER",
+    "MPC_THR_MIN",
+    "MPC_THR_MAX",
+    "MPC_THR_XY_MARG",
+    "MPC_XY_VEL_MAX",
+    "MPC_Z_VEL_MAX_UP",
+    "MPC_Z_VEL_MAX_DN",
+)
+(
+    _C_XY_P,
+    _C_Z_P,
+    _C_XY_VP,
+    _C_XY_VI,
+    _C_XY_VD,
+    _C_Z_VP,
+    _C_Z_VI,
+    _C_Z_VD,
+    _C_VELD_LP,
+    _C_TILT_DEG,
+    _C_HOVER,
+    _C_THR_MIN,
+    _C_THR_MAX,
+    _C_XY_MARG,
+    _C_XY_VMAX,
+    _C_Z_VUP,
+    _C_Z_VDN,
+) = range(len(_CONFIG_PARAMS))
+# Memory: velocity integral (3, m/s^2), last velocity (3), filtered derivative (3), has-last.
+_M_INT, _M_LAST, _M_DOT, _M_HAS_LAST, _MEMORY_SIZE = 0, 3, 6, 9, 10
+# Inputs: position, velocity (estimate), setpoint position, velocity, acceleration, yaw.
+_I_POS, _I_VEL, _I_SP_POS, _I_SP_VEL, _I_SP_ACC, _I_YAW, _INPUT_SIZE = 0, 3, 6, 9, 12, 15, 16
+# Outputs: thrust vector (3), velocity setpoint (3), acceleration setpoint (3), roll, pitch.
+_O_THR, _O_VEL_SP, _O_ACC_SP, _O_ROLL, _O_PITCH, _OUTPUT_SIZE = 0, 3, 6, 9, 10, 11
+
+
+@njit(cache=True)
+def _constrain_xy_kernel(px, py, sx, sy, max_norm):
+    """The sum primary + secondary limited to ``max_norm``, giving ``primary`` priority: if the
+    primary alone exceeds the limit it is scaled down and the secondary dropped; otherwise as
+    much of the secondary is kept, along its own direction, as fits in the circle."""
+    tx, ty = px + sx, py + sy
+    if math.sqrt(tx * tx + ty * ty) <= max_norm:
+        return tx, ty
+    pn = math.sqrt(px * px + py * py)
+    if pn >= max_norm:
+        return px / pn * max_norm, py / pn * max_norm
+    sn = math.sqrt(sx * sx + sy * sy)
+    if sn <= 1e-12:
+        return px, py
+    ux, uy = sx / sn, sy / sn
+    b = px * ux + py * uy  # largest s >= 0 with |p + s u| = max_norm
+    c = pn * pn - max_norm * max_norm
+    disc = b * b - c
+    if disc < 0.0:
+        disc = 0.0
+    s = -b + math.sqrt(disc)
+    return px + s * ux, py + s * uy
+
+
+@njit(cache=True)
+def _control_step(dt, x, C, M, out):
+    """One tick of the position and velocity loops (module docstring, steps 1-4); NaN in a
+    setpoint field means "not given". Writes ``out`` and updates the memory ``M``."""
+    g = GRAVITY_MPS2
+    # Velocity derivative of the estimate through a first-order low-pass (MPC_VELD_LP).
+    alpha = 1.0
+    if C[_C_VELD_LP] > 0.0:
+        rc = 1.0 / (2.0 * math.pi * C[_C_VELD_LP])
+        alpha = dt / (rc + dt)
+    for i in range(3):
+        v = x[_I_VEL + i]
+        if M[_M_HAS_LAST] > 0.0:
+            raw = (v - M[_M_LAST + i]) / dt
+            M[_M_DOT + i] += alpha * (raw - M[_M_DOT + i])
+        M[_M_LAST + i] = v
+    M[_M_HAS_LAST] = 1.0
+
+    # 1. Position loop.
+    kp = (C[_C_XY_P], C[_C_XY_P], C[_C_Z_P])
+    vel_pos = np.zeros(3)
+    vel_sp = np.empty(3)
+    for i in range(3):
+        part = (x[_I_SP_POS + i] - x[_I_POS + i]) * kp[i]
+        ff = x[_I_SP_VEL + i]
+        if math.isfinite(part):
+            vel_pos[i] = part
+            vel_sp[i] = part + (ff if math.isfinite(ff) else 0.0)
+        else:
+            vel_sp[i] = ff
+    if math.isfinite(vel_sp[0]) and math.isfinite(vel_sp[1]):
+        vx, vy = _constrain_xy_kernel(
+            vel_pos[0], vel_pos[1], vel_sp[0] - vel_pos[0], vel_sp[1] - vel_pos[1], C[_C_XY_VMAX]
+        )
+        vel_sp[0] = vx
+        vel_sp[1] = vy
+    if math.isfinite(vel_sp[2]):
+        vel_sp[2] = min(max(vel_sp[2], -C[_C_Z_VUP]), C[_C_Z_VDN])
+
+    # 2. Velocity PID in acceleration units, plus the acceleration feed-forward.
+    gp = (C[_C_XY_VP], C[_C_XY_VP], C[_C_Z_VP])
+    gi = (C[_C_XY_VI], C[_C_XY_VI], C[_C_Z_VI])
+    gd = (C[_C_XY_VD], C[_C_XY_VD], C[_C_Z_VD])
+    err = np.empty(3)
+    acc_sp = np.empty(3)
+    acc = np.empty(3)
+    for i in range(3):
+        err[i] = vel_sp[i] - x[_I_VEL + i]
+        ff = x[_I_SP_ACC + i]
+        pid = err[i] * gp[i] + M[_M_INT + i] - M[_M_DOT + i] * gd[i]
+        if math.isfinite(pid):
+            acc_sp[i] = pid + (ff if math.isfinite(ff) else 0.0)
+        else:
+            acc_sp[i] = ff
+        acc[i] = acc_sp[i] if math.isfinite(acc_sp[i]) else 0.0
+
+    # 3. Thrust direction (MPC_ACC_DECOUPLE: the vertical demand does not tilt), tilt limit,
+    # collective thrust projected on it.
+    hover = C[_C_HOVER]
+    tilt_max = math.radians(C[_C_TILT_DEG])
+    bx, by, bz = -acc[0], -acc[1], g
+    norm = math.sqrt(bx * bx + by * by + bz * bz)
+    bx, by, bz = bx / norm, by / norm, bz / norm
+    if bz < math.cos(tilt_max):
+        h = math.sqrt(bx * bx + by * by)
+        bx = bx / h * math.sin(tilt_max)
+        by = by / h * math.sin(tilt_max)
+        bz = math.cos(tilt_max)
+    thr_min, thr_max = C[_C_THR_MIN], C[_C_THR_MAX]
+    collective = (acc[2] * hover / g - hover) / bz  # negative: thrust points up
+    if collective > -thr_min:
+        collective = -thr_min
+    tx, ty, tz = bx * collective, by * collective, bz * collective
+
+    # 4. Saturations with vertical priority; vertical and tracking anti-windup; integral.
+    if (tz >= -thr_min and err[2] >= 0.0) or (tz <= -thr_max and err[2] <= 0.0):
+        err[2] = 0.0
+    t_xy = math.sqrt(tx * tx + ty * ty)
+    allocated_xy = min(t_xy, C[_C_XY_MARG])
+    tz = max(tz, -math.sqrt(max(thr_max * thr_max - allocated_xy * allocated_xy, 0.0)))
+    t_xy_max = math.sqrt(max(thr_max * thr_max - tz * tz, 0.0))
+    if t_xy > t_xy_max and t_xy > 0.0:
+        tx *= t_xy_max / t_xy
+        ty *= t_xy_max / t_xy
+    produced_x, produced_y = tx * g / hover, ty * g / hover
+    if acc[0] * acc[0] + acc[1] * acc[1] > produced_x * produced_x + produced_y * produced_y:
+        arw = 2.0 / gp[0]
+        err[0] -= arw * (acc[0] - produced_x)
+        err[1] -= arw * (acc[1] - produced_y)
+    for i in range(3):
+        if math.isfinite(err[i]):
+            M[_M_INT + i] += err[i] * gi[i] * dt
+    M[_M_INT + 2] = max(-g, min(g, M[_M_INT + 2]))
+
+    out[_O_THR + 0] = tx
+    out[_O_THR + 1] = ty
+    out[_O_THR + 2] = tz
+    for i in range(3):
+        out[_O_VEL_SP + i] = vel_sp[i]
+        out[_O_ACC_SP + i] = acc_sp[i]
+    roll, pitch = _attitude_for_thrust(tx, ty, tz, x[_I_YAW])
+    out[_O_ROLL] = roll
+    out[_O_PITCH] = pitch
+
+
+@njit(cache=True)
+def _attitude_for_thrust(tx, ty, tz, yaw):
+    """Roll and pitch (x-y-z Euler, FRD) that point the thrust, along -z_body =
+    (-cos(phi) sin(theta), sin(phi), -cos(phi) cos(theta)) in the heading frame, along t."""
+    tn = math.sqrt(tx * tx + ty * ty + tz * tz)
+    if tn < 1e-9:
+        return 0.0, 0.0
+    c, s = math.cos(yaw), math.sin(yaw)
+    t_fwd = (c * tx + s * ty) / tn
+    t_right = (-s * tx + c * ty) / tn
+    return math.asin(max(-1.0, min(1.0, t_right))), math.atan2(-t_fwd, -tz / tn)
 
 
 class Px4PositionControl:
-    """PX4's position and velocity loops (see the module docstring); ``params`` is a mapping
-    read at every tick, so a PARAM_SET takes effect at once, as on PX4."""
+    """PX4's position and velocity loops (see the module docstring); ``params`` is the
+    autopilot's ParamStore, read whenever it changes, so a PARAM_SET takes effect at once, as
+    on PX4. The arithmetic is a numba kernel (it runs at the autopilot rate inside a 1 kHz
+    simulation)."""
 
     def __init__(self, params) -> None:
         self.params = params
-        self.reset()
+        self._config = np.zeros(len(_CONFIG_PARAMS))
+        self._config_version = -1
+        self._memory = np.zeros(_MEMORY_SIZE)
+        self._input = np.zeros(_INPUT_SIZE)
+        self._output = np.zeros(_OUTPUT_SIZE)
 
     def reset(self) -> None:
         """Clear the integral and the derivative filter (PX4 does this on arming)."""
-        self._vel_int = [0.0, 0.0, 0.0]
-        self._last_vel: list[float] | None = None
-        self._vel_dot = [0.0, 0.0, 0.0]
+        self._memory[:] = 0.0
 
     @property
     def velocity_integral_mps2(self) -> np.ndarray:
-        return np.array(self._vel_int)
+        return self._memory[_M_INT : _M_INT + 3].copy()
 
-    def _velocity_derivative(self, vel: list[float], dt_s: float) -> list[float]:
-        last = self._last_vel
-        self._last_vel = list(vel)
-        if last is None:
-            return self._vel_dot
-        cutoff_hz = self.params["MPC_VELD_LP"]
-        alpha = 1.0
-        if cutoff_hz > 0.0:
-            rc = 1.0 / (2.0 * math.pi * cutoff_hz)
-            alpha = dt_s / (rc + dt_s)
-        for i in range(3):
-            raw = (vel[i] - last[i]) / dt_s
-            self._vel_dot[i] += alpha * (raw - self._vel_dot[i])
-        return self._vel_dot
+    def _refresh_config(self) -> None:
+        version = getattr(self.params, "version", None)
+        if version is not None and version == self._config_version:
+            return
+        self._config[:] = [float(self.params[name]) for name in _CONFIG_PARAMS]
+        self._config_version = -1 if version is None else version
 
     def update(
         self,
@@ -151,138 +333,34 @@ class Px4PositionControl:
         setpoint: TrajectorySetpoint,
     ) -> ControlOutput:
         """One tick of PX4's PositionControl::update on the estimate."""
-        p = self.params
-        g = GRAVITY_MPS2
-        pos = [float(v) for v in position_ned]
-        vel = [float(v) for v in velocity_ned]
-        pos_sp = [float(v) for v in setpoint.position_ned]
-        vel_ff = [float(v) for v in setpoint.velocity_ned]
-        acc_ff = [float(v) for v in setpoint.acceleration_ned]
-        vel_dot = self._velocity_derivative(vel, dt_s)
-
-        # 1. Position loop.
-        gains_pos = (p["MPC_XY_P"], p["MPC_XY_P"], p["MPC_Z_P"])
-        vel_pos = [0.0, 0.0, 0.0]
-        vel_sp = [math.nan, math.nan, math.nan]
-        for i in range(3):
-            part = (pos_sp[i] - pos[i]) * gains_pos[i]
-            if math.isfinite(part):
-                vel_pos[i] = part
-                vel_sp[i] = part + (vel_ff[i] if math.isfinite(vel_ff[i]) else 0.0)
-            else:
-                vel_sp[i] = vel_ff[i]
-        if math.isfinite(vel_sp[0]) and math.isfinite(vel_sp[1]):
-            vel_sp[0], vel_sp[1] = _constrain_xy(
-                (vel_pos[0], vel_pos[1]),
-                (vel_sp[0] - vel_pos[0], vel_sp[1] - vel_pos[1]),
-                p["MPC_XY_VEL_MAX"],
-            )
-        if math.isfinite(vel_sp[2]):
-            vel_sp[2] = min(max(vel_sp[2], -p["MPC_Z_VEL_MAX_UP"]), p["MPC_Z_VEL_MAX_DN"])
-
-        # 2. Velocity PID (NaN where neither velocity nor position was given).
-        gp = (p["MPC_XY_VEL_P_ACC"], p["MPC_XY_VEL_P_ACC"], p["MPC_Z_VEL_P_ACC"])
-        gi = (p["MPC_XY_VEL_I_ACC"], p["MPC_XY_VEL_I_ACC"], p["MPC_Z_VEL_I_ACC"])
-        gd = (p["MPC_XY_VEL_D_ACC"], p["MPC_XY_VEL_D_ACC"], p["MPC_Z_VEL_D_ACC"])
-        vel_err = [vel_sp[i] - vel[i] for i in range(3)]
-        acc_sp = list(acc_ff)
-        for i in range(3):
-            pid = vel_err[i] * gp[i] + self._vel_int[i] - vel_dot[i] * gd[i]
-            if math.isfinite(pid):
-                acc_sp[i] = pid + (acc_ff[i] if math.isfinite(acc_ff[i]) else 0.0)
-        acc = [_nan_to_zero(a) for a in acc_sp]
-
-        # 3. Acceleration to a thrust direction and collective thrust.
-        hover = p["MPC_THR_HOVER"]
-        tilt_max = math.radians(p["MPC_TILTMAX_AIR"])
-        bx, by, bz = -acc[0], -acc[1], g
-        norm = math.sqrt(bx * bx + by * by + bz * bz)
-        bx, by, bz = bx / norm, by / norm, bz / norm
-        if bz < math.cos(tilt_max):
-            h = math.hypot(bx, by)
-            bx, by, bz = (
-                bx / h * math.sin(tilt_max),
-                by / h * math.sin(tilt_max),
-                math.cos(tilt_max),
-            )
-        thr_min, thr_max = p["MPC_THR_MIN"], p["MPC_THR_MAX"]
-        collective = (acc[2] * hover / g - hover) / bz  # negative: thrust points up
-        collective = min(collective, -thr_min)
-        thr = [bx * collective, by * collective, bz * collective]
-
-        # 4. Saturation with vertical priority, and the anti-windup.
-        if (thr[2] >= -thr_min and vel_err[2] >= 0.0) or (thr[2] <= -thr_max and vel_err[2] <= 0.0):
-            vel_err[2] = 0.0
-        thr_xy = math.hypot(thr[0], thr[1])
-        allocated_xy = min(thr_xy, p["MPC_THR_XY_MARG"])
-        thr_z_max = math.sqrt(max(thr_max * thr_max - allocated_xy * allocated_xy, 0.0))
-        thr[2] = max(thr[2], -thr_z_max)
-        thr_xy_max = math.sqrt(max(thr_max * thr_max - thr[2] * thr[2], 0.0))
-        if thr_xy > thr_xy_max and thr_xy > 0.0:
-            thr[0] *= thr_xy_max / thr_xy
-            thr[1] *= thr_xy_max / thr_xy
-        produced_x, produced_y = thr[0] * g / hover, thr[1] * g / hover
-        if acc[0] ** 2 + acc[1] ** 2 > produced_x**2 + produced_y**2:
-            arw = 2.0 / gp[0]
-            vel_err[0] -= arw * (acc[0] - produced_x)
-            vel_err[1] -= arw * (acc[1] - produced_y)
-        for i in range(3):
-            if math.isfinite(vel_err[i]):
-                self._vel_int[i] += vel_err[i] * gi[i] * dt_s
-        self._vel_int[2] = max(-g, min(g, self._vel_int[2]))
-
-        thrust = np.array(thr)
-        roll, pitch = attitude_for_thrust(thrust, yaw_rad)
+        self._refresh_config()
+        x = self._input
+        x[_I_POS : _I_POS + 3] = position_ned
+        x[_I_VEL : _I_VEL + 3] = velocity_ned
+        x[_I_SP_POS : _I_SP_POS + 3] = setpoint.position_ned
+        x[_I_SP_VEL : _I_SP_VEL + 3] = setpoint.velocity_ned
+        x[_I_SP_ACC : _I_SP_ACC + 3] = setpoint.acceleration_ned
+        x[_I_YAW] = yaw_rad
+        out = self._output
+        _control_step(float(dt_s), x, self._config, self._memory, out)
+        thrust = out[_O_THR : _O_THR + 3].copy()
         return ControlOutput(
             thrust_ned=thrust,
             collective_thrust=float(np.linalg.norm(thrust)),
-            roll_rad=roll,
-            pitch_rad=pitch,
-            position_sp_ned=np.array(pos_sp),
-            velocity_sp_ned=np.array(vel_sp),
-            acceleration_sp_ned=np.array(acc_sp),
-            velocity_integral_mps2=np.array(self._vel_int),
+            roll_rad=float(out[_O_ROLL]),
+            pitch_rad=float(out[_O_PITCH]),
+            position_sp_ned=np.array(setpoint.position_ned, dtype=np.float64),
+            velocity_sp_ned=out[_O_VEL_SP : _O_VEL_SP + 3].copy(),
+            acceleration_sp_ned=out[_O_ACC_SP : _O_ACC_SP + 3].copy(),
+            velocity_integral_mps2=self._memory[_M_INT : _M_INT + 3].copy(),
         )
 
 
-def _constrain_xy(primary, secondary, max_norm: float) -> tuple[float, float]:
-    """The sum primary + secondary limited to ``max_norm``, giving ``primary`` priority: if the
-    primary alone exceeds the limit it is scaled down and the secondary dropped; otherwise as
-    much of the secondary is kept, along its own direction, as fits in the circle."""
-    px, py = primary
-    sx, sy = secondary
-    tx, ty = px + sx, py + sy
-    if math.hypot(tx, ty) <= max_norm:
-        return tx, ty
-    pn = math.hypot(px, py)
-    if pn >= max_norm:
-        return px / pn * max_norm, py / pn * max_norm
-    sn = math.hypot(sx, sy)
-    if sn <= 1e-12:
-        return px, py
-    ux, uy = sx / sn, sy / sn
-    # Largest s >= 0 with |p + s u| = max_norm.
-    b = px * ux + py * uy
-    c = pn * pn - max_norm * max_norm
-    s = -b + math.sqrt(max(b * b - c, 0.0))
-    return px + s * ux, py + s * uy
-
-
-def attitude_for_thrust(thrust_ned: np.ndarray, yaw_rad: float) -> tuple[float, float]:
-    """Roll and pitch (x-y-z Euler, FRD) that point the thrust (along -z_body) along
-    ``thrust_ned`` at heading ``yaw_rad``."""
-    t = np.asarray(thrust_ned, dtype=np.float64)
-    n = float(np.linalg.norm(t))
-    if n < 1e-9:
-        return 0.0, 0.0
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    t_fwd = (c * t[0] + s * t[1]) / n
-    t_right = (-s * t[0] + c * t[1]) / n
-    t_down = t[2] / n
-    # Thrust direction -z_body = (-cos(phi) sin(theta), sin(phi), -cos(phi) cos(theta)).
-    roll = math.asin(max(-1.0, min(1.0, t_right)))
-    pitch = math.atan2(-t_fwd, -t_down)
-    return roll, pitch
+def attitude_for_thrust(thrust_ned, yaw_rad: float) -> tuple[float, float]:
+    """Roll and pitch (rad) that point the thrust along ``thrust_ned`` at heading ``yaw_rad``."""
+    t = np.asarray(thrust_ned, dtype=np.float64).reshape(3)
+    roll, pitch = _attitude_for_thrust(float(t[0]), float(t[1]), float(t[2]), float(yaw_rad))
+    return float(roll), float(pitch)
 
 
 __all__ = [

@@ -449,11 +449,8 @@ class Simulation:
             self._estimate_state = self.physics.state
             return
         est.advance(dt_s)
-        x = self.physics.state
-        rotation = rotation_ned_from_frd(float(x[6]), float(x[7]), float(x[8]))
-        self._vel_err_ned = est.velocity_error_ned(rotation)
-        x[0:3] += est.position_error_ned
-        x[3:6] += self._vel_err_ned
+        x = np.empty(16)
+        self._vel_err_ned = est.estimate_into(self.physics._x, x)
         self._estimate_state = x
 
     def _tick_autopilot(self) -> None:
@@ -521,7 +518,7 @@ class Simulation:
         phys = self.physics
         if self._output_armed and self.px4_control is not None:
             roll, pitch = self._attitude_target
-            volts = self.controller.attitude_voltages(
+            volts = self.controller.attitude_voltages_unchecked(
                 phys._x, roll, pitch, self._output_yaw_rate, self._thrust_voltage_v
             )
         elif self._output_armed:

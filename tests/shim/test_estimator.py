@@ -74,7 +74,24 @@ def test_ideal_estimate_is_the_truth():
     est = Estimator(EstimatorModel.from_spec("ideal"))
     state = np.arange(16.0)
     est.advance(0.1)
-    assert np.array_equal(est.apply(state, np.eye(3)), state)
+    out = np.empty(16)
+    est.estimate_into(state, out)
+    assert np.array_equal(out, state)
+
+
+def test_the_estimate_adds_the_errors_with_the_velocity_error_in_the_body_frame():
+    est = Estimator(PX4_SIH, seed=5)
+    est.advance(0.1)
+    state = np.zeros(16)
+    state[8] = 0.7  # yaw
+    state[6] = 0.2  # roll
+    out = np.empty(16)
+    vel_err_ned = est.estimate_into(state, out)
+    rot = rotation_ned_from_frd(0.2, 0.0, 0.7)
+    assert vel_err_ned == pytest.approx(rot @ est.velocity_error_frd)
+    assert out[0:3] == pytest.approx(est.position_error_ned)
+    assert out[3:6] == pytest.approx(vel_err_ned)
+    assert out[6:] == pytest.approx(state[6:])
 
 
 @pytest.mark.parametrize(

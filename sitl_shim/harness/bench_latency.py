@@ -60,9 +60,8 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_shim.harness.processes import stop_process_group
+from sitl_shim.harness.processes import free_port, start_process, stop_process_group
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 MISSED_FACTOR = 1.5
 SPEED_MARK_MPS = 1e-3
 READY_TIMEOUT_S = 60.0
@@ -78,12 +77,6 @@ STATE_MSG_IDS = frozenset(
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _CMSG_BYTES = socket.CMSG_SPACE(16)
 PAPER_PAIR = '[filter]\nmodel_preset = "paper"\nhard_margin_m = 0.2\nlink_latency_s = 0.04\n'
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with contextlib.closing(socket.socket(socket.AF_INET, kind)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ------------------------------------------------------------------------------ relay
@@ -276,27 +269,6 @@ def end_to_end_ms(planner_sps, daemon_sps, max_s: float = 0.1) -> dict:
 
 
 # -------------------------------------------------------------------------- processes
-
-
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    return env
-
-
-def start_process(args: list[str], log_path: Path, stdout=None) -> subprocess.Popen:
-    log = open(log_path, "w")  # noqa: SIM115 - closed by stop_process()
-    proc = subprocess.Popen(
-        [sys.executable, *args],
-        cwd=REPO_ROOT,
-        stdout=log if stdout is None else stdout,
-        stderr=log,
-        env=_env(),
-        start_new_session=True,
-        text=True,
-    )
-    proc.log_file = log
-    return proc
 
 
 def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int | None:

@@ -3,7 +3,11 @@
 Test harness (imports the shim and the companion on purpose); a benchmark, not a test:
 
     python -m sitl_shim.harness.campaign --json [--seeds 0 1 2] [--duration-s 60]
-                                         [--presets px4 paper]
+                                         [--presets px4 paper px4-v1.16]
+
+``--presets`` names model pairings (``demo.PAIRINGS``): the shim's vehicle and the companion
+preset guarding it; ``px4`` and ``paper`` fly the same name on both sides, ``px4-v1.16`` the
+shim's PX4 v1.16 position control and biased estimator against the companion's ``px4``.
 
 Planner: :class:`LongestFreeRayPlanner`, an aggressive greedy explorer that sees only what
 the companion sees (the filter's cloud snapshot). Every 0.2 s it casts 36 horizontal rays
@@ -31,6 +35,7 @@ import time
 import numpy as np
 
 from sitl_shim.harness.closed_loop import run_closed_loop
+from sitl_shim.harness.demo import PAIRINGS
 
 __all__ = ["LongestFreeRayPlanner", "main", "run_campaign"]
 
@@ -144,7 +149,8 @@ def run_campaign(
     true_motor_speeds: bool = False,
     matched: bool = False,
 ) -> dict:
-    """One run per (preset, seed): the preset flies the matching shim autopilot.
+    """One run per (pairing, seed): each of ``presets`` is a pairing of ``demo.PAIRINGS``
+    (the companion preset and the shim vehicle it guards).
 
     ``true_motor_speeds``: a diagnostic, the filter gets the shim's motor speeds (the
     daemon only has kinematics and assumes hover speeds). ``matched``: a diagnostic, the
@@ -173,7 +179,8 @@ def run_campaign(
                     shim_airframe=af,
                 )
             else:
-                models = dict(preset=preset, shim_gains=preset)
+                shim_pairing, companion_preset = PAIRINGS[preset]
+                models = dict(preset=companion_preset, shim_gains=shim_pairing)
             t0 = time.perf_counter()
             r = run_closed_loop(
                 w,
@@ -184,10 +191,11 @@ def run_campaign(
                 **models,
             )
             r["wall_s"] = time.perf_counter() - t0
+            r["pairing"] = preset  # px4-v1.16's companion preset is px4: keep which was run
             runs.append(r)
     summary = {}
     for preset in presets:
-        rs = [r for r in runs if r["preset"] == preset]
+        rs = [r for r in runs if r["pairing"] == preset]
         ret = [r["speed_retention"] for r in rs if r["speed_retention"] is not None]
         clear = [r["min_clearance_m"] for r in rs if r["min_clearance_m"] is not None]
         summary[preset] = {
@@ -203,9 +211,9 @@ def run_campaign(
             "step_us_p99": float(max(r["filter"]["step_us_p99"] for r in rs)),
         }
     keep = (
-        "world", "preset", "seed", "horizon_s", "duration_s", "distance_m", "mean_speed_mps",
-        "mean_commanded_speed_mps", "speed_retention", "min_clearance_m", "collisions",
-        "violations", "takeoff_min_clearance_m", "final_mode", "wall_s",
+        "world", "pairing", "preset", "seed", "horizon_s", "duration_s", "distance_m",
+        "mean_speed_mps", "mean_commanded_speed_mps", "speed_retention", "min_clearance_m",
+        "collisions", "violations", "takeoff_min_clearance_m", "final_mode", "wall_s",
     )  # fmt: skip
     return {
         "benchmark": "cave_campaign",
@@ -227,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sitl_shim.harness.campaign", description=__doc__)
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--presets", nargs="+", default=["px4", "paper"], choices=["px4", "paper"])
+    ap.add_argument("--presets", nargs="+", default=["px4", "paper"], choices=sorted(PAIRINGS))
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--world", default="cave-small")
     ap.add_argument(

@@ -13,7 +13,8 @@ Per run:
    pose) -> core z-up and inserted into a :class:`CloudMemory`; the memory's snapshot
    around the vehicle is re-indexed (``CloudSnapshot.from_points``) once per scan.
 3. At 50 Hz (``command_period_s``): the shim's estimate (what the autopilot reports; equal
-   to the truth unless ``estimator_noise`` is set) becomes a core ``VehicleState`` from
+   to the truth unless the pairing has an estimator model, as ``px4-v1.16`` has, or
+   ``estimator_noise`` is set) becomes a core ``VehicleState`` from
    kinematics only (motor speeds at hover, as the daemon knows them), the planner gives a
    core-frame command, ``SafetyFilter.step`` decides, and the decision goes back to NED as
    the offboard velocity setpoint (``Simulation.set_offboard_velocity``), as a MAVLink
@@ -41,14 +42,10 @@ from companion.core.decision import CloudSnapshot, Command, VehicleState
 from companion.core.filter_config import FilterConfig
 from companion.core.params import ModelParams, get_preset
 from companion.core.safety_filter import SafetyFilter
+from sitl_shim.estimator import EstimatorModel
 from sitl_shim.lidar import R_SENSOR_TO_BODY, LidarConfig, depth_camera, vlp16
-from sitl_shim.params import (
-    DEFAULT_AIRFRAME,
-    PAPER_GAINS,
-    PX4_LIKE_GAINS,
-    AirframeParams,
-    ControllerGains,
-)
+from sitl_shim.pairings import pairing
+from sitl_shim.params import DEFAULT_AIRFRAME, AirframeParams, ControllerGains
 from sitl_shim.px4_modes import FlightMode
 from sitl_shim.sim import Scan, Simulation
 from sitl_shim.truth import TruthRecorder
@@ -61,6 +58,7 @@ __all__ = [
     "ned_to_core",
     "run_closed_loop",
     "scan_to_core",
+    "shim_vehicle",
 ]
 
 _FLIP = np.array([1.0, -1.0, -1.0])
@@ -141,13 +139,33 @@ class WaypointPlanner:
         return np.zeros(3), 0.0
 
 
-def _gains(shim_gains: str | ControllerGains) -> ControllerGains:
+def shim_vehicle(
+    shim_gains: str | ControllerGains,
+    shim_airframe: AirframeParams | None = None,
+    estimator_noise: tuple[float, float] = (0.0, 0.0),
+) -> dict:
+    """``Simulation`` keyword arguments for the simulated vehicle.
+
+    ``shim_gains``: a pairing name (``sitl_shim.pairings``: "px4", "paper", "px4-v1.16"; its
+    airframe, position control and estimator) or the paper cascade's ``ControllerGains`` (on
+    the default airframe, exact estimate). ``shim_airframe`` replaces the airframe;
+    ``estimator_noise`` (position m, velocity m/s), when non-zero, replaces the estimator with
+    an isotropic one correlated over 1 s (the CLI's ``--estimator-noise``).
+    """
     if isinstance(shim_gains, ControllerGains):
-        return shim_gains
-    table = {"px4": PX4_LIKE_GAINS, "paper": PAPER_GAINS}
-    if shim_gains not in table:
-        raise ValueError(f"shim_gains must be one of {sorted(table)} or ControllerGains")
-    return table[shim_gains]
+        kwargs = {"airframe": DEFAULT_AIRFRAME, "gains": shim_gains}
+    elif isinstance(shim_gains, str):
+        try:
+            kwargs = pairing(shim_gains).simulation_kwargs()
+        except ValueError as exc:
+            raise ValueError(f"shim_gains: {exc}, or ControllerGains") from None
+    else:
+        raise ValueError(f"shim_gains = {shim_gains!r}: a pairing name or ControllerGains")
+    if shim_airframe is not None:
+        kwargs["airframe"] = shim_airframe
+    if any(estimator_noise):
+        kwargs["estimator"] = EstimatorModel.isotropic(*estimator_noise, 1.0)
+    return kwargs
 
 
 def _lidar(lidar: str | LidarConfig) -> LidarConfig:
@@ -197,7 +215,7 @@ def run_closed_loop(
     memory_age_s: float = 3.0,
     crop_radius_m: float = 15.0,
     estimator_noise: tuple[float, float] = (0.0, 0.0),
-    shim_airframe: AirframeParams = DEFAULT_AIRFRAME,
+    shim_airframe: AirframeParams | None = None,
     true_motor_speeds: bool = False,
     record_trace: bool = False,
 ) -> dict:
@@ -206,10 +224,12 @@ def run_closed_loop(
     ``route_or_planner``: a :data:`Planner` callable, or core-frame waypoints (N, 3) flown at
     ``speed_mps`` by :class:`WaypointPlanner`. ``preset``: the companion's model (name or
     ``ModelParams``); the filter's horizon is the preset's recommended one unless
-    ``filter_config`` sets it. ``shim_gains``: how the simulated autopilot answers ("px4",
-    the default, or "paper"). ``altitude_m``: take-off height above the start.
+    ``filter_config`` sets it. ``shim_gains``: how the simulated vehicle answers, a shim
+    pairing ("px4", the default, "paper" or "px4-v1.16") or cascade gains (see
+    :func:`shim_vehicle`). ``altitude_m``: take-off height above the start.
     ``disturbance``: a shim ``DisturbanceProfile`` (or any object with ``force_ned(t_s)``).
-    ``shim_airframe``: the simulated airframe. ``true_motor_speeds``: give the filter the
+    ``shim_airframe``: the simulated airframe instead of the pairing's. ``estimator_noise``:
+    an isotropic estimator instead of the pairing's. ``true_motor_speeds``: give the filter the
     shim's true motor speeds instead of hover speeds (a diagnostic: the daemon cannot).
 
     Returns a JSON-ready dict (arrays only under ``trace`` when ``record_trace``): truth
@@ -230,11 +250,9 @@ def run_closed_loop(
     lidar_cfg = _lidar(lidar)
     sim = Simulation(
         world,
-        airframe=shim_airframe,
-        gains=_gains(shim_gains),
+        **shim_vehicle(shim_gains, shim_airframe, estimator_noise),
         lidar=lidar_cfg,
         disturbance=disturbance,
-        estimator_noise=estimator_noise,
         seed=seed,
         hard_margin_m=cfg.hard_margin_m,
         start_ned=start_ned,

@@ -18,7 +18,9 @@ shim still writes its summary, and the table is printed if it is there.
 Model pairing: the shim flies its PX4-like gains and the daemon predicts with its default
 ``px4`` preset (fitted to PX4's response), i.e. the example configuration as shipped.
 ``--pairing paper`` flies the shim with the paper's gains and the daemon with the ``paper``
-preset instead (the pairing the daemon's end-to-end tests use).
+preset instead (the pairing the daemon's end-to-end tests use); ``--pairing px4-v1.16`` flies
+the shim's PX4 v1.16 position control with its biased estimator against the shipped ``px4``
+preset (on which today's Backstop comes inside the hard margin, as on a real PX4).
 
 Harness code: it imports neither ``companion`` nor the shim's internals.
 """
@@ -30,20 +32,23 @@ import contextlib
 import importlib.util
 import json
 import math
-import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
-from sitl_shim.harness.processes import stop_process_group
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-EXAMPLE_CONFIG = REPO_ROOT / "deploy" / "backstop.toml"
+from sitl_shim.harness.processes import (
+    EXAMPLE_CONFIG,
+    Ports,
+    daemon_args,
+    planner_args,
+    shim_args,
+    start_process,
+    stop_process_group,
+)
 
 CRUISE_SPEED_MPS = 5.0
 AWAY_SPEED_MPS = 3.0
@@ -56,26 +61,14 @@ SOFT_MARGIN_M = 0.4
 READY_TIMEOUT_S = 180.0
 """Daemon start (kernels compile on the first start, then come from numba's cache)."""
 STOP_TIMEOUT_S = 10.0
-PAIRINGS = {"px4": ("px4", "px4"), "paper": ("paper", "paper")}
-"""name -> (shim --gains, daemon filter.model_preset)."""
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with contextlib.closing(socket.socket(socket.AF_INET, kind)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Ports:
-    """Free loopback ports: shim API link -> daemon autopilot port; planners -> daemon
-    ``planner``; Zenoh: the shim listens on ``shim_zenoh``, the daemon on ``daemon_zenoh``."""
-
-    def __init__(self) -> None:
-        self.autopilot = free_port()
-        self.shim_bind = free_port()
-        self.planner = free_port()
-        self.shim_zenoh = free_port(socket.SOCK_STREAM)
-        self.daemon_zenoh = free_port(socket.SOCK_STREAM)
+PAIRINGS = {
+    "px4": ("px4", "px4"),
+    "paper": ("paper", "paper"),
+    "px4-v1.16": ("px4-v1.16", "px4"),
+}
+"""name -> (shim --pairing, daemon filter.model_preset). ``px4-v1.16`` flies the shim's PX4
+v1.16 position control and biased estimator against the daemon's shipped ``px4`` preset: the
+pairing on which today's Backstop fails as it did on a real PX4 (``harness.px4_failure``)."""
 
 
 class Children:
@@ -85,22 +78,9 @@ class Children:
     def __init__(self, log_dir: Path) -> None:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen] = {}
-        self._logs: dict[str, object] = {}
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen:
-        env = dict(os.environ)
-        env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-        env.setdefault("PYTHONUNBUFFERED", "1")
-        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 - closed in stop()
-        self._logs[name] = log
-        proc = subprocess.Popen(
-            [sys.executable, *args],
-            cwd=REPO_ROOT,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-            start_new_session=True,
-        )
+        proc = start_process(args, self.log_dir / f"{name}.log")
         self.procs[name] = proc
         return proc
 
@@ -112,11 +92,7 @@ class Children:
         proc = self.procs.get(name)
         if proc is None:
             return None
-        stop_process_group(proc, sig, timeout_s)
-        log = self._logs.pop(name, None)
-        if log is not None:
-            log.close()
-        return proc.returncode
+        return stop_process_group(proc, sig, timeout_s)  # closes the child's log too
 
     def stop_all(self) -> dict:
         return {name: self.stop(name) for name in ("planner", "daemon", "shim")}
@@ -180,7 +156,7 @@ class Monitor:
             self._session.close()
 
 
-class _Stop:
+class StopFlag:
     """SIGINT, SIGTERM and SIGHUP (the terminal went away) set a flag that every wait of the
     demo checks, so the children are always stopped in order."""
 
@@ -229,38 +205,16 @@ def status_line(t_s: float, status: dict | None, truth: dict | None) -> str:
     )
 
 
-def _shim_args(args, ports: Ports, gains: str, summary_path: Path) -> list[str]:
-    return [
-        "-m", "sitl_shim", "--world", args.world, "--gains", gains,
-        "--api-port", str(ports.autopilot), "--api-bind-port", str(ports.shim_bind),
-        "--no-gcs", "--zenoh-listen", f"tcp/127.0.0.1:{ports.shim_zenoh}",
-        "--summary", str(summary_path),
-    ]  # fmt: skip
-
-
-def _daemon_args(ports: Ports, preset: str, config: Path, extra: list[str]) -> list[str]:
-    sets = [
-        f'autopilot.url="udpin:127.0.0.1:{ports.autopilot}"',
-        f'planner.endpoints=["udpin:127.0.0.1:{ports.planner}"]',
-        f'zenoh.connect=["tcp/127.0.0.1:{ports.shim_zenoh}"]',
-        f'zenoh.listen=["tcp/127.0.0.1:{ports.daemon_zenoh}"]',
-        f'filter.model_preset="{preset}"',
-        *extra,
-    ]
-    out = ["-m", "companion.cli", "run", "--config", str(config)]
-    for s in sets:
-        out += ["--set", s]
-    return out
-
-
 def _planner_args(args, ports: Ports) -> list[str]:
     toward_s = TOWARD_FRACTION * args.duration
-    return [
-        "-m", "sitl_shim.harness.planner", "--url", f"udpout://127.0.0.1:{ports.planner}",
-        "--speed", str(CRUISE_SPEED_MPS), "--heading-deg", str(args.heading_deg),
-        "--toward-s", f"{toward_s:.1f}", "--away-speed", str(AWAY_SPEED_MPS),
-        "--away-s", f"{args.duration - toward_s:.1f}",
-    ]  # fmt: skip
+    return planner_args(
+        ports,
+        speed_mps=CRUISE_SPEED_MPS,
+        heading_deg=args.heading_deg,
+        toward_s=toward_s,
+        away_speed_mps=AWAY_SPEED_MPS,
+        away_s=args.duration - toward_s,
+    )
 
 
 class Demo:
@@ -276,7 +230,7 @@ class Demo:
         self.ports = Ports()
         self.children = Children(self.log_dir)
         self.monitor: Monitor | None = None
-        self.stop = _Stop()
+        self.stop = StopFlag()
         self.tty = sys.stdout.isatty()
         self.pids: dict[str, int] = {}
         self.t0 = time.monotonic()
@@ -318,15 +272,16 @@ class Demo:
         return self._report(outcome, codes)
 
     def _fly(self) -> str:
-        gains, preset = PAIRINGS[self.args.pairing]
+        shim_pairing, preset = PAIRINGS[self.args.pairing]
         self.say(
-            f"world {self.args.world!r}, shim gains {gains!r}, daemon preset {preset!r},"
-            f" logs in {self.log_dir}"
+            f"world {self.args.world!r}, shim pairing {shim_pairing!r}, daemon preset"
+            f" {preset!r}, logs in {self.log_dir}"
         )
-        self.children.start("shim", _shim_args(self.args, self.ports, gains, self.summary_path))
         self.children.start(
-            "daemon", _daemon_args(self.ports, preset, self.args.config, self.args.set)
+            "shim", shim_args(self.ports, self.args.world, shim_pairing, self.summary_path)
         )
+        sets = [f'filter.model_preset="{preset}"', *self.args.set]
+        self.children.start("daemon", daemon_args(self.ports, Path(self.args.config), sets))
         time.sleep(0.3)
         self.monitor = Monitor(self.ports)
         self.say("waiting for the daemon (kernels warm, vehicle state)...")

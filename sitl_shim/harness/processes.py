@@ -1,11 +1,126 @@
-"""Stopping the harness's child processes (shim, daemon, planner) without leaving any behind."""
+"""The harness's child processes (shim, daemon, planner): ports, command lines, start and stop.
+
+One place for what the demo, the benchmarks, the PX4 failure measurement and the end-to-end
+tests all do: pick free loopback ports, start ``sitl-shim``, ``backstop run`` and the MAVSDK
+planner as a user would (each in its own session, output to a log file), and stop them without
+leaving any process behind.
+
+Harness code: it imports neither ``companion`` nor the shim's internals; the children are
+started as ``python -m sitl_shim`` / ``python -m companion.cli run`` (the ``sitl-shim`` and
+``backstop`` console scripts' own entry points) with this checkout first on ``PYTHONPATH``.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
 import signal
+import socket
 import subprocess
+import sys
+from collections.abc import Iterable
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE_CONFIG = REPO_ROOT / "deploy" / "backstop.toml"
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A loopback port that is free now (UDP by default; ``socket.SOCK_STREAM`` for TCP)."""
+    with contextlib.closing(socket.socket(socket.AF_INET, kind)) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Ports:
+    """Free loopback ports: the shim's API link -> Backstop's autopilot port; Backstop serves
+    planners on ``planner``; Zenoh: the shim listens on ``shim_zenoh``, Backstop on
+    ``daemon_zenoh`` (peers do not relay, so an observer connects to both)."""
+
+    def __init__(self) -> None:
+        self.autopilot = free_port()
+        self.shim_bind = free_port()
+        self.planner = free_port()
+        self.shim_zenoh = free_port(socket.SOCK_STREAM)
+        self.daemon_zenoh = free_port(socket.SOCK_STREAM)
+
+
+def child_env() -> dict:
+    """The environment of a child: this checkout first on the path, unbuffered output (a log
+    read while the child runs, or after a SIGKILL, must hold what it printed)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def start_process(args: list[str], log_path: Path, stdout=None) -> subprocess.Popen:
+    """Start ``python ARGS`` in a session of its own, stderr (and stdout unless ``stdout`` is
+    given, e.g. ``subprocess.PIPE``) to ``log_path``; :func:`stop_process_group` closes the log.
+
+    A session of its own: a terminal's Ctrl-C reaches only the harness, which stops the
+    children in order, and the whole group (the daemon's cloud worker too) can be signalled.
+    """
+    log = open(log_path, "w")  # noqa: SIM115 - closed by stop_process_group()
+    proc = subprocess.Popen(
+        [sys.executable, *args],
+        cwd=REPO_ROOT,
+        stdout=log if stdout is None else stdout,
+        stderr=log,
+        env=child_env(),
+        start_new_session=True,
+        text=True,
+    )
+    proc.log_file = log
+    return proc
+
+
+def shim_args(
+    ports: Ports, world: str, pairing: str, summary_path: Path, extra: Iterable[str] = ()
+) -> list[str]:
+    """``sitl-shim`` on ``world`` with ``pairing``, its API link towards Backstop's autopilot
+    port, Zenoh listening for Backstop, no GCS link, the ground-truth summary at exit."""
+    return [
+        "-m", "sitl_shim", "--world", world, "--pairing", pairing,
+        "--api-port", str(ports.autopilot), "--api-bind-port", str(ports.shim_bind),
+        "--no-gcs", "--zenoh-listen", f"tcp/127.0.0.1:{ports.shim_zenoh}",
+        "--summary", str(summary_path), *extra,
+    ]  # fmt: skip
+
+
+def daemon_args(ports: Ports, config: Path, extra_sets: Iterable[str] = ()) -> list[str]:
+    """``backstop run --config CONFIG`` with only the ports changed by ``--set`` (then
+    ``extra_sets``, each ``section.key=value``)."""
+    sets = [
+        f'autopilot.url="udpin:127.0.0.1:{ports.autopilot}"',
+        f'planner.endpoints=["udpin:127.0.0.1:{ports.planner}"]',
+        f'zenoh.connect=["tcp/127.0.0.1:{ports.shim_zenoh}"]',
+        f'zenoh.listen=["tcp/127.0.0.1:{ports.daemon_zenoh}"]',
+        *extra_sets,
+    ]
+    out = ["-m", "companion.cli", "run", "--config", str(config)]
+    for s in sets:
+        out += ["--set", s]
+    return out
+
+
+def planner_args(
+    ports: Ports,
+    *,
+    speed_mps: float,
+    heading_deg: float,
+    toward_s: float,
+    away_speed_mps: float,
+    away_s: float,
+) -> list[str]:
+    """The stock MAVSDK planner through Backstop's planner port: take off, ``speed_mps`` along
+    ``heading_deg`` for ``toward_s``, then ``away_speed_mps`` the opposite way, then land."""
+    return [
+        "-m", "sitl_shim.harness.planner", "--url", f"udpout://127.0.0.1:{ports.planner}",
+        "--speed", f"{speed_mps:g}", "--heading-deg", f"{heading_deg:g}",
+        "--toward-s", f"{toward_s:.1f}", "--away-speed", f"{away_speed_mps:g}",
+        "--away-s", f"{away_s:.1f}",
+    ]  # fmt: skip
 
 
 def stop_process_group(

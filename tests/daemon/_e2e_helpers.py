@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -16,9 +13,12 @@ from pathlib import Path
 import zenoh
 
 from sitl_shim.harness.bench_latency import PAPER_PAIR  # noqa: F401 - shared with the tests
-from sitl_shim.harness.processes import stop_process_group
+from sitl_shim.harness.processes import (
+    Ports,  # noqa: F401 - shared with the tests
+    stop_process_group,
+)
+from sitl_shim.harness.processes import start_process as start
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 #: how long the tests wait for a started daemon to report a vehicle state
 READY_TIMEOUT_S = 40.0
 
@@ -30,25 +30,6 @@ def log_tails(tmp: Path) -> str:
         if p.exists():
             out.append(f"--- {p.name}\n" + p.read_text()[-3000:])
     return "\n".join(out)
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with contextlib.closing(socket.socket(socket.AF_INET, kind)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Ports:
-    """Free loopback ports: the shim's API link -> Backstop's autopilot port; Backstop serves
-    planners on ``planner``; Zenoh: the shim listens on ``shim_zenoh``, Backstop on
-    ``daemon_zenoh`` (peers do not relay, so a test session connects to both)."""
-
-    def __init__(self) -> None:
-        self.autopilot = free_port()
-        self.shim_bind = free_port()
-        self.planner = free_port()
-        self.shim_zenoh = free_port(socket.SOCK_STREAM)
-        self.daemon_zenoh = free_port(socket.SOCK_STREAM)
 
 
 def daemon_config(ports: Ports, path: Path, extra: str = "", planner_extra: str = "") -> Path:
@@ -68,26 +49,6 @@ multicast_scouting = false
 """
     )
     return path
-
-
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    return env
-
-
-def start(args: list[str], log_path: Path) -> subprocess.Popen:
-    log = open(log_path, "w")  # noqa: SIM115 - closed by stop()
-    proc = subprocess.Popen(
-        [sys.executable, *args],
-        cwd=REPO_ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env=_env(),
-        start_new_session=True,
-    )
-    proc.log_file = log
-    return proc
 
 
 def start_shim(

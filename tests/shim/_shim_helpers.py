@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import contextlib
-import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_shim.harness.processes import stop_process_group
+from sitl_shim.harness.processes import free_port, start_process, stop_process_group
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = 190
 
@@ -104,32 +100,16 @@ class MavClient:
 
 
 def free_udp_port() -> int:
-    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port(socket.SOCK_DGRAM)
 
 
 def free_tcp_port() -> int:
-    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port(socket.SOCK_STREAM)
 
 
 def start_shim(args: list[str], log_path: Path) -> subprocess.Popen:
     """Start ``python -m sitl_shim ARGS`` in its own process group, output to ``log_path``."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    log = open(log_path, "w")  # noqa: SIM115 - closed by stop_shim
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl_shim", *args],
-        cwd=REPO_ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env=env,
-        start_new_session=True,
-    )
-    proc.log_file = log
-    return proc
+    return start_process(["-m", "sitl_shim", *args], log_path)
 
 
 def wait_for_start(proc: subprocess.Popen, log_path: Path, timeout_s: float = 40.0) -> None:

@@ -1,4 +1,13 @@
-"""MAVLink round trips with pymavlink, in process on the simulated clock (no sockets)."""
+"""MAVLink round trips with pymavlink, in process on the simulated clock (no sockets).
+
+The ``sim`` and ``shared_sim`` fixtures run every test for the default ``px4`` pairing and for
+``px4-v1.16`` (PX4 v1.16's position control on the px4-sih estimate): a client must see the
+same PX4 over MAVLink from both. Where a test checks where the autopilot holds the vehicle
+(take-off altitude, home), it reads the position the vehicle reports (its estimate, as a GCS
+sees it): PX4 regulates its estimate, and with px4-v1.16 the truth is off it by the
+estimator's position error (0.15 m rms per axis; 0.56 m in one take-off with seed 0). With the
+default pairing's exact estimate the two are the same.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +19,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_shim.autopilot import PARAM_SPECS
+from sitl_shim.estimator import PX4_SIH
 from sitl_shim.mavlink_vehicle import (
     CAPABILITIES,
     EARTH_RADIUS_M,
@@ -20,6 +30,7 @@ from sitl_shim.mavlink_vehicle import (
     ned_to_global,
     param_float_as_int32,
 )
+from sitl_shim.pairings import pairing
 from sitl_shim.px4_modes import FlightMode, decode_custom_mode
 from sitl_shim.sim import Simulation
 from tests.shim._shim_helpers import GCS_COMPONENT_ID, GCS_SYSTEM_ID, MavClient
@@ -27,17 +38,20 @@ from tests.shim._shim_helpers import GCS_COMPONENT_ID, GCS_SYSTEM_ID, MavClient
 m = mavlink
 
 
-@pytest.fixture(scope="module")
-def shared_sim():
-    """One simulation for the read-only protocol checks (building one costs ~1 s)."""
-    sim = Simulation(truth=False)
+PAIRINGS = ("px4", "px4-v1.16")
+
+
+@pytest.fixture(scope="module", params=PAIRINGS)
+def shared_sim(request):
+    """One simulation per pairing for the read-only protocol checks (one costs ~1 s)."""
+    sim = Simulation(truth=False, **pairing(request.param).simulation_kwargs())
     sim.run_until(1.0)
     return sim
 
 
-@pytest.fixture
-def sim():
-    return Simulation(truth=False)
+@pytest.fixture(params=PAIRINGS)
+def sim(request):
+    return Simulation(truth=False, **pairing(request.param).simulation_kwargs())
 
 
 @pytest.fixture
@@ -114,11 +128,20 @@ def test_telemetry_streams_are_all_there(client):
 
 
 def test_global_position_is_px4_sitl_home_with_flat_earth(client):
+    # GIVEN the vehicle on the ground at home WHEN it reports its position
     pos = client.of_type("GLOBAL_POSITION_INT")[-1]
-    assert pos.lat == round(PX4_SITL_HOME_LAT_DEG * 1e7)
-    assert pos.lon == round(PX4_SITL_HOME_LON_DEG * 1e7)
-    assert pos.alt == 488000
-    assert pos.relative_alt == 0
+    (odo,) = [o for o in client.of_type("ODOMETRY") if o.time_usec // 1000 == pos.time_boot_ms]
+    # THEN the global position is the local estimate on PX4 SITL's flat earth around home
+    lat, lon, alt = ned_to_global((odo.x, odo.y, odo.z))
+    assert abs(pos.lat - round(lat * 1e7)) <= 1  # 1e-7 deg, 1 cm: ODOMETRY's x is a float32
+    assert abs(pos.lon - round(lon * 1e7)) <= 1
+    assert abs(pos.alt - round(alt * 1000.0)) <= 1
+    if client.sim.estimator.is_ideal:
+        # AND with an exact estimate that is home itself (px4-v1.16's is off by its error)
+        assert pos.lat == round(PX4_SITL_HOME_LAT_DEG * 1e7)
+        assert pos.lon == round(PX4_SITL_HOME_LON_DEG * 1e7)
+        assert pos.alt == 488000
+        assert pos.relative_alt == 0
     lat, lon, alt = ned_to_global((100.0, 50.0, -10.0))
     assert lat - PX4_SITL_HOME_LAT_DEG == pytest.approx(math.degrees(100.0 / EARTH_RADIUS_M))
     assert alt == pytest.approx(498.0)
@@ -133,8 +156,14 @@ def test_home_position_on_request(client):
     out = client.run(0.01)
     assert client.acks(m.MAV_CMD_REQUEST_MESSAGE, out)[0].result == m.MAV_RESULT_ACCEPTED
     home = client.of_type("HOME_POSITION", out)[0]
-    assert home.latitude == round(PX4_SITL_HOME_LAT_DEG * 1e7)
-    assert home.altitude == 488000
+    # AND home is where the autopilot set it: its first estimate (PX4 takes the estimate too)
+    lat, lon, alt = ned_to_global(client.sim.autopilot.home_ned)
+    assert home.latitude == round(lat * 1e7)
+    assert home.longitude == round(lon * 1e7)
+    assert home.altitude == round(alt * 1000.0)
+    if client.sim.estimator.is_ideal:  # with an exact estimate, PX4 SITL's home itself
+        assert home.latitude == round(PX4_SITL_HOME_LAT_DEG * 1e7)
+        assert home.altitude == 488000
 
 
 @pytest.mark.parametrize("old_style", [False, True])
@@ -199,7 +228,6 @@ def test_commands_for_another_system_are_not_answered(client):
 
 
 def test_arm_takeoff_land_through_commands(client):
-    sim = client.sim
     client.command_long(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     client.command_long(m.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7))
     out = client.run(0.05)
@@ -210,7 +238,7 @@ def test_arm_takeoff_land_through_commands(client):
     assert client.of_type("HEARTBEAT")[-1].base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED
     client.run(5.0)
     assert _last_heartbeat_mode(client) is FlightMode.HOLD
-    assert sim.position_ned[2] == pytest.approx(-2.5, abs=0.1)
+    assert client.of_type("LOCAL_POSITION_NED")[-1].z == pytest.approx(-2.5, abs=0.1)
     assert client.of_type("EXTENDED_SYS_STATE")[-1].landed_state == m.MAV_LANDED_STATE_IN_AIR
     client.command_long(m.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan)
     client.run(10.0)
@@ -223,21 +251,25 @@ def test_takeoff_altitude_in_amsl(client):
     client.command_long(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     client.command_long(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 492.0)
     client.run(8.0)
-    assert client.sim.position_ned[2] == pytest.approx(-4.0, abs=0.15)
+    assert client.of_type("LOCAL_POSITION_NED")[-1].z == pytest.approx(-4.0, abs=0.15)
 
 
 # ---------------------------------------------------------------- parameters
 
 
 def test_param_request_list_sends_every_parameter_once(client):
+    # (px4-v1.16 has PX4 v1.16's position-control and SIH's airframe parameters besides)
+    names = client.sim.autopilot.params.names()
     client.collect()
     client.send(m.MAVLink_param_request_list_message(1, 1))
     out = client.run(0.02)
     values = client.of_type("PARAM_VALUE", out)
-    assert len(values) == len(PARAM_SPECS)
-    assert sorted(v.param_index for v in values) == list(range(len(PARAM_SPECS)))
-    assert all(v.param_count == len(PARAM_SPECS) for v in values)
+    assert len(values) == len(names)
+    assert sorted(v.param_index for v in values) == list(range(len(names)))
+    assert all(v.param_count == len(names) for v in values)
     by_name = {v.param_id: v for v in values}
+    assert set(by_name) == set(names)
+    assert {spec.name for spec in PARAM_SPECS} <= set(by_name)
     assert by_name["MIS_TAKEOFF_ALT"].param_value == pytest.approx(2.5)
     assert by_name["MIS_TAKEOFF_ALT"].param_type == m.MAV_PARAM_TYPE_REAL32
     act = by_name["COM_OBL_RC_ACT"]
@@ -412,6 +444,47 @@ def test_odometry_reports_the_estimator_noise_covariance():
     assert [odo.velocity_covariance[i] for i in (0, 6, 11)] == pytest.approx([0.01] * 3, rel=1e-5)
     # and the reported position differs from the truth by an estimator-like error
     assert abs(odo.x - sim.position_ned[0]) < 2.0
+
+
+def test_px4_v116_odometry_reports_the_px4_sih_estimators_covariance():
+    # GIVEN the px4-v1.16 pairing, whose estimator is PX4 EKF2's on SIH (per axis)
+    sim = Simulation(truth=False, **pairing("px4-v1.16").simulation_kwargs())
+    client = MavClient(sim)
+    odo = client.of_type("ODOMETRY", client.run(0.5))[-1]
+    # THEN ODOMETRY's covariance diagonal is its sigmas squared: position per NED axis,
+    # velocity per body FRD axis (the child frame)
+    pos_var = [s * s for s in PX4_SIH.position_std_m]
+    vel_var = [s * s for s in PX4_SIH.velocity_std_mps]
+    assert [odo.pose_covariance[i] for i in (0, 6, 11)] == pytest.approx(pos_var, rel=1e-5)
+    assert [odo.velocity_covariance[i] for i in (0, 6, 11)] == pytest.approx(vel_var, rel=1e-5)
+    # AND the reported position is the estimate, not the truth
+    assert odo.x != pytest.approx(sim.position_ned[0], abs=1e-6)
+
+
+def test_position_target_local_ned_reports_the_position_controllers_setpoint(client):
+    # GIVEN a vehicle flying north at 2 m/s in offboard for 20 s (3 times the slow time
+    # constant of PX4's velocity PI on SIH's drag, ~6.7 s: the integral has settled)
+    client.command_long(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    client.command_long(m.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7))
+    client.run(6.0)
+    client.run(0.3, setpoint=(2.0, 0.0, 0.0))
+    client.command_long(m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    out = client.run(20.0, setpoint=(2.0, 0.0, 0.0))
+    # THEN POSITION_TARGET_LOCAL_NED streams the velocity setpoint, position ignored
+    target = client.of_type("POSITION_TARGET_LOCAL_NED", out)[-1]
+    assert target.coordinate_frame == m.MAV_FRAME_LOCAL_NED
+    assert (target.vx, target.vy, target.vz) == pytest.approx((2.0, 0.0, 0.0), abs=1e-6)
+    assert target.type_mask & 0b111 == 0b111
+    if client.sim.px4_control is None:
+        # the cascade has no acceleration setpoint: ignored
+        assert target.type_mask & 0b111000000 == 0b111000000
+    else:
+        # PX4 v1.16's velocity PID's output: at a steady 2 m/s its integral carries SIH's
+        # drag (SIH_KDV / mass = 1 s^-1, so 2 m/s^2 forward), with no drag feed-forward
+        assert target.type_mask & 0b111000000 == 0
+        assert target.afx == pytest.approx(2.0, abs=0.5)
+        integral = client.sim.last_control.velocity_integral_mps2
+        assert integral[0] == pytest.approx(2.0, abs=0.5)
 
 
 def test_return_to_launch_flies_home_and_lands(client):

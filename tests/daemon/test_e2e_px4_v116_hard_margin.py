@@ -27,19 +27,19 @@ import pytest
 from sitl_shim.harness.demo import HARD_MARGIN_M
 from sitl_shim.harness.px4_failure import WALLS, format_row, run_one
 
-SEEDS = range(10)
+# 20 seeds per wall: 40 flights, so that an XPASS by chance while Backstop is unchanged is
+# negligible (with 10 per wall and the ~1 in 7 inside of an earlier measurement it was ~6 %).
+SEEDS = range(20)
 
 MEASURED = (
-    "issue 7's failure, measured with `python -m sitl_shim.harness.px4_failure --seeds 0-9` "
-    "(20 flights; 2-core machine shared with other jobs): square wall 2 of 10 inside the 0.2 m "
-    "hard margin, seeds 0 and 6, both collisions (true clearance -0.035 and -0.079 m); 45 deg "
-    "wall 1 of 10, seed 6 (0.073 m); the other 17 kept 0.24-1.04 m (20 Hz truth while Backstop "
-    "flew). As on PX4, Backstop sends backup_commit_zero for ~15 s from ~8 m out while PX4 "
-    "v1.16's velocity integral and biased estimate creep the vehicle on at 0.3 falling to "
-    "0.05 m/s into the wall. A seed does not fix the outcome (the processes' timing does too): "
-    "square seed 0 measured -0.142, -0.035 and +0.42 m in three runs, an earlier 10-seed square "
-    "set 1 of 10 (seed 0); so with ~13 % of flights inside, all 20 outside (an XPASS) has a "
-    "~6 % chance today"
+    "issue 7's failure, measured with `python -m sitl_shim.harness.px4_failure --seeds 0-19` "
+    "(40 flights, 2-core machine): square wall 10 of 20 inside the 0.2 m hard margin (seeds 0, 3, "
+    "6, 10, 12, 14, 15, 16, 17, 19; collisions at 3, 10, 14, 17, 19: true clearance -0.118 and "
+    "-0.25 m), 45 deg wall 5 of 20 (seeds 2, 6, 10, 14, 15; collisions at 14 and 15, -0.25 and "
+    "-0.18 m); the others kept >= 0.2 m. As on PX4, Backstop sends backup_commit_zero for ~15 s "
+    "from ~8 m out while PX4 v1.16's velocity integral and biased estimate creep the vehicle on "
+    "into the wall. A seed does not fix the outcome (the processes' timing does too); with 15 of "
+    "40 flights inside, all 40 outside (an XPASS) by chance is ~1e-8"
 )
 
 
@@ -68,8 +68,9 @@ def _assert_outside_hard_margin(run: dict) -> None:
 @pytest.mark.xfail(strict=True, raises=InsideHardMargin, reason=MEASURED)
 def test_backstop_keeps_the_hard_margin_against_px4_v116_at_both_walls_for_every_seed(tmp_path):
     # GIVEN today's Backstop between the stock MAVSDK planner and the shim's PX4 v1.16
-    for wall in WALLS.values():
-        for seed in SEEDS:
+    # Walls interleaved, so that a violation at either is found early.
+    for seed in SEEDS:
+        for wall in WALLS.values():
             # WHEN the planner flies 5 m/s into the wall (head-on, 45 deg), then away
             run = run_one(wall, seed, tmp_path)
             print(format_row(run))

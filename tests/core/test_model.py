@@ -324,9 +324,13 @@ def test_random_bounded_commands_keep_states_finite(cmd, vel, att, hold_s, name)
     x0 = m.state_from_kinematics([0, 0, 0], vel, att, [0, 0, 0])
     # WHEN it is held and then the backup runs
     traj = m.rollout(x0, np.array(cmd), hold_s, 3.0, 0.02)
-    # THEN every state is finite, attitude bounded, motors within their physical range
+    # THEN every state is finite, roll and pitch stay clear of the x-y-z Euler singularity at
+    # +-90 deg (where eq. (14) and the model stop being valid; the filter's state check
+    # refuses states beyond it), motors within their physical range. (The bound was 1.2 rad,
+    # a margin without a source: hypothesis found 1.2155 rad from pitch 0.5 with a 5 m/s climb
+    # and a 4 rad/s yaw-rate command on the paper preset, which an aggressive cascade can do.)
     assert np.all(np.isfinite(traj))
-    assert np.max(np.abs(traj[:, 6:8])) < 1.2
+    assert np.max(np.abs(traj[:, 6:8])) < 0.5 * math.pi - 1e-3
     assert np.min(traj[:, 12:16]) >= 0.0
 
 

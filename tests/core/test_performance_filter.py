@@ -377,3 +377,62 @@ def test_braking_speed_inverts_the_table():
     assert np.all(np.diff(table) >= 0.0)
     assert PF_BRAKE.band_m(3.0) > 5.0
     assert PF_BRAKE.band_m(0.0) == CFG.band_m
+
+
+# ---------------------------------------------------------------------------- push-out speed
+
+
+def _ground_ring(elevation_deg: float, n: int = 12, clearance_m: float = 0.1) -> np.ndarray:
+    """Ground points all round below the vehicle at a shallow angle, inside the soft margin
+    (what a lidar sees of the ground just before touch-down)."""
+    el = math.radians(elevation_deg)
+    r = RADIUS_M + clearance_m
+    return np.array(
+        [
+            [r * math.cos(a) * math.cos(el), r * math.sin(a) * math.cos(el), -r * math.sin(el)]
+            for a in np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+        ]
+    )
+
+
+@pytest.mark.parametrize("elevation_deg", [10.0, 1.0, 0.05])
+def test_push_out_from_a_shallow_ring_of_directions_is_bounded(elevation_deg):
+    # GIVEN a descent at 0.5 m/s and 12 obstacle directions all round at a shallow angle
+    # below, inside the soft margin: meeting every push exactly needs push / sin(angle)
+    # upwards (687 m/s at 0.05 deg before this bound; a landing in the fuzz benchmark sent a
+    # 2e7 m/s setpoint)
+    n = 12
+    dirs = _ground_ring(elevation_deg, n) / (RADIUS_M + 0.1)
+    v = np.array([0.0, 0.0, -0.5])
+    out = np.zeros(3)
+    scratch = [np.zeros(n) for _ in range(3)]
+    fk.constrain_velocity(
+        v, dirs, np.full(n, 0.1), n, CFG.soft_margin_m, CFG.band_m, np.zeros(0), 0.1,
+        np.zeros(n), CFG.approach_tolerance_mps, CFG.push_gain_per_s, CFG.push_max_mps,
+        *scratch, out,
+    )  # fmt: skip
+    # THEN the pushes are scaled down to at most push_max per orthogonal direction on top of
+    # the command, and the output still points out (up)
+    cap = math.sqrt(float(v @ v) + 3.0 * CFG.push_max_mps**2)
+    assert np.all(np.isfinite(out))
+    assert np.linalg.norm(out) <= cap + TOL
+    assert out[2] > 1.0
+
+
+@pytest.mark.parametrize("elevation_deg", [10.0, 3.0, 1.0, 0.3, 0.05])
+def test_the_performance_filter_output_near_a_shallow_ring_is_bounded(elevation_deg):
+    v = np.array([0.0, 0.0, -0.5])
+    r = PF.apply(np.zeros(3), v, _ground_ring(elevation_deg))
+    cap = math.sqrt(float(v @ v) + 3.0 * CFG.push_max_mps**2)
+    assert np.all(np.isfinite(r.v_perf))
+    assert np.linalg.norm(r.v_perf) <= cap + TOL
+
+
+@settings(max_examples=300, deadline=None)
+@given(scenes(min_clearance_m=0.0))
+def test_the_output_is_never_faster_than_the_command_plus_the_push_bound(scene):
+    pts, v = scene
+    r = PF.apply(np.zeros(3), v, pts)
+    cap = math.sqrt(float(v @ v) + 3.0 * CFG.push_max_mps**2)
+    assert np.all(np.isfinite(r.v_perf))
+    assert np.linalg.norm(r.v_perf) <= cap + TOL

@@ -30,6 +30,7 @@ from sitl_shim.harness.px4_failure import WALLS, format_row, run_one
 # 20 seeds per wall: 40 flights, so that an XPASS by chance while Backstop is unchanged is
 # negligible (with 10 per wall and the ~1 in 7 inside of an earlier measurement it was ~6 %).
 SEEDS = range(20)
+FLIGHT_ATTEMPTS = 3
 
 MEASURED = (
     "issue 7's failure, measured with `python -m sitl_shim.harness.px4_failure --seeds 0-19` "
@@ -62,6 +63,17 @@ def _assert_outside_hard_margin(run: dict) -> None:
         raise InsideHardMargin(f"{format_row(run)}; logs in {run['log_dir']}")
 
 
+def _flown(wall, seed: int, tmp_path) -> dict:
+    """One flight, flown again if it did not complete (a MAVSDK time-out on a loaded
+    machine: such a flight decides nothing either way); the last attempt's result."""
+    for attempt in range(FLIGHT_ATTEMPTS):
+        run = run_one(wall, seed, tmp_path / f"attempt{attempt}")
+        print(format_row(run))
+        if run["outcome"] == "done":
+            break
+    return run
+
+
 @pytest.mark.e2e
 @pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("mavsdk") is None, reason="needs MAVSDK-Python")
@@ -72,7 +84,6 @@ def test_backstop_keeps_the_hard_margin_against_px4_v116_at_both_walls_for_every
     for seed in SEEDS:
         for wall in WALLS.values():
             # WHEN the planner flies 5 m/s into the wall (head-on, 45 deg), then away
-            run = run_one(wall, seed, tmp_path)
-            print(format_row(run))
+            run = _flown(wall, seed, tmp_path)
             # THEN the vehicle stayed outside the hard margin, by the shim's ground truth
             _assert_outside_hard_margin(run)

@@ -29,6 +29,7 @@ from sitl_shim.autopilot import (
     Estimate,
     ParamStore,
     PositionTarget,
+    hold_point_distance_m,
 )
 from sitl_shim.control import PositionHold
 from sitl_shim.pairings import pairing as get_pairing
@@ -296,7 +297,7 @@ def test_hold_brakes_to_the_pre_projected_stop_point():
     np.testing.assert_allclose(out.velocity_ned, 0.0, atol=1e-9)
 
 
-def test_px4_v116_hold_brakes_along_a_jerk_limited_profile_to_where_it_ends():
+def test_px4_v116_hold_brakes_along_a_jerk_limited_profile_to_its_stop_point():
     # GIVEN PX4 v1.16's autopilot flying north at 3 m/s in offboard
     ap = _flying_autopilot(pairing="px4-v1.16")
     last = _stream(ap, 10.0, 11.0, 20.0, v=(3.0, 0.0, 0.0))
@@ -310,12 +311,14 @@ def test_px4_v116_hold_brakes_along_a_jerk_limited_profile_to_where_it_ends():
     # THEN its position controller is given the brake from the current state: 3 m/s north
     np.testing.assert_allclose(start.position_ned, [5.0, 0.0, -2.5], atol=1e-9)
     np.testing.assert_allclose(start.velocity_ned, [3.0, 0.0, 0.0], atol=1e-9)
-    # AND the brake ends v^2 / (2 MPC_ACC_HOR) + v MPC_ACC_HOR / (2 MPC_JERK_AUTO) further on
-    # (3 m/s, 3 m/s^2, 4 m/s^3: 1.5 + 1.125 m), at rest, and holds there
-    profile = BrakeProfile(3.0, ap.params["MPC_ACC_HOR"], ap.params["MPC_JERK_AUTO"])
-    assert profile.length_m == pytest.approx(2.625)
+    # AND the brake ends at PX4's pre-projected stop point v (v / (2 MPC_ACC_HOR) + 0.6 s)
+    # further on (3 m/s, 3 m/s^2: 1.5 + 1.8 m), at rest, and holds there
+    accel = ap.params["MPC_ACC_HOR"]
+    length = hold_point_distance_m(3.0, accel)
+    assert length == pytest.approx(3.3)
+    profile = BrakeProfile(3.0, accel, ap.params["MPC_JERK_AUTO"], length_m=length)
     end = ap.update(t0 + profile.duration_s + 0.01, flying).trajectory
-    np.testing.assert_allclose(end.position_ned, [7.625, 0.0, -2.5], atol=1e-9)
+    np.testing.assert_allclose(end.position_ned, [8.3, 0.0, -2.5], atol=1e-9)
     np.testing.assert_allclose(end.velocity_ned, 0.0, atol=1e-9)
     # AND on the way the speed falls monotonically (no overshoot of the brake)
     speeds = [

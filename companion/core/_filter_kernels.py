@@ -484,43 +484,28 @@ def constrain_velocity(
                 any_push = True
         b[j] = b0[j] - push[j]
     ok = project_halfspaces(v, dirs, b, n_dirs, out)
-    if not ok and any_push:
+    # Pushes are scaled down, all by the same largest factor in [0, 1], when they contradict
+    # (facing obstacles inside the soft margin) or when meeting them would need more than
+    # push_max along each of three orthogonal directions on top of the command (surfaces seen
+    # at a shallow angle all round, e.g. the ground ring of a lidar, ask for push / sin(angle)
+    # across them; a near-degenerate vertex is ill-conditioned). At factor 0 the set contains
+    # 0, so the projection is feasible and never faster than v.
+    cap2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + 3.0 * push_max * push_max
+    if any_push and not (ok and out[0] ** 2 + out[1] ** 2 + out[2] ** 2 <= cap2):
         lo = 0.0
         hi = 1.0
         for _ in range(_BISECT_ITERS):
             mid = 0.5 * (lo + hi)
             for j in range(n_dirs):
                 b[j] = b0[j] - mid * push[j]
-            if project_halfspaces(v, dirs, b, n_dirs, out):
+            fits = project_halfspaces(v, dirs, b, n_dirs, out)
+            if fits and out[0] ** 2 + out[1] ** 2 + out[2] ** 2 <= cap2:
                 lo = mid
             else:
                 hi = mid
         for j in range(n_dirs):
             b[j] = b0[j] - lo * push[j]
         ok = project_halfspaces(v, dirs, b, n_dirs, out)
-    if ok and any_push:
-        # Pushes out of surfaces seen at a shallow angle all round (the ground ring of a
-        # lidar) can only all be met by a speed ~push / sin(angle) across them; and a
-        # near-degenerate vertex is ill-conditioned. A push-out never needs more than
-        # push_max along each of three orthogonal directions on top of the command, so the
-        # pushes are scaled down until the output is within that; at scale 0 the output is
-        # the projection onto a set containing 0, never faster than v.
-        cap2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + 3.0 * push_max * push_max
-        if out[0] * out[0] + out[1] * out[1] + out[2] * out[2] > cap2:
-            lo = 0.0
-            hi = 1.0
-            for _ in range(_BISECT_ITERS):
-                mid = 0.5 * (lo + hi)
-                for j in range(n_dirs):
-                    b[j] = b0[j] - mid * push[j]
-                fits = project_halfspaces(v, dirs, b, n_dirs, out)
-                if fits and out[0] ** 2 + out[1] ** 2 + out[2] ** 2 <= cap2:
-                    lo = mid
-                else:
-                    hi = mid
-            for j in range(n_dirs):
-                b[j] = b0[j] - lo * push[j]
-            ok = project_halfspaces(v, dirs, b, n_dirs, out)
     if not ok:
         # Cannot happen (0 is feasible once pushes are scaled to 0); fail towards stopping.
         out[0] = 0.0

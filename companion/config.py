@@ -19,6 +19,8 @@ Relations checked across sections:
 - ``watchdog.step_deadline_ms`` must fit in one setpoint period.
 - ``zenoh.config_file`` excludes the inline ``zenoh`` session keys.
 - planner endpoints must be loopback addresses unless ``planner.allow_non_loopback``.
+- a system id is pinned to one side only: not in both ``autopilot.system_ids`` and
+  ``planner.allowed_system_ids``.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ __all__ = [
     "LogConfig",
     "PilotConfig",
     "PlannerConfig",
+    "RouterConfig",
     "SecurityConfig",
     "ServiceConfig",
     "WatchdogConfig",
@@ -158,6 +161,15 @@ KEY_SPECS: dict[str, dict[str, KeySpec]] = {
         "target_component": S(
             "int", 1, "", "component id of the autopilot (1 = MAV_COMP_ID_AUTOPILOT1)", 1, 255
         ),
+        "system_ids": S(
+            "int_list",
+            (),
+            "",
+            "system ids pinned to the autopilot link: frames claiming one on a planner endpoint "
+            "are dropped and counted; empty = not pinned",
+            1,
+            255,
+        ),
         "link_timeout_s": S(
             "float",
             3.0,
@@ -178,7 +190,14 @@ KEY_SPECS: dict[str, dict[str, KeySpec]] = {
             "bool", False, "", "allow planner endpoints on addresses other than 127.0.0.0/8 and ::1"
         ),
         "allowed_system_ids": S(
-            "int_list", (), "", "system ids whose setpoints are accepted; empty = any", 1, 255
+            "int_list",
+            (),
+            "",
+            "system ids of the planners: only their setpoints are accepted, and they are pinned "
+            "to the planner endpoints (frames claiming one on the autopilot link are dropped "
+            "and counted); empty = any, not pinned",
+            1,
+            255,
         ),
         "setpoint_rate_hz": S(
             "float",
@@ -198,6 +217,26 @@ KEY_SPECS: dict[str, dict[str, KeySpec]] = {
         ),
         "position_max_speed_mps": S(
             "float", 2.0, "m/s", "speed limit of the position P law", 0.1, 30.0
+        ),
+    },
+    "router": {
+        "route_max_age_s": S(
+            "float",
+            5.0,
+            "s",
+            "a learned route (system/component heard on an endpoint) expires after this long "
+            "without a frame from it; messages to it then go to every other endpoint",
+            1.0,
+            3600.0,
+        ),
+        "duplicate_window_s": S(
+            "float",
+            0.5,
+            "s",
+            "a frame whose exact bytes were already received within this long, on any "
+            "endpoint, is a looped copy: dropped and counted; 0 = off",
+            0.0,
+            10.0,
         ),
     },
     "pilot": {
@@ -454,6 +493,7 @@ class AutopilotConfig:
     source_component: int = 191
     target_system: int = 1
     target_component: int = 1
+    system_ids: tuple[int, ...] = ()
     link_timeout_s: float = 3.0
 
 
@@ -469,6 +509,12 @@ class PlannerConfig:
     @property
     def setpoint_period_s(self) -> float:
         return 1.0 / self.setpoint_rate_hz
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    route_max_age_s: float = 5.0
+    duplicate_window_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -569,6 +615,7 @@ class ServiceConfig:
 _SECTION_CLASSES: dict[str, type] = {
     "autopilot": AutopilotConfig,
     "planner": PlannerConfig,
+    "router": RouterConfig,
     "pilot": PilotConfig,
     "zenoh": ZenohConfig,
     "cloud": CloudConfig,
@@ -585,6 +632,7 @@ class DaemonConfig:
 
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    router: RouterConfig = field(default_factory=RouterConfig)
     pilot: PilotConfig = field(default_factory=PilotConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     cloud: CloudConfig = field(default_factory=CloudConfig)
@@ -648,6 +696,9 @@ class DaemonConfig:
             f"planner endpoints: {', '.join(self.planner.endpoints) or '(none)'}; setpoints at "
             f"{self.planner.setpoint_rate_hz:g} Hz; allowed systems: "
             f"{', '.join(map(str, self.planner.allowed_system_ids)) or 'any'}",
+            f"routing: routes age out after {self.router.route_max_age_s:g} s, duplicate "
+            f"window {self.router.duplicate_window_s:g} s; autopilot ids pinned: "
+            f"{', '.join(map(str, self.autopilot.system_ids)) or 'none'}",
             f"pilot MANUAL_CONTROL: {'on' if self.pilot.manual_control else 'off'}",
             f"zenoh: {'file ' + z.config_file if z.config_file else z.mode}; "
             f"cloud key {cloud_key}; "
@@ -910,6 +961,14 @@ def _build(tables: Mapping[str, object], source: str) -> DaemonConfig:
                     f"address; accepted: 127.0.0.0/8, ::1 or localhost, or set "
                     f"planner.allow_non_loopback = true"
                 )
+    autopilot: AutopilotConfig = sections["autopilot"]  # type: ignore[assignment]
+    both = sorted(set(autopilot.system_ids) & set(planner.allowed_system_ids))
+    if both:
+        raise ConfigError(
+            f"autopilot.system_ids = {list(autopilot.system_ids)!r} and "
+            f"planner.allowed_system_ids = {list(planner.allowed_system_ids)!r} both pin "
+            f"{', '.join(map(str, both))}; an id is pinned to one side only"
+        )
     cloud: CloudConfig = sections["cloud"]  # type: ignore[assignment]
     if cloud.fov_elevation_min_deg >= cloud.fov_elevation_max_deg:
         raise ConfigError(

@@ -69,7 +69,7 @@ from companion.daemon.command_ingest import CommandIngest
 from companion.daemon.links import Link, open_link
 from companion.daemon.router import Router, message_target
 from companion.daemon.state_ingest import StateIngest
-from companion.daemon.status import StatusEvent, StatusReporter, percentiles_ms
+from companion.daemon.status import SEV_WARNING, StatusEvent, StatusReporter, percentiles_ms
 from companion.service import systemd
 
 __all__ = ["Runtime", "run_main"]
@@ -131,7 +131,13 @@ class Runtime:
         self.period_s = config.planner.setpoint_period_s
         self.deadline_s = config.step_deadline_s
         ap = config.autopilot
-        self.router = Router(ap.source_system, ap.source_component, [AUTOPILOT])
+        self.router = Router(
+            ap.source_system,
+            ap.source_component,
+            [AUTOPILOT],
+            route_max_age_s=config.router.route_max_age_s,
+            duplicate_window_s=config.router.duplicate_window_s,
+        )
         self.links: dict[str, Link] = {}
         self.codecs: dict[str, mc.MavlinkCodec] = {}
         self.zenoh = None
@@ -156,6 +162,7 @@ class Runtime:
             "cloud_pose_held": 0,
             "late_periods": 0,
             "realtime_refused": 0,
+            "state_other_sender": 0,
         }
         self._t0 = time.monotonic()
         self._ready = False
@@ -203,6 +210,7 @@ class Runtime:
                 datagram=self.links[name].datagram,
             )
             self.router.add_endpoint(name)
+        self._pin_system_ids()
         for codec in self.codecs.values():
             if codec.signing:
                 codec.set_signing_time(time.time())
@@ -228,6 +236,15 @@ class Runtime:
             with contextlib.suppress(Exception):
                 self._watchdog_s = self._systemd.watchdog_interval_s()
         log.info("ready: %s", "; ".join(cfg.summary()))
+
+    def _pin_system_ids(self) -> None:
+        """``autopilot.system_ids`` may only be claimed on the autopilot link,
+        ``planner.allowed_system_ids`` only on the planner endpoints (DESIGN §4)."""
+        planners = [name for name in self.router.endpoints if name != AUTOPILOT]
+        for system in self.cfg.autopilot.system_ids:
+            self.router.pin(system, [AUTOPILOT])
+        for system in self.cfg.planner.allowed_system_ids:
+            self.router.pin(system, planners)
 
     def _warm_up_cloud_path(self) -> None:
         """Compile (or load) the cloud memory and index kernels before the first scan, so a
@@ -382,6 +399,10 @@ class Runtime:
         codec = self.codecs[name]
         for msg, raw in codec.feed_raw(data):
             try:
+                if not self.router.admit(
+                    name, msg.get_srcSystem(), msg.get_srcComponent(), raw, local
+                ):
+                    continue  # a pinned id on the wrong link, or a looped copy: counted
                 if name == AUTOPILOT:
                     self._from_autopilot(msg, raw, local)
                 else:
@@ -390,17 +411,24 @@ class Runtime:
                 self.counters["handler_errors"] += 1
                 log.debug("message %s from %s failed: %s", msg.get_type(), name, exc)
 
-    def _forward(self, source: str, msg, raw: bytes) -> None:
+    def _forward(self, source: str, msg, raw: bytes, local: float) -> None:
         ts, tc = message_target(msg)
-        for dest in self.router.destinations(
-            source, msg.get_srcSystem(), msg.get_srcComponent(), ts, tc
-        ):
+        for dest in self.router.destinations(source, ts, tc, local):
             if self.links[dest].connected and not self.links[dest].send(raw):
                 self.counters["send_errors"] += 1
 
     def _from_autopilot(self, msg, raw: bytes, local: float) -> None:
         kind = msg.get_type()
-        if kind == "HEARTBEAT" and msg.get_srcComponent() == self.cfg.autopilot.target_component:
+        ap = self.cfg.autopilot
+        # The vehicle's state comes from the autopilot's own id only: PX4 forwards other
+        # systems' traffic onto this link too (a vision system's ODOMETRY, a GCS's frames).
+        own = (msg.get_srcSystem(), msg.get_srcComponent()) == (
+            ap.target_system,
+            ap.target_component,
+        )
+        if kind in STATE_MESSAGES and not own:
+            self.counters["state_other_sender"] += 1
+        elif kind == "HEARTBEAT" and own:
             self._autopilot_heartbeat_s = local
             self._autopilot_mode = int(msg.custom_mode)
         elif kind in STATE_MESSAGES:
@@ -418,7 +446,7 @@ class Runtime:
             and self.state.time.on_timesync_reply(int(msg.tc1), int(msg.ts1), time.monotonic_ns())
         ):
             return  # the answer to our own request: not for the planners
-        self._forward(AUTOPILOT, msg, raw)
+        self._forward(AUTOPILOT, msg, raw, local)
 
     def _from_planner(self, name: str, msg, raw: bytes, local: float) -> None:
         kind = msg.get_type()
@@ -427,25 +455,22 @@ class Runtime:
         t = vnow if vnow is not None else local
         yaw = self.state.yaw_ned_rad
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
-            self.router.learn(name, src, msg.get_srcComponent())
             out = self.commands.on_setpoint(msg, src, t, yaw)
             self._event_text(out.statustext, 4)
             if out.accepted:
                 self._pending_arrival_s = local
             return
         if kind in _UNFILTERED_SETPOINTS:
-            self.router.learn(name, src, msg.get_srcComponent())
             out = self.commands.on_other_setpoint_message(kind, src)
             self._event_text(out.statustext, 4)
             return
         if kind == "MANUAL_CONTROL" and self.cfg.pilot.manual_control:
-            self.router.learn(name, src, msg.get_srcComponent())
             out = self.commands.on_manual_control(msg, src, t, yaw)
             self._event_text(out.statustext, 4)
             if out.accepted:
                 self._pending_arrival_s = local
             return
-        self._forward(name, msg, raw)
+        self._forward(name, msg, raw, local)
 
     def _event_text(self, text: str | None, severity: int) -> None:
         if text:
@@ -530,6 +555,9 @@ class Runtime:
             hb = mc.heartbeat()
             self._send(AUTOPILOT, hb)
             self._to_planners(hb)
+            self.router.prune(local)
+            for text in self.router.take_notices():
+                self._send_statustext(StatusEvent(SEV_WARNING, text))
         if local >= nx["interval"]:
             nx["interval"] = local + _RATE_CHECK_S
             for name, msg_id in STATE_MESSAGES.items():
@@ -641,7 +669,11 @@ class Runtime:
                     **self.counters,
                     "interventions": self.status.interventions,
                     "faults": self.status.fault_counts(),
-                    "router_consumed": self.router.consumed,
+                },
+                "router": {
+                    **self.router.counters,
+                    "route_ids": self.router.route_ids,
+                    "ids_reported": self.router.reported_several,
                 },
             },
         )

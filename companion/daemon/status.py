@@ -71,8 +71,18 @@ JSON document on Zenoh ``backstop/status`` (≥ 10 Hz), ``StatusReporter.documen
                       ``cloud_pose_held`` (the wait ran out: newest pose used),
                       ``late_periods`` (a setpoint sent more than 1.5 periods after the
                       one before), ``realtime_refused`` (``service.realtime_priority``
-                      was not granted: normal scheduling), ``interventions``, ``faults``
-                      {name: count}, ``router_consumed``
+                      was not granted: normal scheduling), ``state_other_sender`` (state
+                      messages on the autopilot link from another id than the autopilot's:
+                      forwarded, not used as the vehicle's state), ``interventions``,
+                      ``faults`` {name: count};
+                      ``router`` (``companion.daemon.router``): ``consumed`` (addressed to
+                      Backstop), ``duplicates`` (a frame seen again within
+                      ``router.duplicate_window_s``: loops, dropped), ``pinned_rejected``
+                      (a pinned system id on another endpoint, dropped),
+                      ``ids_on_several_endpoints`` (a sender heard on a second endpoint
+                      while alive on another), ``routes_expired``, ``routes_full``,
+                      ``route_ids`` (ids in the table now), ``ids_reported`` (the ids
+                      reported on several endpoints, "system/component")
 ====================  =========================================================================
 
 Floats are rounded; non-finite values are null (strict JSON).

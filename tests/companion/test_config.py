@@ -131,6 +131,9 @@ def test_overrides_are_parsed_as_toml_values_or_bare_strings():
         ("service.realtime_priority=2.5", ["service.realtime_priority", "integer"]),
         ("service.cloud_worker_nice=20", ["service.cloud_worker_nice", "20", "[0, 19]"]),
         ("service.cloud_worker_nice=-5", ["service.cloud_worker_nice", "-5", "[0, 19]"]),
+        ("autopilot.system_ids=[256]", ["autopilot.system_ids", "256", "[1, 255]"]),
+        ("router.route_max_age_s=0.5", ["router.route_max_age_s", "0.5", "[1, 3600]"]),
+        ("router.duplicate_window_s=-1", ["router.duplicate_window_s", "-1", "[0, 10]"]),
     ],
 )
 def test_bad_values_name_the_key_the_value_and_the_range(override, must_name):
@@ -214,6 +217,23 @@ def test_scheduling_defaults_and_overrides():
     cfg = load_config_text("[service]\nrealtime_priority = 20\ncloud_worker_nice = 0\n")
     assert (cfg.service.realtime_priority, cfg.service.cloud_worker_nice) == (20, 0)
     assert "scheduling: control loop SCHED_FIFO 20, cloud worker nice +0" in cfg.summary()
+
+
+def test_routing_defaults_and_pins_on_one_side_only():
+    # GIVEN no [router] section THEN routes age out after 5 s and loops are caught in 0.5 s,
+    # and no id is pinned
+    cfg = load_config(None)
+    assert (cfg.router.route_max_age_s, cfg.router.duplicate_window_s) == (5.0, 0.5)
+    assert cfg.autopilot.system_ids == ()
+    # WHEN ids are pinned to each side THEN they are taken, and the summary says so
+    cfg = load_config(None, ["autopilot.system_ids=[1]", "planner.allowed_system_ids=[245]"])
+    assert cfg.autopilot.system_ids == (1,)
+    assert any("autopilot ids pinned: 1" in line for line in cfg.summary())
+    # WHEN one id is pinned to both sides THEN the error names both keys and the id
+    with pytest.raises(
+        ConfigError, match="autopilot.system_ids .* planner.allowed_system_ids .*245"
+    ):
+        load_config(None, ["autopilot.system_ids=[1, 245]", "planner.allowed_system_ids=[245]"])
 
 
 def test_cloud_range_relation():

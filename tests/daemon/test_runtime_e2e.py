@@ -84,16 +84,17 @@ class _Peer:
         return data
 
 
-def _runtime(extra: str = ""):
+def _runtime(extra: str = "", planner_extra: str = ""):
     from companion.codecs.mavlink_codec import MavlinkCodec
     from companion.config import load_config_text
     from companion.daemon.runtime import Runtime
 
-    cfg = load_config_text('[planner]\nendpoints = ["udpin:127.0.0.1:14541"]\n' + extra)
-    rt = Runtime(cfg)
+    planner = '[planner]\nendpoints = ["udpin:127.0.0.1:14541"]\n' + planner_extra + "\n"
+    rt = Runtime(load_config_text(planner + extra))
     rt.links = {"autopilot": _FakeLink(), "planner0": _FakeLink()}
     rt.codecs = {name: MavlinkCodec(1, 191) for name in rt.links}
     rt.router.add_endpoint("planner0")
+    rt._pin_system_ids()  # as start() does once the endpoints exist
     rt.filter.warm_up()  # as start() does: the first step must not pay for compilation
     rt.deadline_s = 10.0  # a loaded CI machine must not turn these into deadline tests
     return rt
@@ -298,6 +299,101 @@ def test_long_statustexts_get_distinct_chunk_ids():
     assert statustext_chunks(sent[:2]) == "Backstop: " + "a" * 70
 
 
+def _gcs_heartbeat(system_status: int = mavlink.MAV_STATE_ACTIVE):
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, system_status, 3
+    )
+
+
+def _texts(msgs) -> list[str]:
+    """The STATUSTEXT texts among ``msgs``, each long one reassembled from its chunks."""
+    from companion.codecs.mavlink_codec import statustext_chunks
+
+    chunks: dict[int, list] = {}
+    for m in msgs:
+        if m.get_type() == "STATUSTEXT":
+            chunks.setdefault(m.id, []).append(m)
+    return [statustext_chunks(c) for c in chunks.values()]
+
+
+def test_the_planners_id_heard_on_the_autopilot_link_does_not_cut_it_off():
+    # GIVEN the autopilot, and frames claiming the planner's id (245, 190) on the autopilot
+    # link (PX4 forwarding a GCS's radio traffic, or a spoofer)
+    rt = _runtime()
+    ap, planner, claimant = _Peer(1, 1), _Peer(245, 190), _Peer(245, 190)
+    claimant.mav.seq = 100
+    rt._handle("autopilot", ap(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)), 0.0)
+    rt._handle("autopilot", claimant(_gcs_heartbeat(mavlink.MAV_STATE_STANDBY)), 0.1)
+    rt.links["autopilot"].sent.clear()
+    # WHEN the planner with that id sets a parameter and arms through the planner endpoint
+    param_set = planner(mavlink.MAVLink_param_set_message(1, 1, b"MIS_TAKEOFF_ALT", 2.5, 9))
+    arm = planner(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    rt._handle("planner0", param_set, 0.2)
+    rt._handle("planner0", arm, 0.3)
+    # THEN both reach the autopilot, verbatim
+    assert rt.links["autopilot"].sent == [param_set, arm]
+    # AND the autopilot's answers reach the planner (PARAM_VALUE broadcast, COMMAND_ACK to it)
+    rt.links["planner0"].sent.clear()
+    rt._handle(
+        "autopilot", ap(mavlink.MAVLink_param_value_message(b"MIS_TAKEOFF_ALT", 2.5, 9, 9, 3)), 0.4
+    )
+    rt._handle("autopilot", ap(mavlink.MAVLink_command_ack_message(400, 0, 0, 0, 245, 190)), 0.5)
+    assert [m.get_type() for m in rt.links["planner0"].messages()] == ["PARAM_VALUE", "COMMAND_ACK"]
+    # AND the id on two links is counted and reported once (STATUSTEXT to both sides)
+    rt._housekeeping(1.0)
+    rt._handle("planner0", planner(_gcs_heartbeat()), 2.0)
+    rt._housekeeping(2.5)
+    texts = [t for t in _texts(rt.links["planner0"].messages()) if "245/190" in t]
+    assert texts == [
+        "Backstop: MAVLink id 245/190 heard on autopilot and planner0: misconfigured or spoofed?"
+    ]
+    assert any("245/190" in t for t in _texts(rt.links["autopilot"].messages()))
+    router = rt.status_document(2.5)["counters"]["router"]
+    assert router["ids_on_several_endpoints"] == 1
+    assert router["ids_reported"] == ["245/190"]
+
+
+def test_pinned_ids_claimed_on_the_other_side_are_dropped_and_counted():
+    # GIVEN system 1 pinned to the autopilot link and the planner's 245 to the planners
+    rt = _runtime("[autopilot]\nsystem_ids = [1]\n", "allowed_system_ids = [245]")
+    rt._handle("autopilot", _Peer(1, 1)(_odometry(1.0)), 1.0)
+    _with_far_wall(rt, 1.0)
+    for link in rt.links.values():
+        link.sent.clear()
+    # WHEN frames claim 245 on the autopilot link, and the autopilot's id on a planner link
+    rt._handle("autopilot", _Peer(245, 190)(_gcs_heartbeat()), 1.1)
+    spoof = _Peer(1, 1)
+    rt._handle("planner0", spoof(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)), 1.2)
+    rt._handle("planner0", spoof(_velocity(3.0)), 1.3)
+    # THEN none is forwarded, the setpoint is not a command, each is counted
+    assert rt.links["planner0"].sent == []
+    assert _setpoints(rt.links["autopilot"].messages()) == []
+    assert rt.commands.counters["velocity"] == 0
+    assert rt.status_document(1.4)["counters"]["router"]["pinned_rejected"] == 3
+    # AND each (system, link) is reported once
+    rt._housekeeping(2.0)
+    texts = _texts(rt.links["planner0"].messages())
+    assert sum("claiming system 245 on autopilot" in t for t in texts) == 1
+    assert sum("claiming system 1 on planner0" in t for t in texts) == 1
+    # AND the planner's own setpoints still pass
+    rt._handle("planner0", _Peer(245, 190)(_velocity(1.0)), 2.1)
+    assert rt.commands.counters["velocity"] == 1
+
+
+def test_state_messages_from_another_id_on_the_autopilot_link_are_not_the_vehicle_state():
+    # GIVEN a vision system's ODOMETRY (1, 197) that PX4 forwards onto the autopilot link
+    rt = _runtime()
+    rt._handle("autopilot", _Peer(1, 197)(_odometry(1.0, north_m=50.0)), 1.0)
+    # THEN it is forwarded to the planners, counted, and not taken for the vehicle's state
+    assert [m.get_type() for m in rt.links["planner0"].messages()] == ["ODOMETRY"]
+    assert rt.counters["state_other_sender"] == 1
+    assert rt.state.counters["odometry"] == 0
+    # WHEN the autopilot's own ODOMETRY arrives THEN that is the state
+    rt._handle("autopilot", _Peer(1, 1)(_odometry(1.0, north_m=2.0)), 1.0)
+    assert rt.state.counters["odometry"] == 1
+    assert rt.state.position_ned_m[0] == pytest.approx(2.0)
+
+
 def _scan_ahead_after_pitch_up(rt, late_pose: bool):
     """Poses at t = 10.00 s (level) and, if ``late_pose``, at 10.02 s (pitched 0.2 rad nose
     up), the later one arriving 50 ms after a scan stamped 10.01 s with one point 5 m ahead
@@ -411,6 +507,109 @@ def test_head_on_at_a_wall_at_5mps_stops_short_then_moves_away(tmp_path):
     print("latency_ms", status["latency_ms"], "step_ms", status["step_ms"])
     print("min clearance flown", min(t["clearance_m"] for t in flown), "summary", summary)
     assert code == 0  # SIGTERM stops it cleanly
+
+
+class _Claimant:
+    """Frames claiming ``(system, component)`` sent to Backstop's autopilot port from another
+    local address, as a spoofer would, or PX4 forwarding a GCS's radio traffic: a burst of
+    ``burst`` frames (heartbeats, parameter reads, commands to the autopilot), then one
+    heartbeat every ``period_s`` until closed. Backstop answers every peer of its autopilot
+    link, so this one also receives Backstop's STATUSTEXTs (kept in ``statustexts``)."""
+
+    def __init__(self, port: int, system: int, component: int, burst: int, period_s: float):
+        import threading
+
+        self._addr = ("127.0.0.1", port)
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind(("127.0.0.1", 0))
+        self._sock.settimeout(period_s)
+        self._mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
+        self._mav.seq = 128  # not in step with the genuine sender's sequence
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self.burst, self.period_s = burst, period_s
+        self.sent = 0
+        self.statustexts: list = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> _Claimant:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._sock.close()
+
+    def _send(self, msg) -> None:
+        self._sock.sendto(bytes(msg.pack(self._mav)), self._addr)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        self.sent += 1
+
+    def _run(self) -> None:
+        kinds = [
+            _gcs_heartbeat(mavlink.MAV_STATE_STANDBY),
+            mavlink.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1),
+            mavlink.MAVLink_command_long_message(
+                1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0
+            ),
+        ]
+        for k in range(self.burst):
+            self._send(kinds[k % len(kinds)])
+            if k % 50 == 49:
+                time.sleep(0.005)  # a burst, not a flood: the daemon's socket keeps them all
+        while not self._stop.is_set():
+            self._send(kinds[0])
+            with contextlib.suppress(OSError):  # the timeout: time for the next heartbeat
+                data = self._sock.recv(65535)
+                for m in self._parser.parse_buffer(data) or []:
+                    if m.get_type() == "STATUSTEXT":
+                        self.statustexts.append(m)
+
+
+@e2e
+@needs_mavsdk
+def test_a_stock_mavsdk_client_flies_while_its_id_is_claimed_on_the_autopilot_port(tmp_path):
+    # GIVEN frames claiming MAVSDK's default GCS id (245/190) arriving at Backstop's
+    # autopilot port from another local address, before and all through the flight
+    with _system(tmp_path) as (ports, _cfg, procs, obs):
+        _wait_ready(obs)
+        with _Claimant(ports.autopilot, 245, 190, burst=3000, period_s=0.05) as claimant:
+            while claimant.sent < claimant.burst:
+                time.sleep(0.1)
+
+            async def fly() -> None:
+                # WHEN a stock MAVSDK client with that id connects through the planner port,
+                # sets its take-off altitude (PARAM_SET), arms, takes off, flies offboard
+                # away from the wall and lands
+                async with Planner(f"udpout://127.0.0.1:{ports.planner}", log=lambda s: None) as p:
+                    await p.take_off()
+                    await p.start_offboard()
+                    await p.fly(1.5, 180.0, 2.0)
+                    await p.land()
+
+            try:
+                asyncio.run(asyncio.wait_for(fly(), 90.0))
+            except Exception:
+                print(log_tails(tmp_path))
+                raise
+            status = obs.latest("status")
+            texts = [t for t in _texts(claimant.statustexts) if "245/190" in t]
+        flown = [t for t in obs.truth if t["mode"] == "OFFBOARD"]
+        assert procs["daemon"].poll() is None
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    # THEN the flight happened (every step above waits for its outcome), offboard through
+    # Backstop, without a collision
+    assert len(flown) > 20, summary
+    assert summary["collisions"] == 0
+    # AND the id heard on both links was counted and reported once, the claim first
+    router = status["counters"]["router"]
+    assert router["ids_on_several_endpoints"] >= 1, router
+    assert router["ids_reported"] == ["245/190"], router
+    assert texts == [
+        "Backstop: MAVLink id 245/190 heard on autopilot and planner0: misconfigured or spoofed?"
+    ]
 
 
 @e2e

@@ -41,6 +41,8 @@ bench: $(STAMP)
 	# the same with the daemon's default model preset (px4: T = 20 s, a ~1.4 ms filter step)
 	$(PY) -m sitl_shim.harness.bench_latency --json --seconds 60 --rates 50,250 \
 		--daemon-set filter.model_preset=px4 | tee bench/out/latency_px4.json
+	# a million fuzzed MAVLink frames at each endpoint of a running daemon, then a flight
+	$(PY) -m sitl_shim.harness.fuzz_mavlink --json --frames 1000000 | tee bench/out/fuzz.json
 
 # numba keys a cached kernel on its own source file only: after editing a kernel that others
 # inline (e.g. _model_kernels.py, _index_kernels.py), drop the caches so callers recompile.

@@ -15,6 +15,12 @@ Sources:
 Allow-list: with ``planner.allowed_system_ids`` set, setpoints and sticks from any other
 system are dropped (``not_allowed``), one STATUSTEXT per system id.
 
+Bounded: a dropped kind names its frame and type mask, so a sender sweeping masks (a fuzzer,
+a broken planner) makes thousands of kinds. At most :data:`MAX_KINDS` are kept by name in
+``dropped_kinds`` (the rest under ``"(more kinds)"``) and at most :data:`MAX_KINDS` texts are
+announced, then one that says the rest are only counted: the planners' STATUSTEXT stream,
+the log and the status document stay small.
+
 The newest accepted command wins, whatever its source. Timeout: ``command(now)`` returns None
 once the newest is older than ``command_timeout_s`` (strictly: an age equal to the timeout
 still passes), which the filter turns into v_des = 0. Times are vehicle time, seconds.
@@ -31,7 +37,11 @@ from companion.codecs import setpoints as sp
 from companion.codecs.twist import twist_to_core_command
 from companion.core.decision import Command
 
-__all__ = ["COMMAND_COUNTERS", "CommandIngest", "IngestOutcome"]
+__all__ = ["COMMAND_COUNTERS", "MAX_KINDS", "CommandIngest", "IngestOutcome"]
+
+#: distinct dropped kinds kept by name, and STATUSTEXT announcements made (each at most)
+MAX_KINDS = 32
+MORE_KINDS = "(more kinds)"
 
 COMMAND_COUNTERS = (
     "velocity",
@@ -89,9 +99,13 @@ class CommandIngest:
 
     # -- helpers ------------------------------------------------------------------------
     def _once(self, key: str, text: str) -> str | None:
-        if key in self._announced:
+        """``text`` the first time for ``key``, for at most MAX_KINDS keys; then one text
+        saying that further ones are counted only; None otherwise."""
+        if key in self._announced or len(self._announced) > MAX_KINDS:
             return None
         self._announced.add(key)
+        if len(self._announced) > MAX_KINDS:
+            return "Backstop: more kinds of dropped commands: counted in the status only"
         return text
 
     def _allowed(self, src_system: int) -> bool:
@@ -106,7 +120,11 @@ class CommandIngest:
 
     def _drop(self, counter: str, kind: str, reason: str) -> IngestOutcome:
         self.counters[counter] += 1
-        self.dropped_kinds[kind] = self.dropped_kinds.get(kind, 0) + 1
+        if kind not in self.dropped_kinds and len(self.dropped_kinds) >= MAX_KINDS:
+            kind_key = MORE_KINDS
+        else:
+            kind_key = kind
+        self.dropped_kinds[kind_key] = self.dropped_kinds.get(kind_key, 0) + 1
         text = self._once(kind, f"Backstop: dropped {kind} setpoints ({reason})")
         return IngestOutcome(False, kind, text)
 

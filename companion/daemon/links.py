@@ -1,7 +1,8 @@
 """Thin byte adapters for MAVLink links: UDP (udpin / udpout), TCP client, serial.
 
-Each link is non-blocking, exposes ``fileno()`` for ``select``, ``receive() -> list[bytes]``
-(datagrams, or stream chunks for TCP/serial: ``datagram`` says which, for the codec) and
+Each link is non-blocking, exposes ``fileno()`` for ``select``, ``receive(max_items) ->
+list[bytes]`` (at most ``max_items`` datagrams, or stream chunks for TCP/serial: ``datagram``
+says which, for the codec; the rest waits in the socket for the next call) and
 ``send(data)``. No parsing here (that is ``companion.codecs.mavlink_codec``).
 
 URLs as pymavlink's (``companion.config.parse_mavlink_url``):
@@ -27,6 +28,7 @@ from companion.config import parse_mavlink_url
 __all__ = ["Link", "SerialLink", "TcpLink", "UdpLink", "open_link"]
 
 _MAX_DATAGRAM = 65535
+_RECEIVE_BUFFER_BYTES = 1024 * 1024
 
 
 class Link:
@@ -39,7 +41,7 @@ class Link:
     def fileno(self) -> int:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def receive(self) -> list[bytes]:  # pragma: no cover - interface
+    def receive(self, max_items: int = 256) -> list[bytes]:  # pragma: no cover - interface
         raise NotImplementedError
 
     def send(self, data: bytes) -> bool:  # pragma: no cover - interface
@@ -72,6 +74,11 @@ class UdpLink(Link):
                 self._sock.bind(("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
                 self._peers = {}
             self._sock.setblocking(False)
+            # Room for bursts (a parameter download, the loop busy with a flood, a stalled
+            # CPU): held in the socket rather than dropped by the kernel. The kernel caps it
+            # at net.core.rmem_max (often 208 KB, the default, which then stays).
+            with contextlib.suppress(OSError):
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RECEIVE_BUFFER_BYTES)
         except OSError:
             self._sock.close()
             raise
@@ -92,10 +99,10 @@ class UdpLink(Link):
     def fileno(self) -> int:
         return self._sock.fileno()
 
-    def receive(self) -> list[bytes]:
+    def receive(self, max_items: int = 256) -> list[bytes]:
         out = []
         now = time.monotonic()
-        while True:
+        while len(out) < max_items:
             try:
                 data, addr = self._sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
@@ -178,12 +185,12 @@ class TcpLink(Link):
             self._sock.close()
         self._sock = None
 
-    def receive(self) -> list[bytes]:
+    def receive(self, max_items: int = 256) -> list[bytes]:
         self._connect()
         if self._sock is None:
             return []
         out = []
-        while True:
+        while len(out) < max_items:
             try:
                 data = self._sock.recv(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
@@ -242,9 +249,9 @@ class SerialLink(Link):
     def fileno(self) -> int:
         return self._fd
 
-    def receive(self) -> list[bytes]:
+    def receive(self, max_items: int = 256) -> list[bytes]:
         out = []
-        while True:
+        while len(out) < max_items:
             try:
                 data = os.read(self._fd, 4096)
             except BlockingIOError:

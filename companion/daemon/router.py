@@ -242,8 +242,10 @@ class Router:
             self._reported_several,
             (system, component),
             "ids on several links",
-            lambda: f"Backstop: MAVLink id {system}/{component} heard on "
-            f"{' and '.join(endpoints)}: misconfigured or spoofed?",
+            lambda: (
+                f"Backstop: MAVLink id {system}/{component} heard on "
+                f"{' and '.join(endpoints)}: misconfigured or spoofed?"
+            ),
         )
 
     def _report_pinned(self, system: int, source: str, allowed: frozenset[str]) -> None:
@@ -251,8 +253,10 @@ class Router:
             self._reported_pinned,
             (system, source),
             "pinned ids dropped",
-            lambda: f"Backstop: frames claiming system {system} on {source} dropped (pinned "
-            f"to {', '.join(sorted(allowed)) or 'no endpoint'})",
+            lambda: (
+                f"Backstop: frames claiming system {system} on {source} dropped (pinned "
+                f"to {', '.join(sorted(allowed)) or 'no endpoint'})"
+            ),
         )
 
     def _report_once(self, reported: set, key, kind: str, make_text) -> None:

@@ -3,8 +3,11 @@
 It owns the clock (``time.monotonic``), the sockets, the threads, the signals and the
 watchdog, and wires the sans-I/O parts together:
 
-- **main thread**: a ``select`` loop over the autopilot link and the planner endpoints.
-  Autopilot traffic feeds :mod:`state_ingest` (ODOMETRY / ATTITUDE / LOCAL_POSITION_NED,
+- **main thread**: a ``select`` loop over the autopilot link and the planner endpoints,
+  reading at most ``_RECEIVE_BATCH`` datagrams from a link per pass. Every frame is first
+  admitted by :mod:`router` (frames claiming a pinned id on the wrong link and looped copies
+  are dropped, counted; the sender's route is learned). Autopilot traffic feeds
+  :mod:`state_ingest` (ODOMETRY / ATTITUDE / LOCAL_POSITION_NED from the autopilot's own id,
   TIMESYNC) and is forwarded to the planners by :mod:`router`; planner traffic is forwarded
   to the autopilot, except setpoints, which become v_des (:mod:`command_ingest`). The
   control step runs at the setpoint rate (default 50 Hz) **and** at once when a planner
@@ -23,7 +26,8 @@ worker never do); the objects made during start-up are frozen out of garbage col
 a gap of more than 1.5 periods between two setpoints is counted (``late_periods``).
 
 Housekeeping in the main loop, right after a step: HEARTBEAT (1 Hz, type 18, autopilot 8,
-component 191) to the autopilot and the planners; MAV_CMD_SET_MESSAGE_INTERVAL for the state
+component 191) to the autopilot and the planners, with the router's upkeep (expired routes
+pruned, its reports sent as STATUSTEXT); MAV_CMD_SET_MESSAGE_INTERVAL for the state
 messages until each is seen at >= 80 % of ``autopilot.state_rate_hz`` (re-asked every 2 s
 otherwise: a planner may lower a rate); TIMESYNC requests; status (STATUSTEXT events,
 NAMED_VALUE_FLOAT, OBSTACLE_DISTANCE to the planners, JSON on Zenoh); systemd READY (after
@@ -88,20 +92,26 @@ _UNFILTERED_SETPOINTS = {
     "SET_ACTUATOR_CONTROL_TARGET",
 }
 _RATE_CHECK_S = 2.0
+#: datagrams (stream chunks) read from one link per pass of the loop: a few milliseconds of
+#: handling at most, against a 4-20 ms setpoint period
+_RECEIVE_BATCH = 16
 
 
 class _RateMeter:
-    """Messages per second over the last ``window_s`` (monotonic arrival times)."""
+    """Messages per second over the last ``window_s`` (monotonic arrival times).
+
+    A deque trimmed from the front: constant work per message however fast they come (a
+    list rebuilt on each one cost O(rate) per message, quadratic under a flood)."""
 
     def __init__(self, window_s: float = 1.0) -> None:
         self.window_s = window_s
-        self._t: list[float] = []
+        self._t: deque[float] = deque()
 
     def note(self, t: float) -> None:
         self._t.append(t)
         cut = t - self.window_s
-        if self._t[0] < cut:
-            self._t = [x for x in self._t if x >= cut]
+        while self._t[0] < cut:
+            self._t.popleft()
 
     def rate(self, now: float) -> float:
         return sum(1 for x in self._t if x >= now - self.window_s) / self.window_s
@@ -737,7 +747,9 @@ class Runtime:
                 if name is None:
                     continue
                 link = self.links[name]
-                for data in link.receive():
+                # A bounded batch per link and pass: a flood (or a burst) is read over several
+                # passes, and a step that falls due runs between them, not after all of it.
+                for data in link.receive(_RECEIVE_BATCH):
                     self._handle(name, data, time.monotonic())
             now = time.monotonic()
             self._drain_twists(now)

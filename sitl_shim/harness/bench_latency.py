@@ -559,6 +559,17 @@ def machine() -> dict:
     }
 
 
+def add_daemon_set_option(parser: argparse.ArgumentParser) -> None:
+    """``--daemon-set SECTION.KEY=VALUE`` (repeatable): overrides passed to ``backstop run``."""
+    parser.add_argument(
+        "--daemon-set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="one more configuration override for the daemon (repeatable)",
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--_planner"]:
@@ -568,13 +579,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--seconds", type=float, default=60.0, help="streaming time per rate, s")
     ap.add_argument("--rates", default="50,250", help="comma-separated setpoint rates, Hz")
-    ap.add_argument(
-        "--daemon-set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="one more configuration override for the daemon (repeatable)",
-    )
+    add_daemon_set_option(ap)
     args = ap.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",") if r.strip()]
     rows = []

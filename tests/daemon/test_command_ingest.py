@@ -10,7 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import PilotConfig, PlannerConfig
-from companion.daemon.command_ingest import CommandIngest
+from companion.daemon.command_ingest import MAX_KINDS, MORE_KINDS, CommandIngest
 
 TIMEOUT_S = 0.5
 
@@ -83,6 +83,21 @@ def test_other_kinds_are_dropped_once_per_kind(mask, frame):
     assert again.statustext is None
     assert sum(ing.dropped_kinds.values()) == 2
     assert ing.command(0.0, None) is None
+
+
+def test_a_sweep_of_type_masks_is_counted_but_announced_and_named_boundedly():
+    # GIVEN a sender sweeping 2000 type masks in an unsupported frame (a fuzzer)
+    ing = _ingest()
+    texts = [ing.on_setpoint(_sp(mask, frame=7), 245, 0.0, 0.0).statustext for mask in range(2000)]
+    # THEN every one is counted, at most MAX_KINDS kinds are named (the rest lumped) and at
+    # most MAX_KINDS texts go out, the last saying the rest are only counted
+    assert ing.counters["dropped_rejected"] == 2000
+    assert sum(ing.dropped_kinds.values()) == 2000
+    assert len(ing.dropped_kinds) == MAX_KINDS + 1
+    assert ing.dropped_kinds[MORE_KINDS] == 2000 - MAX_KINDS
+    announced = [t for t in texts if t]
+    assert len(announced) == MAX_KINDS + 1
+    assert "counted" in announced[-1]
 
 
 def test_nan_velocity_is_rejected():

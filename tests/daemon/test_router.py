@@ -250,9 +250,7 @@ def _reference_destinations(heard: list, source: str, ts: int, tc: int, now_s: f
     if ts == 0:
         return others
     live = {
-        e
-        for e, s, c, t in heard
-        if s == ts and (tc == 0 or c == tc) and 0.0 <= now_s - t <= AGE_S
+        e for e, s, c, t in heard if s == ts and (tc == 0 or c == tc) and 0.0 <= now_s - t <= AGE_S
     }
     return others & live if live else others
 

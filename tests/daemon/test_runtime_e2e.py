@@ -40,6 +40,13 @@ from tests.daemon._e2e_helpers import (
     start_shim,
     stop,
 )
+from tests.daemon._runtime_fakes import (
+    Peer,
+    fake_runtime,
+    odometry,
+    velocity,
+    with_far_wall,
+)
 
 e2e = pytest.mark.e2e
 needs_mavsdk = pytest.mark.skipif(
@@ -52,90 +59,19 @@ HARD_MARGIN_M = 0.2
 # ----------------------------------------------------------------- in process, fake links
 
 
-class _FakeLink:
-    datagram = True
-    connected = True
-
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def send(self, data: bytes) -> bool:
-        self.sent.append(bytes(data))
-        return True
-
-    def messages(self) -> list:
-        parser = mavlink.MAVLink(None)
-        out = []
-        for data in self.sent:
-            out.extend(parser.parse_buffer(data) or [])
-        self.sent.clear()
-        return out
-
-
-class _Peer:
-    """Encodes MAVLink as the autopilot (1, 1) or a planner (245, 190) would."""
-
-    def __init__(self, system: int, component: int) -> None:
-        self.mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
-
-    def __call__(self, msg) -> bytes:
-        data = bytes(msg.pack(self.mav))
-        self.mav.seq = (self.mav.seq + 1) % 256
-        return data
-
-
-def _runtime(extra: str = "", planner_extra: str = ""):
-    from companion.codecs.mavlink_codec import MavlinkCodec
-    from companion.config import load_config_text
-    from companion.daemon.runtime import Runtime
-
-    planner = '[planner]\nendpoints = ["udpin:127.0.0.1:14541"]\n' + planner_extra + "\n"
-    rt = Runtime(load_config_text(planner + extra))
-    rt.links = {"autopilot": _FakeLink(), "planner0": _FakeLink()}
-    rt.codecs = {name: MavlinkCodec(1, 191) for name in rt.links}
-    rt.router.add_endpoint("planner0")
-    rt._pin_system_ids()  # as start() does once the endpoints exist
-    rt.filter.warm_up()  # as start() does: the first step must not pay for compilation
-    rt.deadline_s = 10.0  # a loaded CI machine must not turn these into deadline tests
-    return rt
-
-
-def _odometry(t_s: float, north_m: float = 0.0, pitch_rad: float = 0.0):
-    q = [math.cos(pitch_rad / 2.0), 0.0, math.sin(pitch_rad / 2.0), 0.0]
-    return mavlink.MAVLink_odometry_message(
-        int(t_s * 1e6), 1, 12, north_m, 0.0, -2.0, q, 0.0, 0.0, 0.0,
-        0.0, 0.0, 0.0, [0.0] * 21, [0.0] * 21, 0, 0, 100,
-    )  # fmt: skip
-
-
-def _velocity(vn: float):
-    return mavlink.MAVLink_set_position_target_local_ned_message(
-        0, 1, 1, 1, 0x05C7, 0, 0, 0, vn, 0, 0, 0, 0, 0, 0, 0
-    )
-
-
-def _with_far_wall(rt, stamp_s: float) -> None:
-    from companion.core.decision import CloudSnapshot
-    from companion.core.spatial_index import PointIndex
-
-    ys, zs = np.meshgrid(np.linspace(-3, 3, 13), np.linspace(-3, 3, 13))
-    wall = np.stack([np.full(ys.size, 30.0), ys.ravel(), zs.ravel()], axis=1)
-    rt._snapshot = (1, CloudSnapshot(stamp_s, PointIndex.build(wall)))
-
-
 def _setpoints(msgs) -> list:
     return [m for m in msgs if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
 
 
 def test_planner_setpoint_is_filtered_not_forwarded_and_other_traffic_passes():
-    rt = _runtime()
-    ap, planner = _Peer(1, 1), _Peer(245, 190)
+    rt = fake_runtime()
+    ap, planner = Peer(1, 1), Peer(245, 190)
     # GIVEN a fresh state and a far wall
-    rt._handle("autopilot", ap(_odometry(10.0)), 10.0)
-    _with_far_wall(rt, 10.0)
+    rt._handle("autopilot", ap(odometry(10.0)), 10.0)
+    with_far_wall(rt, 10.0)
     # WHEN a planner heartbeat and a 2 m/s north setpoint arrive
     rt._handle("planner0", planner(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)), 10.0)
-    rt._handle("planner0", planner(_velocity(2.0)), 10.001)
+    rt._handle("planner0", planner(velocity(2.0)), 10.001)
     assert rt._pending_arrival_s is not None  # the loop steps at once
     decision = rt.control_step(10.002)
     sent = rt.links["autopilot"].messages()
@@ -158,11 +94,11 @@ def test_planner_setpoint_is_filtered_not_forwarded_and_other_traffic_passes():
 
 
 def test_housekeeping_heartbeat_stream_requests_timesync_and_status_telemetry():
-    rt = _runtime()
-    ap, planner = _Peer(1, 1), _Peer(245, 190)
+    rt = fake_runtime()
+    ap, planner = Peer(1, 1), Peer(245, 190)
     rt._handle("planner0", planner(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)), 0.0)
-    rt._handle("autopilot", ap(_odometry(1.0)), 1.0)
-    _with_far_wall(rt, 1.0)
+    rt._handle("autopilot", ap(odometry(1.0)), 1.0)
+    with_far_wall(rt, 1.0)
     rt.clouds.snapshot_points = np.array([[30.0, 0.0, 2.0], [0.0, 5.0, 2.0]])
     rt._obstacle_msg = rt._obstacle_distance(_FixedPose(), 1.0)
     rt.control_step(1.0)
@@ -206,19 +142,19 @@ def test_signed_planner_link_rejects_unsigned_and_wrongly_signed_setpoints():
     from companion.codecs.mavlink_codec import MavlinkCodec
 
     key, wrong = bytes(range(32)), bytes(32)
-    rt = _runtime()
+    rt = fake_runtime()
     rt.codecs["planner0"] = MavlinkCodec(1, 191, key)
     rt.codecs["planner0"].set_signing_time(time.time())
-    ap = _Peer(1, 1)
-    rt._handle("autopilot", ap(_odometry(1.0)), 1.0)
+    ap = Peer(1, 1)
+    rt._handle("autopilot", ap(odometry(1.0)), 1.0)
 
     def signed_with(k: bytes) -> bytes:
         peer = MavlinkCodec(245, 190, k)
         peer.set_signing_time(time.time())
-        return peer.encode(_velocity(1.0))
+        return peer.encode(velocity(1.0))
 
     # GIVEN a planner link with a signing key WHEN an unsigned and a wrongly signed setpoint
-    rt._handle("planner0", _Peer(245, 190)(_velocity(1.0)), 1.0)
+    rt._handle("planner0", Peer(245, 190)(velocity(1.0)), 1.0)
     rt._handle("planner0", signed_with(wrong), 1.0)
     # THEN neither is accepted, both are counted
     stats = rt.codecs["planner0"].stats
@@ -231,11 +167,11 @@ def test_signed_planner_link_rejects_unsigned_and_wrongly_signed_setpoints():
 
 
 def test_stale_state_sends_zero_velocity_and_a_statustext_at_the_boundary():
-    rt = _runtime()
-    ap, planner = _Peer(1, 1), _Peer(245, 190)
-    rt._handle("autopilot", ap(_odometry(5.0)), 5.0)
-    _with_far_wall(rt, 5.0)
-    rt._handle("planner0", planner(_velocity(1.0)), 5.0)
+    rt = fake_runtime()
+    ap, planner = Peer(1, 1), Peer(245, 190)
+    rt._handle("autopilot", ap(odometry(5.0)), 5.0)
+    with_far_wall(rt, 5.0)
+    rt._handle("planner0", planner(velocity(1.0)), 5.0)
     max_age = rt.cfg.filter.state_max_age_s
     # GIVEN a state exactly max_age old WHEN stepped THEN it is still used
     d = rt.control_step(5.0 + max_age)
@@ -251,11 +187,11 @@ def test_stale_state_sends_zero_velocity_and_a_statustext_at_the_boundary():
 
 
 def test_a_missed_deadline_sends_the_backup_for_that_cycle_and_counts():
-    rt = _runtime()
-    ap, planner = _Peer(1, 1), _Peer(245, 190)
-    rt._handle("autopilot", ap(_odometry(1.0)), 1.0)
-    _with_far_wall(rt, 1.0)
-    rt._handle("planner0", planner(_velocity(3.0)), 1.0)
+    rt = fake_runtime()
+    ap, planner = Peer(1, 1), Peer(245, 190)
+    rt._handle("autopilot", ap(odometry(1.0)), 1.0)
+    with_far_wall(rt, 1.0)
+    rt._handle("planner0", planner(velocity(3.0)), 1.0)
     # GIVEN a deadline no step can meet WHEN a step runs THEN the backup (zero) is sent
     rt.deadline_s = 0.0
     d = rt.control_step(1.01)
@@ -269,13 +205,13 @@ def test_a_missed_deadline_sends_the_backup_for_that_cycle_and_counts():
 
 
 def test_no_command_for_the_timeout_means_zero_desired_velocity():
-    rt = _runtime()
-    ap, planner = _Peer(1, 1), _Peer(245, 190)
-    rt._handle("planner0", planner(_velocity(2.0)), 0.0)
+    rt = fake_runtime()
+    ap, planner = Peer(1, 1), Peer(245, 190)
+    rt._handle("planner0", planner(velocity(2.0)), 0.0)
     timeout = rt.cfg.command_timeout_s
     for k in range(60):  # keep the state fresh on the way
-        rt._handle("autopilot", ap(_odometry(0.01 * k)), 0.01 * k)
-    _with_far_wall(rt, 0.5)
+        rt._handle("autopilot", ap(odometry(0.01 * k)), 0.01 * k)
+    with_far_wall(rt, 0.5)
     assert rt.control_step(timeout).v_des[0] == pytest.approx(2.0)
     d = rt.control_step(timeout + 1e-3)
     assert d.reason.value == "no_command"
@@ -287,7 +223,7 @@ def test_long_statustexts_get_distinct_chunk_ids():
     from companion.daemon.status import StatusEvent
 
     # GIVEN two texts too long for one STATUSTEXT
-    rt = _runtime()
+    rt = fake_runtime()
     rt._send_statustext(StatusEvent(4, "Backstop: " + "a" * 70))
     rt._send_statustext(StatusEvent(4, "Backstop: " + "b" * 70))
     sent = [m for m in rt.links["autopilot"].messages() if m.get_type() == "STATUSTEXT"]
@@ -319,8 +255,8 @@ def _texts(msgs) -> list[str]:
 def test_the_planners_id_heard_on_the_autopilot_link_does_not_cut_it_off():
     # GIVEN the autopilot, and frames claiming the planner's id (245, 190) on the autopilot
     # link (PX4 forwarding a GCS's radio traffic, or a spoofer)
-    rt = _runtime()
-    ap, planner, claimant = _Peer(1, 1), _Peer(245, 190), _Peer(245, 190)
+    rt = fake_runtime()
+    ap, planner, claimant = Peer(1, 1), Peer(245, 190), Peer(245, 190)
     claimant.mav.seq = 100
     rt._handle("autopilot", ap(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)), 0.0)
     rt._handle("autopilot", claimant(_gcs_heartbeat(mavlink.MAV_STATE_STANDBY)), 0.1)
@@ -355,16 +291,16 @@ def test_the_planners_id_heard_on_the_autopilot_link_does_not_cut_it_off():
 
 def test_pinned_ids_claimed_on_the_other_side_are_dropped_and_counted():
     # GIVEN system 1 pinned to the autopilot link and the planner's 245 to the planners
-    rt = _runtime("[autopilot]\nsystem_ids = [1]\n", "allowed_system_ids = [245]")
-    rt._handle("autopilot", _Peer(1, 1)(_odometry(1.0)), 1.0)
-    _with_far_wall(rt, 1.0)
+    rt = fake_runtime("[autopilot]\nsystem_ids = [1]\n", "allowed_system_ids = [245]")
+    rt._handle("autopilot", Peer(1, 1)(odometry(1.0)), 1.0)
+    with_far_wall(rt, 1.0)
     for link in rt.links.values():
         link.sent.clear()
     # WHEN frames claim 245 on the autopilot link, and the autopilot's id on a planner link
-    rt._handle("autopilot", _Peer(245, 190)(_gcs_heartbeat()), 1.1)
-    spoof = _Peer(1, 1)
+    rt._handle("autopilot", Peer(245, 190)(_gcs_heartbeat()), 1.1)
+    spoof = Peer(1, 1)
     rt._handle("planner0", spoof(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)), 1.2)
-    rt._handle("planner0", spoof(_velocity(3.0)), 1.3)
+    rt._handle("planner0", spoof(velocity(3.0)), 1.3)
     # THEN none is forwarded, the setpoint is not a command, each is counted
     assert rt.links["planner0"].sent == []
     assert _setpoints(rt.links["autopilot"].messages()) == []
@@ -376,20 +312,20 @@ def test_pinned_ids_claimed_on_the_other_side_are_dropped_and_counted():
     assert sum("claiming system 245 on autopilot" in t for t in texts) == 1
     assert sum("claiming system 1 on planner0" in t for t in texts) == 1
     # AND the planner's own setpoints still pass
-    rt._handle("planner0", _Peer(245, 190)(_velocity(1.0)), 2.1)
+    rt._handle("planner0", Peer(245, 190)(velocity(1.0)), 2.1)
     assert rt.commands.counters["velocity"] == 1
 
 
 def test_state_messages_from_another_id_on_the_autopilot_link_are_not_the_vehicle_state():
     # GIVEN a vision system's ODOMETRY (1, 197) that PX4 forwards onto the autopilot link
-    rt = _runtime()
-    rt._handle("autopilot", _Peer(1, 197)(_odometry(1.0, north_m=50.0)), 1.0)
+    rt = fake_runtime()
+    rt._handle("autopilot", Peer(1, 197)(odometry(1.0, north_m=50.0)), 1.0)
     # THEN it is forwarded to the planners, counted, and not taken for the vehicle's state
     assert [m.get_type() for m in rt.links["planner0"].messages()] == ["ODOMETRY"]
     assert rt.counters["state_other_sender"] == 1
     assert rt.state.counters["odometry"] == 0
     # WHEN the autopilot's own ODOMETRY arrives THEN that is the state
-    rt._handle("autopilot", _Peer(1, 1)(_odometry(1.0, north_m=2.0)), 1.0)
+    rt._handle("autopilot", Peer(1, 1)(odometry(1.0, north_m=2.0)), 1.0)
     assert rt.state.counters["odometry"] == 1
     assert rt.state.position_ned_m[0] == pytest.approx(2.0)
 
@@ -400,10 +336,10 @@ def _scan_ahead_after_pitch_up(rt, late_pose: bool):
     of the sensor. Returns the point as the daemon put it in the world (core frame, z up)."""
     import threading
 
-    ap = _Peer(1, 1)
-    rt._handle("autopilot", ap(_odometry(10.0)), rt.local_s())
+    ap = Peer(1, 1)
+    rt._handle("autopilot", ap(odometry(10.0)), rt.local_s())
     if late_pose:
-        late = ap(_odometry(10.02, pitch_rad=0.2))
+        late = ap(odometry(10.02, pitch_rad=0.2))
         threading.Timer(0.05, lambda: rt._handle("autopilot", late, rt.local_s())).start()
     rt._ingest_cloud(encode_pointcloud2(np.array([[5.0, 0.0, 0.0]]), 10.01))
     assert rt.clouds.counters["accepted"] == 1, rt.clouds.counters
@@ -413,7 +349,7 @@ def _scan_ahead_after_pitch_up(rt, late_pose: bool):
 
 def test_a_scan_waits_for_the_pose_that_brackets_its_stamp():
     # GIVEN a scan that arrives before the state message after its stamp (the usual order)
-    rt = _runtime("[cloud]\npose_wait_s = 1.0\n")
+    rt = fake_runtime("[cloud]\npose_wait_s = 1.0\n")
     # WHEN it is ingested
     point = _scan_ahead_after_pitch_up(rt, late_pose=True)
     # THEN it was transformed with the pose interpolated at its stamp (pitch 0.1 rad), not
@@ -426,7 +362,7 @@ def test_a_scan_waits_for_the_pose_that_brackets_its_stamp():
 
 def test_a_scan_whose_pose_never_comes_uses_the_newest_after_the_wait():
     # GIVEN no state message after the scan's stamp within cloud.pose_wait_s
-    rt = _runtime("[cloud]\npose_wait_s = 0.05\n")
+    rt = fake_runtime("[cloud]\npose_wait_s = 0.05\n")
     # WHEN it is ingested THEN the newest (level) pose is held, and that is counted
     point = _scan_ahead_after_pitch_up(rt, late_pose=False)
     assert point == pytest.approx([5.0, 0.0, 2.0], abs=1e-6)

@@ -5,7 +5,9 @@ MAVLink (DESIGN §4 "Status"):
   starts (no cloud, stale cloud, stale or invalid state, deadline missed: severity ERROR /
   CRITICAL) and when it clears, and for every dropped kind of input (once per kind, from the
   ingest modules). A fault that keeps recurring is repeated at most every
-  ``repeat_s`` seconds, with its count.
+  ``repeat_s`` seconds, with its count; its "cleared" text follows only an announced start
+  (a fault flapping under a flood of bad input makes two texts per ``repeat_s``, not two
+  per flap).
 - NAMED_VALUE_FLOAT ``bs_lambda`` (λ of eq. 22), ``bs_h`` (h at the current position, m),
   ``bs_clear`` (clearance: nearest cloud point − vehicle radius, m), at ``telemetry_hz``.
 - OBSTACLE_DISTANCE, 72 bins of 5°, for QGroundControl (built by the runtime from the
@@ -146,6 +148,7 @@ class _FaultState:
     active: bool = False
     count: int = 0
     last_text_s: float = -math.inf
+    announced: bool = False  # this occurrence's start was announced: its end will be
 
 
 @dataclass
@@ -180,13 +183,14 @@ class StatusReporter:
                 if not st.active:
                     st.active = True
                     st.count += 1
-                    if now_s - st.last_text_s >= self.repeat_s or st.count == 1:
+                    st.announced = now_s - st.last_text_s >= self.repeat_s or st.count == 1
+                    if st.announced:
                         st.last_text_s = now_s
                         suffix = f" (x{st.count})" if st.count > 1 else ""
                         out.append(StatusEvent(sev, f"Backstop: {text}{suffix}"))
             elif st.active and not _same_family(reason, r):
                 st.active = False
-                if r is not Reason.DEADLINE_MISSED:
+                if st.announced and r is not Reason.DEADLINE_MISSED:
                     out.append(StatusEvent(SEV_NOTICE, f"Backstop: {name} cleared"))
         # Interventions (fail-safes are faults, announced above; no command is not one).
         active = decision.intervening and not decision.is_failsafe

@@ -55,6 +55,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -305,9 +306,10 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int | None:
 
 
 class StatusReader:
-    """A Zenoh session that keeps ``backstop/status`` documents (with receive times)."""
+    """A Zenoh session that keeps ``backstop/status`` documents (with receive times): all of
+    them, or the last ``keep`` (a long run)."""
 
-    def __init__(self, endpoints: list[str]) -> None:
+    def __init__(self, endpoints: list[str], keep: int | None = None) -> None:
         import zenoh
 
         cfg = {
@@ -317,7 +319,7 @@ class StatusReader:
         }
         self._session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
         self._lock = threading.Lock()
-        self.docs: list[dict] = []
+        self.docs: deque[dict] = deque(maxlen=keep)
         self._sub = self._session.declare_subscriber("backstop/status", self._on)
 
     def _on(self, sample) -> None:

@@ -96,6 +96,7 @@ MAX_YAW_RATE_RADPS = 2.0
 BATCH_DATAGRAMS = 16
 IN_FLIGHT_BATCHES = 2
 MARKER_TIMEOUT_S = 2.0
+KEEPALIVE_S = 1.0
 DATAGRAM_MAX_BYTES = 1200
 
 SETPOINT_IDS = frozenset(
@@ -565,7 +566,7 @@ class _Endpoint:
         self.frames = self.datagrams = self.bytes = 0
         self.batches_sent = self.batches_read = 0
         self.markers_lost = 0
-        self.last_progress_s = time.monotonic()
+        self.last_progress_s = self.last_sent_s = time.monotonic()
         self._marker = mavlink.MAVLink(None, srcSystem=MARKER_ID[0], srcComponent=MARKER_ID[1])
         self.marker_name = b"bsfz" + name[:2].encode()
 
@@ -578,6 +579,7 @@ class _Endpoint:
     def _send(self, data: bytes) -> None:
         self.sock.sendto(data, self.addr)
         self.bytes += len(data)
+        self.last_sent_s = time.monotonic()
 
     def send_batch(self) -> None:
         for _ in range(BATCH_DATAGRAMS):
@@ -631,8 +633,9 @@ def _read_markers(sock: socket.socket, endpoints: dict[bytes, _Endpoint]) -> Non
                 ep.last_progress_s = time.monotonic()
 
 
-def fuzz(endpoints: list[_Endpoint]) -> None:
-    """Send every endpoint's frames, at most IN_FLIGHT_BATCHES unread batches each."""
+def fuzz(endpoints: list[_Endpoint], progress=None, progress_every_s: float = 30.0) -> None:
+    """Send every endpoint's frames, at most IN_FLIGHT_BATCHES unread batches each;
+    ``progress(text)`` is told how far it got every ``progress_every_s``."""
     by_marker = {ep.marker_name: ep for ep in endpoints}
     # Backstop answers the peers it has heard: first make each socket a peer (a marker
     # "batch 0", repeated until the other side sees it forwarded).
@@ -648,8 +651,12 @@ def fuzz(endpoints: list[_Endpoint]) -> None:
         ready, _, _ = select.select([ep.sock for ep in endpoints], [], [], 0.2)
         for sock in ready:
             _read_markers(sock, by_marker)
+    next_progress_s = time.monotonic() + progress_every_s
     while not all(ep.done for ep in endpoints):
         now = time.monotonic()
+        if progress is not None and now >= next_progress_s:
+            next_progress_s = now + progress_every_s
+            progress(", ".join(f"{ep.name} {ep.frames} frames" for ep in endpoints))
         for ep in endpoints:
             if ep.frames < ep.frames_target and ep.unread < IN_FLIGHT_BATCHES:
                 ep.send_batch()
@@ -657,6 +664,10 @@ def fuzz(endpoints: list[_Endpoint]) -> None:
                 ep.markers_lost += ep.unread  # a marker lost on the way back: go on
                 ep.batches_read = ep.batches_sent
                 ep.last_progress_s = now
+            elif ep.done and now - ep.last_sent_s > KEEPALIVE_S:
+                # Backstop forgets a silent peer (10 s): a finished endpoint stays one, or
+                # the markers of the others would have no way back
+                ep.marker(ep.batches_sent)
         ready, _, _ = select.select([ep.sock for ep in endpoints], [], [], 0.01)
         for sock in ready:
             _read_markers(sock, by_marker)
@@ -745,7 +756,8 @@ def run(frames: int, seed: int, tmp: Path, flight: bool = True, daemon_set=()) -
         daemon = start_process(_daemon_args(config, ports, list(daemon_set)), tmp / "daemon.log")
         time.sleep(0.5)
         reader = StatusReader(
-            [f"tcp/127.0.0.1:{ports['shim_zenoh']}", f"tcp/127.0.0.1:{ports['daemon_zenoh']}"]
+            [f"tcp/127.0.0.1:{ports['shim_zenoh']}", f"tcp/127.0.0.1:{ports['daemon_zenoh']}"],
+            keep=100,  # a full run lasts many minutes: 10 documents a second add up
         )
         ready = reader.wait(
             lambda d: d.get("ready") and d.get("state_age_s") is not None, READY_TIMEOUT_S
@@ -770,7 +782,7 @@ def run(frames: int, seed: int, tmp: Path, flight: bool = True, daemon_set=()) -
         before = reader.latest()
         relay.phase = "fuzz"
         t0 = time.monotonic()
-        fuzz(endpoints)
+        fuzz(endpoints, lambda text: print(f"fuzz_mavlink: {text}", file=sys.stderr, flush=True))
         t1 = time.monotonic()
         for ep in endpoints:
             ep.sock.close()

@@ -57,13 +57,29 @@ def test_fault_start_clear_and_repeat_count():
     assert rep.active_faults() == ["stale_cloud"]
     ev = rep.on_decision(_decision(Reason.PASS), 0.04)
     assert [e.text for e in ev] == ["Backstop: stale_cloud cleared"]
-    # a recurrence within repeat_s is counted but not re-announced; after it, with its count
+    # a recurrence within repeat_s is counted but not re-announced, nor is its end; after
+    # repeat_s it is announced with its count, and so is its end
     assert rep.on_decision(stale, 1.0) == []
-    rep.on_decision(_decision(Reason.PASS), 1.1)
+    assert rep.on_decision(_decision(Reason.PASS), 1.1) == []
     ev = rep.on_decision(stale, 6.0)
     assert len(ev) == 1
     assert "(x3)" in ev[0].text
     assert rep.fault_counts()["stale_cloud"] == 3
+    ev = rep.on_decision(_decision(Reason.PASS), 6.1)
+    assert [e.text for e in ev] == ["Backstop: stale_cloud cleared"]
+
+
+def test_a_flapping_fault_makes_two_texts_per_repeat_period_not_two_per_flap():
+    # GIVEN a fault that starts and clears every 20 ms for 10 s (a flood of bad state)
+    rep = StatusReporter(RADIUS_M, repeat_s=5.0)
+    stale = Decision.backup(0.0, Reason.STALE_STATE)
+    texts = []
+    for k in range(250):
+        texts += rep.on_decision(stale, 0.04 * k)
+        texts += rep.on_decision(_decision(Reason.PASS), 0.04 * k + 0.02)
+    # THEN it is counted every time but announced (start and end) once per repeat_s
+    assert rep.fault_counts()["stale_state"] == 250
+    assert len(texts) == 4
 
 
 def test_no_command_hover_is_not_an_intervention():

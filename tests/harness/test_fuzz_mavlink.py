@@ -150,6 +150,7 @@ def test_a_small_fuzz_run_through_the_processes(tmp_path):
         ep = report["endpoints"][name]
         assert ep["frames"] == 3000
         assert ep["socket_drops"] == 0, ep
+        assert ep["markers_lost"] == 0, ep
     planner = report["endpoints"]["planner0"]
     assert planner["daemon_bytes_read"] == planner["bytes_sent"]
     counters = report["counters_after_fuzz"]

@@ -52,6 +52,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import copy
 import json
 import math
 import random
@@ -71,15 +72,20 @@ from pymavlink.generator.mavcrc import x25crc
 
 from sitl_shim.harness.bench_latency import (
     READY_TIMEOUT_S,
-    REPO_ROOT,
     SetpointRelay,
     StatusReader,
     _frames,
     add_daemon_set_option,
-    free_port,
     machine,
-    start_process,
     stop_process,
+)
+from sitl_shim.harness.processes import (
+    EXAMPLE_CONFIG,
+    Ports,
+    daemon_args,
+    planner_args,
+    shim_args,
+    start_process,
 )
 
 #: Backstop's own MAVLink id (autopilot.source_system / source_component defaults)
@@ -690,19 +696,12 @@ def udp_drops(port: int) -> int | None:
     return None
 
 
-def _daemon_args(config: Path, ports: dict, extra: list[str]) -> list[str]:
-    sets = [
-        f'autopilot.url="udpin:127.0.0.1:{ports["autopilot"]}"',
-        f'planner.endpoints=["udpin:127.0.0.1:{ports["planner"]}"]',
-        f'zenoh.connect=["tcp/127.0.0.1:{ports["shim_zenoh"]}"]',
-        f'zenoh.listen=["tcp/127.0.0.1:{ports["daemon_zenoh"]}"]',
-        "pilot.manual_control=true",
-        f"filter.max_speed_mps={MAX_SPEED_MPS}",
-        f"filter.max_yaw_rate_radps={MAX_YAW_RATE_RADPS}",
-        *extra,
-    ]
-    return ["-m", "companion.daemon.runtime", "--config", str(config),
-            *(a for kv in sets for a in ("--set", kv))]  # fmt: skip
+#: the daemon's overrides beyond the ports (see the module docstring)
+DAEMON_SETS = (
+    "pilot.manual_control=true",
+    f"filter.max_speed_mps={MAX_SPEED_MPS}",
+    f"filter.max_yaw_rate_radps={MAX_YAW_RATE_RADPS}",
+)
 
 
 async def _hover_or_land(planner_port: int, land: bool) -> None:
@@ -718,13 +717,12 @@ async def _hover_or_land(planner_port: int, land: bool) -> None:
         await first(p.telemetry.subscribe_armed(), lambda armed: not armed, 30.0)
 
 
-def _flight(planner_port: int, log: Path) -> dict:
+def _flight(ports: Ports, log: Path) -> dict:
     """The MAVSDK planner through Backstop: take off, 3 m/s at the wall for 4 s, away, land."""
-    proc = start_process(
-        ["-m", "sitl_shim.harness.planner", "--url", f"udpout://127.0.0.1:{planner_port}",
-         "--speed", "3", "--toward-s", "4", "--away-speed", "1.5", "--away-s", "2"],
-        log,
-    )  # fmt: skip
+    args = planner_args(
+        ports, speed_mps=3.0, heading_deg=0.0, toward_s=4.0, away_speed_mps=1.5, away_s=2.0
+    )
+    proc = start_process(args, log)
     try:
         code = proc.wait(timeout=150.0)
     except subprocess.TimeoutExpired:
@@ -735,28 +733,23 @@ def _flight(planner_port: int, log: Path) -> dict:
 
 
 def run(frames: int, seed: int, tmp: Path, flight: bool = True, daemon_set=()) -> dict:
-    ports = {
-        "autopilot": free_port(),
-        "planner": free_port(),
-        "shim_zenoh": free_port(socket.SOCK_STREAM),
-        "daemon_zenoh": free_port(socket.SOCK_STREAM),
-    }
-    relay = AutopilotSideRelay(ports["autopilot"]).start()
+    ports = Ports()
+    relay = AutopilotSideRelay(ports.autopilot).start()
+    shim_ports = copy.copy(ports)
+    shim_ports.autopilot = relay.shim_port  # the shim talks to the relay
     shim = daemon = reader = None
     report: dict = {"frames_per_endpoint": frames, "seed": seed}
     try:
         shim = start_process(
-            ["-m", "sitl_shim", "--world", "wall", "--api-port", str(relay.shim_port),
-             "--api-bind-port", str(free_port()), "--no-gcs",
-             "--zenoh-listen", f"tcp/127.0.0.1:{ports['shim_zenoh']}",
-             "--summary", str(tmp / "summary.json"), "--duration", "3600"],
+            shim_args(shim_ports, "wall", "px4", tmp / "summary.json", ["--duration", "3600"]),
             tmp / "shim.log",
-        )  # fmt: skip
-        config = REPO_ROOT / "deploy" / "backstop.toml"
-        daemon = start_process(_daemon_args(config, ports, list(daemon_set)), tmp / "daemon.log")
+        )
+        daemon = start_process(
+            daemon_args(ports, EXAMPLE_CONFIG, [*DAEMON_SETS, *daemon_set]), tmp / "daemon.log"
+        )
         time.sleep(0.5)
         reader = StatusReader(
-            [f"tcp/127.0.0.1:{ports['shim_zenoh']}", f"tcp/127.0.0.1:{ports['daemon_zenoh']}"],
+            [f"tcp/127.0.0.1:{ports.shim_zenoh}", f"tcp/127.0.0.1:{ports.daemon_zenoh}"],
             keep=100,  # a full run lasts many minutes: 10 documents a second add up
         )
         ready = reader.wait(
@@ -769,14 +762,14 @@ def run(frames: int, seed: int, tmp: Path, flight: bool = True, daemon_set=()) -
             # filter with a real cloud, and PX4's hold ignores setpoints (whatever the fuzz
             # does). Without the flight the fuzz runs on the ground (no cloud: the backup).
             relay.phase = "take_off"
-            asyncio.run(_hover_or_land(ports["planner"], land=False))
+            asyncio.run(_hover_or_land(ports.planner, land=False))
             if reader.wait(lambda d: d["cloud_points"] > 0, 20.0) is None:
                 raise RuntimeError(f"no cloud while hovering; see {tmp}")
         history: deque = deque(maxlen=256)
         endpoints = [
-            _Endpoint("autopilot", ports["autopilot"],
+            _Endpoint("autopilot", ports.autopilot,
                       FrameFuzzer(seed, AUTOPILOT_ID, PLANNER_ID, history), frames),
-            _Endpoint("planner0", ports["planner"],
+            _Endpoint("planner0", ports.planner,
                       FrameFuzzer(seed + 1, PLANNER_ID, AUTOPILOT_ID, history), frames),
         ]  # fmt: skip
         before = reader.latest()
@@ -803,9 +796,9 @@ def run(frames: int, seed: int, tmp: Path, flight: bool = True, daemon_set=()) -
         report["counters_after_fuzz"] = after["counters"]
         if flight:
             relay.phase = "landing"
-            asyncio.run(_hover_or_land(ports["planner"], land=True))
+            asyncio.run(_hover_or_land(ports.planner, land=True))
             relay.phase = "flight_after"
-            report["flight_after"] = _flight(ports["planner"], tmp / "planner.log")
+            report["flight_after"] = _flight(ports, tmp / "planner.log")
         report["daemon_alive_at_end"] = daemon.poll() is None
         report["setpoints_by_phase"] = relay.report()
         report["guard_violations"] = relay.guard_violations()

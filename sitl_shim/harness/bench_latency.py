@@ -55,6 +55,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -277,9 +278,10 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int | None:
 
 
 class StatusReader:
-    """A Zenoh session that keeps ``backstop/status`` documents (with receive times)."""
+    """A Zenoh session that keeps ``backstop/status`` documents (with receive times): all of
+    them, or the last ``keep`` (a long run)."""
 
-    def __init__(self, endpoints: list[str]) -> None:
+    def __init__(self, endpoints: list[str], keep: int | None = None) -> None:
         import zenoh
 
         cfg = {
@@ -289,7 +291,7 @@ class StatusReader:
         }
         self._session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
         self._lock = threading.Lock()
-        self.docs: list[dict] = []
+        self.docs: deque[dict] = deque(maxlen=keep)
         self._sub = self._session.declare_subscriber("backstop/status", self._on)
 
     def _on(self, sample) -> None:
@@ -531,6 +533,17 @@ def machine() -> dict:
     }
 
 
+def add_daemon_set_option(parser: argparse.ArgumentParser) -> None:
+    """``--daemon-set SECTION.KEY=VALUE`` (repeatable): overrides passed to ``backstop run``."""
+    parser.add_argument(
+        "--daemon-set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="one more configuration override for the daemon (repeatable)",
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--_planner"]:
@@ -540,13 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--seconds", type=float, default=60.0, help="streaming time per rate, s")
     ap.add_argument("--rates", default="50,250", help="comma-separated setpoint rates, Hz")
-    ap.add_argument(
-        "--daemon-set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="one more configuration override for the daemon (repeatable)",
-    )
+    add_daemon_set_option(ap)
     args = ap.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",") if r.strip()]
     rows = []

@@ -488,8 +488,9 @@ def constrain_velocity(
     # (facing obstacles inside the soft margin) or when meeting them would need more than
     # push_max along each of three orthogonal directions on top of the command (surfaces seen
     # at a shallow angle all round, e.g. the ground ring of a lidar, ask for push / sin(angle)
-    # across them; a near-degenerate vertex is ill-conditioned). At factor 0 the set contains
-    # 0, so the projection is feasible and never faster than v.
+    # across them; a near-degenerate vertex is ill-conditioned): |out|^2 <= |v|^2 + 3
+    # push_max^2, which one push from one wall (|v|^2 + push^2) always meets. At factor 0 the
+    # set contains 0, so the projection is feasible and never faster than v.
     cap2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + 3.0 * push_max * push_max
     if any_push and not (ok and out[0] ** 2 + out[1] ** 2 + out[2] ** 2 <= cap2):
         lo = 0.0

@@ -174,6 +174,10 @@ class Estimator:
         self._block = np.empty((0, 6))
         self._block_index = 0
         self._dt_cached = -1.0
+        # Compile (or load) the kernels now, not at the first tick of a real-time run.
+        scratch = np.zeros(3)
+        _advance_errors(scratch, np.zeros(3), scratch, scratch, 0.0, scratch, np.zeros(6))
+        _estimate_from_truth(np.zeros(16), scratch, scratch, np.zeros(16), np.zeros(3))
         self._a_pos = self._bs_pos = self._bs_vel = np.zeros(3)
         self._a_vel = 0.0
 

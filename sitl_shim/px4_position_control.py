@@ -308,6 +308,12 @@ class Px4PositionControl:
         self._memory = np.zeros(_MEMORY_SIZE)
         self._input = np.zeros(_INPUT_SIZE)
         self._output = np.zeros(_OUTPUT_SIZE)
+        # Compile (or load) the kernel now, not at the first armed tick: a real-time shim
+        # would otherwise stall for seconds while a client waits for its arming ACK.
+        self._refresh_config()
+        _control_step(
+            0.004, np.zeros(_INPUT_SIZE), self._config, np.zeros(_MEMORY_SIZE), self._output
+        )
 
     def reset(self) -> None:
         """Clear the integral and the derivative filter (PX4 does this on arming)."""

@@ -1062,12 +1062,10 @@ def _axis_stats(t: np.ndarray, err: np.ndarray) -> AxisErrorStats:
     )
 
 
-def estimator_errors(flight: Flight) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t_s, velocity error body (n, 3), position error NED (n, 3)) at the estimate's samples
+def estimator_errors_ned(flight: Flight) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_s, velocity error NED (n, 3), position error NED (n, 3)) at the estimate's samples
     within the flight's phases: estimate - truth, the truth interpolated linearly to the
-    estimate's times; the velocity error rotated into the body axes by PX4's yaw (att rows,
-    unwrapped and interpolated): x = cos(yaw) e_n + sin(yaw) e_e, y = -sin(yaw) e_n +
-    cos(yaw) e_e, z = e_d."""
+    estimate's times."""
     t0, t1 = flight.phases[0].start_s, flight.phases[-1].end_s
     sel = (flight.est_t_s >= max(t0, flight.truth_t_s[0])) & (
         flight.est_t_s <= min(t1, flight.truth_t_s[-1])
@@ -1075,6 +1073,14 @@ def estimator_errors(flight: Flight) -> tuple[np.ndarray, np.ndarray, np.ndarray
     t = flight.est_t_s[sel]
     dv = flight.est_vel_ned[sel] - _interp_rows(t, flight.truth_t_s, flight.truth_vel_ned)
     dp = flight.est_pos_ned[sel] - _interp_rows(t, flight.truth_t_s, flight.truth_pos_ned)
+    return t, dv, dp
+
+
+def estimator_errors(flight: Flight) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_s, velocity error body (n, 3), position error NED (n, 3)): :func:`estimator_errors_ned`
+    with the velocity error rotated into the body axes by PX4's yaw (att rows, unwrapped and
+    interpolated): x = cos(yaw) e_n + sin(yaw) e_e, y = -sin(yaw) e_n + cos(yaw) e_e, z = e_d."""
+    t, dv, dp = estimator_errors_ned(flight)
     yaw = np.interp(t, flight.att_t_s, np.unwrap(flight.att_euler_rad[:, 2]))
     c, s = np.cos(yaw), np.sin(yaw)
     dv_body = np.stack([c * dv[:, 0] + s * dv[:, 1], -s * dv[:, 0] + c * dv[:, 1], dv[:, 2]], 1)

@@ -97,19 +97,9 @@ def _target_for(sim: Simulation, phase) -> PositionTarget | str:
     raise ValueError(f"phase {phase.name}: command kind {kind!r} cannot be replayed")
 
 
-def estimate_error(flight) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t_s, position error, velocity error): estimate - truth at the estimate's times (NED;
-    the truth interpolated linearly)."""
-    t = np.asarray(flight.est_t_s, dtype=np.float64)
-    tt = np.asarray(flight.truth_t_s, dtype=np.float64)
-    truth_p = np.column_stack([np.interp(t, tt, flight.truth_pos_ned[:, i]) for i in range(3)])
-    truth_v = np.column_stack([np.interp(t, tt, flight.truth_vel_ned[:, i]) for i in range(3)])
-    return t, np.asarray(flight.est_pos_ned) - truth_p, np.asarray(flight.est_vel_ned) - truth_v
-
-
 def playback_estimator(flight, t0_s: float) -> PlaybackEstimator:
     """The recording's own estimate error, to be played back from recording time ``t0_s``."""
-    t, pos_err, vel_err = estimate_error(flight)
+    t, vel_err, pos_err = rec.estimator_errors_ned(flight)
     ok = np.all(np.isfinite(pos_err), axis=1) & np.all(np.isfinite(vel_err), axis=1)
     return PlaybackEstimator(t[ok], pos_err[ok], vel_err[ok], t0_s=t0_s)
 

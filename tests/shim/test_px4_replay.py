@@ -85,8 +85,8 @@ def test_playback_flies_on_the_recorded_estimate_error():
     )
     replayed = px4_replay.replay(flight, estimator="playback")
     # THEN the replay's estimate - truth is the recording's, at the same recording times
-    t_r, pos_r, vel_r = px4_replay.estimate_error(flight)
-    t_s, pos_s, vel_s = px4_replay.estimate_error(replayed)
+    t_r, vel_r, _ = rec.estimator_errors_ned(flight)
+    t_s, vel_s, _ = rec.estimator_errors_ned(replayed)
     inside = (t_s > t_r[0] + 1.0) & (t_s < t_r[-1] - 1.0)
     for axis in range(3):
         expected = np.interp(t_s[inside], t_r, vel_r[:, axis])

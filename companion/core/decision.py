@@ -61,12 +61,20 @@ def _vec3(value: object, name: str) -> np.ndarray:
 class VehicleState:
     """The estimated vehicle state: ``x`` is the 16-element core state at ``stamp_s``.
 
+    ``velocity_integral_mps2`` (3,), core frame (z-up), is the autopilot's velocity-loop
+    integral as reconstructed from its POSITION_TARGET_LOCAL_NED stream (PX4 streams its
+    acceleration setpoint), and ``integral_bound_mps2`` the half-width of the interval that
+    contains the true integral per axis (inf: unknown, the model's prior applies; 0: exact).
+    None means "not observed" (the bound is then inf).
+
     Non-finite values are accepted here on purpose: the filter answers them with
     ``INVALID_STATE`` instead of raising, so a bad estimate can never crash the loop.
     """
 
     stamp_s: float
     x: np.ndarray
+    velocity_integral_mps2: np.ndarray | None = None
+    integral_bound_mps2: float = math.inf
 
     def __post_init__(self) -> None:
         a = np.array(self.x, dtype=np.float64).reshape(-1)
@@ -75,6 +83,18 @@ class VehicleState:
         a.setflags(write=False)
         object.__setattr__(self, "x", a)
         object.__setattr__(self, "stamp_s", float(self.stamp_s))
+        if self.velocity_integral_mps2 is not None:
+            i = np.array(self.velocity_integral_mps2, dtype=np.float64).reshape(-1)
+            if i.shape != (3,):
+                raise ValueError(
+                    f"velocity_integral_mps2 must have shape (3,), got "
+                    f"{np.shape(self.velocity_integral_mps2)}"
+                )
+            i.setflags(write=False)
+            object.__setattr__(self, "velocity_integral_mps2", i)
+        else:
+            object.__setattr__(self, "integral_bound_mps2", math.inf)
+        object.__setattr__(self, "integral_bound_mps2", float(self.integral_bound_mps2))
 
     @classmethod
     def from_kinematics(

@@ -48,6 +48,7 @@ __all__ = [
     "OBSTACLE_BINS",
     "SIGNING_EPOCH_UNIX_S",
     "STATS_KEYS",
+    "POSITION_TYPE_MASK_YAW_RATE",
     "VELOCITY_TYPE_MASK_YAW_RATE",
     "MavlinkCodec",
     "heartbeat",
@@ -61,6 +62,7 @@ __all__ = [
     "timesync",
     "timesync_estimate",
     "timesync_reply",
+    "position_setpoint",
     "velocity_setpoint",
 ]
 
@@ -71,6 +73,8 @@ MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 # POSITION_TARGET_TYPEMASK: ignore x, y, z (0x007), ax, ay, az (0x1C0) and yaw (0x400);
 # use vx, vy, vz and yaw_rate. PX4 treats a set bit as "this field is not a setpoint".
 VELOCITY_TYPE_MASK_YAW_RATE = 0x05C7
+# Position used, velocity, acceleration and yaw ignored, yaw rate used: a hold of a point.
+POSITION_TYPE_MASK_YAW_RATE = 0x05F8
 
 #: MAVLink signing epoch, 2015-01-01T00:00:00Z, in Unix seconds.
 SIGNING_EPOCH_UNIX_S = 1_420_070_400
@@ -403,28 +407,59 @@ def velocity_setpoint(
     non-ignored field into its trajectory setpoint (mavlink_receiver.cpp,
     handle_message_set_position_target_local_ned). ``time_boot_ms`` wraps at 2^32.
     """
-    v = np.asarray(velocity_ned_mps, dtype=np.float64)
+    v = _vec3("velocity_ned_mps", velocity_ned_mps)
+    return _local_ned_target(
+        time_boot_ms, target_system, target_component, VELOCITY_TYPE_MASK_YAW_RATE,
+        (0.0, 0.0, 0.0), v, yaw_rate_radps,
+    )  # fmt: skip
+
+
+def _vec3(name: str, value: Sequence[float]) -> np.ndarray:
+    v = np.asarray(value, dtype=np.float64)
     if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise ValueError(f"velocity_ned_mps must be 3 finite numbers, got {velocity_ned_mps!r}")
+        raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+    return v
+
+
+def _local_ned_target(
+    time_boot_ms, target_system, target_component, type_mask, position, velocity, yaw_rate_radps
+) -> mavlink.MAVLink_message:
+    """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED; fields the mask ignores are 0."""
     r = _finite("yaw_rate_radps", yaw_rate_radps)
     return mavlink.MAVLink_set_position_target_local_ned_message(
         int(time_boot_ms) & 0xFFFFFFFF,
         _uint("target_system", target_system, 255),
         _uint("target_component", target_component, 255),
         mavlink.MAV_FRAME_LOCAL_NED,
-        VELOCITY_TYPE_MASK_YAW_RATE,
-        0.0,
-        0.0,
-        0.0,
-        float(v[0]),
-        float(v[1]),
-        float(v[2]),
+        type_mask,
+        *(float(c) for c in position),
+        *(float(c) for c in velocity),
         0.0,
         0.0,
         0.0,
         0.0,
         r,
     )
+
+
+def position_setpoint(
+    time_boot_ms: int,
+    target_system: int,
+    target_component: int,
+    position_ned_m: Sequence[float],
+    yaw_rate_radps: float = 0.0,
+) -> mavlink.MAVLink_message:
+    """SET_POSITION_TARGET_LOCAL_NED position + yaw-rate setpoint in MAV_FRAME_LOCAL_NED.
+
+    Type mask 0x05F8 (velocity, acceleration and yaw ignored): PX4 v1.16 flies it as
+    v_sp = MPC_XY_P (p_sp - p) with no feed-forward, i.e. it holds the point. Position
+    (north, east, down) in m, yaw rate in rad/s (NED).
+    """
+    p = _vec3("position_ned_m", position_ned_m)
+    return _local_ned_target(
+        time_boot_ms, target_system, target_component, POSITION_TYPE_MASK_YAW_RATE,
+        p, (0.0, 0.0, 0.0), yaw_rate_radps,
+    )  # fmt: skip
 
 
 def set_message_interval(

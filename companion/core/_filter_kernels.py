@@ -113,7 +113,8 @@ O_H_MIN = 20
 O_QUERIES = 21
 O_LEAST_UNSAFE = 22  # 1.0 when no plan passed the commit check (least-unsafe fallback)
 O_RECOVERING = 23  # 1.0 when h(x0) < 0 and plans were judged by the recovery rule
-OUT_DIM = 24
+O_ANCHOR = 24  # (3,) the point the backup holds (position-hold backups; see rollout)
+OUT_DIM = 27
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity.
 C_CANDIDATE = 0
 C_V_B = 1
@@ -535,25 +536,13 @@ def _node_gap2(bounds, node, x, y, z):
 
 
 @njit(cache=True)
-def plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, p, dt_s, n_backup, force0, work, traj):
-    """traj[0] = x0; steps_a steps with cmd_a, steps_b with cmd_b, n_backup with the backup.
+def plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj):
+    """traj[0] = x0; steps_a steps with cmd_a, steps_b with cmd_b, n_backup with the backup
+    (the model's one rollout, ``_model_kernels.rollout``; anchor: see there).
 
     Returns the number of steps taken (traj rows used = that + 1).
     """
-    n = steps_a + steps_b + n_backup
-    for i in range(mk.STATE_DIM):
-        traj[0, i] = x0[i]
-    for k in range(n):
-        nxt = traj[k + 1]
-        for i in range(mk.STATE_DIM):
-            nxt[i] = traj[k, i]
-        if k < steps_a:
-            mk.rk4_step(nxt, cmd_a, p, force0, dt_s, work)
-        elif k < steps_a + steps_b:
-            mk.rk4_step(nxt, cmd_b, p, force0, dt_s, work)
-        else:
-            mk.rk4_step(nxt, mk.BACKUP_CMD, p, force0, dt_s, work)
-    return n
+    return mk.rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj)
 
 
 @njit(cache=True)
@@ -562,13 +551,17 @@ def _speed(traj, k):
 
 
 @njit(cache=True)
-def _tightening(traj, n, dt_s, clear_radius_m, coast_s, ck):
-    """ck[k] = radius + hard margin + dt/2 * vmax_k (+ coast_s * |v_T| at k = n)."""
+def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
+    """ck[k] = radius + hard margin + dt/2 * vmax_k + the estimator tube (+ coast_s * |v_T| at
+    k = n). The tube is tube[0] (the position-error bound rho) + tube[1] (the velocity-bias
+    bound beta) x the velocity-controlled time up to sample k (k_vel steps at most; a position
+    hold regulates the estimate to its point, so the bias stops adding once it begins)."""
     s_prev = _speed(traj, 0)
     s_here = s_prev
     for k in range(n + 1):
         s_next = _speed(traj, k + 1) if k < n else s_here
-        ck[k] = clear_radius_m + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
+        grow = tube[0] + tube[1] * dt_s * min(k, k_vel)
+        ck[k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
         s_prev = s_here
         s_here = s_next
     ck[n] += coast_s * _speed(traj, n)
@@ -576,8 +569,8 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, ck):
 
 @njit(cache=True)
 def trajectory_barrier(
-    traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
-    upper_m, ck, box,
+    traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tube, k_vel,
+    tail_box_m, upper_m, ck, box,
 ):  # fmt: skip
     """h_T^Ω of traj[0..n] (eq. 9, tightened): returns (h_T, h_min, h_b, k_min, queries).
 
@@ -597,7 +590,7 @@ def trajectory_barrier(
         for i in range(6):
             if not math.isfinite(traj[k, i]):
                 return -math.inf, -math.inf, -math.inf, k, 0
-    _tightening(traj, n, dt_s, clear_radius_m, coast_s, ck)
+    _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck)
     best = math.inf  # running minimum of the (lower bounds of) h_k
     k_min = -1
     queries = 0
@@ -701,8 +694,8 @@ def plan_barrier(
     p,
     dt_s,
     n_backup,
-    force0,
-    work,
+    anchor,
+    tube,
     traj,
     tree,
     clear_radius_m,
@@ -715,10 +708,17 @@ def plan_barrier(
     box,
 ):
     """Roll out a plan (cmd_a, cmd_b, then backup) and return its trajectory_barrier tuple."""
-    n = plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, p, dt_s, n_backup, force0, work, traj)
+    n = plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj)
+    # Velocity-controlled steps: all of them under a zero-velocity backup; up to the hold
+    # otherwise (none if a hold is under way and no new candidate follows it).
+    k_vel = n
+    if p[mk.P_BACKUP_HOLD] > 0.5:
+        k_vel = steps_a + steps_b
+        if anchor[3] > 0.5 and steps_b == 0:
+            k_vel = 0
     return trajectory_barrier(
-        traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
-        upper_m, ck, box,
+        traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tube, k_vel,
+        tail_box_m, upper_m, ck, box,
     )  # fmt: skip
 
 
@@ -765,12 +765,12 @@ def filter_core(
     b0,
     push,
     bvec,
-    work,
+    anchor,
+    tube,
     traj,
     ck,
     box,
     cmd,
-    force0,
     out,
 ):
     """One safety-filter step on validated inputs; writes the O_* entries of ``out``.
@@ -791,12 +791,16 @@ def filter_core(
     for i in range(4):
         cmd[i] = 0.0
     h_t, h_min, h_b, _, q0 = plan_barrier(
-        x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup, force0, work, traj,
+        x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup, anchor, tube, traj,
         tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck, box,
     )  # fmt: skip
     out[O_H_T] = h_t
     out[O_H_B] = h_b
     out[O_H_MIN] = h_min
+    # The point a hold sent now would hold: the one under way, or where the backup of the
+    # zero plan begins (after the setpoint still in flight).
+    for i in range(3):
+        out[O_ANCHOR + i] = anchor[i] if anchor[3] > 0.5 else traj[lat_steps, i]
     # Performance filter: v_perf for v_des, v_b for the zero command (DESIGN §3.4).
     # Reach: the widest band any direction can get, that of an approach at the full command.
     v_des_speed = math.sqrt(v_des[0] ** 2 + v_des[1] ** 2 + v_des[2] ** 2)
@@ -859,7 +863,7 @@ def filter_core(
             cmd[i] = v_perf[i]
         cmd[3] = 0.0
         h_r, hm_r, hb_r, _, q = plan_barrier(
-            x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, force0, work, traj,
+            x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
             tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck,
             box,
         )  # fmt: skip
@@ -876,7 +880,7 @@ def filter_core(
                     cmd[i] = v_b[i]
                 cmd[3] = 0.0
                 h_r, hm_r, hb_r, _, q = plan_barrier(
-                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, force0, work,
+                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
                     traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
                     upper_m, ck, box,
                 )  # fmt: skip
@@ -910,7 +914,7 @@ def filter_core(
     c2 = cmd[2]
     c3 = cmd[3]
     h_c, _, _, _, q = plan_barrier(
-        x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, force0, work, traj,
+        x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
         tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck, box,
     )  # fmt: skip
     queries += q
@@ -924,7 +928,7 @@ def filter_core(
                 cmd[i] = v_b[i]
             cmd[3] = 0.0
             h_v2, _, _, _, q = plan_barrier(
-                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, force0, work, traj,
+                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
                 tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m,
                 ck, box,
             )  # fmt: skip
@@ -949,7 +953,7 @@ def filter_core(
                 for i in range(4):
                     cmd[i] = 0.0
                 h_z, _, _, _, q = plan_barrier(
-                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, force0, work,
+                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
                     traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
                     upper_m, ck, box,
                 )  # fmt: skip
@@ -1017,11 +1021,11 @@ def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> dict
         "b0": np.zeros(max_dirs),
         "push": np.zeros(max_dirs),
         "bvec": np.zeros(max_dirs),
-        "work": np.zeros((5, mk.STATE_DIM)),
-        "traj": np.zeros((n_traj_rows, mk.STATE_DIM)),
+        "anchor": np.zeros(4),
+        "tube": np.zeros(2),
+        "traj": np.zeros((n_traj_rows, mk.MODEL_DIM)),
         "ck": np.zeros(n_traj_rows),
         "box": np.zeros(6),
         "cmd": np.zeros(mk.CMD_DIM),
-        "force0": np.zeros(3),
         "out": np.zeros(OUT_DIM),
     }

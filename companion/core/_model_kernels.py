@@ -51,7 +51,23 @@ derived from (13)-(15) so the loop is stable and moves the right way):
 11. The yaw-rate command is limited to max_yaw_rate_radps (PX4's MC_YAWRATE_MAX, 200 deg/s):
     the roll/pitch PD acts on Euler angles, which stops working when the body spins fast
     about z (at ~6 rad/s a 0.5 rad tilt diverges).
-Rotor gyroscopic torques are neglected, as in the paper.
+12. PX4's loop (p[P_LOOP] = 1, the px4-v1.16 preset) replaces the velocity part of (18)-(20)
+    by PX4 v1.16's PositionControl, in the core frame (z-up): velocity PID in acceleration
+    units a = P e + I - D dv_f/dt, e = v_sp - v, with its integral I (state 16:19) and the
+    velocity derivative through PX4's first-order low-pass at MPC_VELD_LP (filtered velocity
+    v_f, state 19:22, dv_f/dt = w_c (v - v_f)); the thrust direction along (a_x, a_y, g)
+    (MPC_ACC_DECOUPLE: vertical demand does not tilt), its tilt limited to max_tilt_rad; the
+    collective thrust m (g + a_z) / cos(tilt), limited to [thr_min, 1] x the airframe's
+    maximum; the attitude target that points the thrust there, flown by (19)-(21)'s PD loops.
+    Anti-windup as PX4: the vertical integral stops while the thrust saturates in the
+    error's direction and stays within +-g; while the tilt limit clips the horizontal
+    demand the integral input is reduced by (2 / P) (a_demanded - a_produced).
+13. Position setpoints (both loops): a setpoint may carry a position p_sp with the velocity as
+    its feed-forward, v_sp = v_ff + K_p (p_sp - p) (PX4's position P, MPC_XY_P / MPC_Z_P),
+    which the backup uses to hold a point (p[P_BACKUP_HOLD] = 1).
+Rotor gyroscopic torques are neglected, as in the paper. The kernels carry MODEL_DIM = 22
+entries: the paper's 16 states, then the PX4 loop's integral and filtered velocity (their
+derivatives are 0 under the paper's cascade).
 
 Hover check for the default airframe: Omega_h = 509 rad/s (4860 rpm), u_hover = 6.45 V.
 """
@@ -60,11 +76,12 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
-STATE_DIM = 16
+STATE_DIM = 16  # the paper's vehicle state
+MODEL_DIM = 22  # + PX4's velocity integral (3, m/s^2) and filtered velocity (3, m/s)
 CMD_DIM = 4
+SETPOINT_DIM = 8  # (vx, vy, vz, yaw rate, px, py, pz, position used 0/1)
 
 # State indices.
 S_POS = 0
@@ -72,6 +89,8 @@ S_VEL = 3
 S_EUL = 6
 S_RATE = 9
 S_MOT = 12
+S_INT = 16  # PX4 velocity integral, m/s^2, world z-up
+S_VF = 19  # PX4's low-passed velocity (derivative filter state), m/s
 
 # Parameter vector indices (see companion.core.params.ModelParams.as_array).
 P_MASS = 0  # kg
@@ -111,8 +130,23 @@ P_INV_KVR = 30  # 1/(K_v R)
 P_INV_JROT = 31  # 1/(kg m^2)
 P_HOVER_OMEGA2 = 32  # (rad/s)^2, m g / (4 k_f)
 P_V_DRAG = 33  # V/(rad/s)^2, K_v R k_t: steady-state voltage per Omega^2
-PARAM_DIM = 34
-PRIMARY_DIM = 25  # entries 0 .. 24 are the independent parameters
+# PX4's loop (deviation 12) and the backup (deviation 13): primary entries.
+P_LOOP = 34  # 0: the paper's cascade (17)-(21); 1: PX4 v1.16's velocity PID
+P_XY_P = 35  # 1/s, MPC_XY_P
+P_Z_P = 36  # 1/s, MPC_Z_P
+P_XY_VP = 37  # 1/s, MPC_XY_VEL_P_ACC
+P_XY_VI = 38  # 1/s^2, MPC_XY_VEL_I_ACC
+P_XY_VD = 39  # -, MPC_XY_VEL_D_ACC
+P_Z_VP = 40  # 1/s, MPC_Z_VEL_P_ACC
+P_Z_VI = 41  # 1/s^2, MPC_Z_VEL_I_ACC
+P_Z_VD = 42  # -, MPC_Z_VEL_D_ACC
+P_VELD_WC = 43  # rad/s, 2 pi MPC_VELD_LP
+P_THR_MIN = 44  # -, MPC_THR_MIN as a fraction of the maximum thrust
+P_BACKUP_HOLD = 45  # 1: the backup holds a position; 0: zero velocity (the paper's)
+# Derived.
+P_T_MAX = 46  # N, four motors' thrust at voltage_max_v (steady state of (16))
+P_TAN_TILT = 47  # tan(max_tilt_rad)
+PARAM_DIM = 48
 
 # Floor of cos(phi) cos(theta) in the hover compensation (about 72.5 deg of combined tilt).
 MIN_TILT_COS = 0.3
@@ -138,6 +172,12 @@ def fill_derived(p):
     p[P_INV_JROT] = 1.0 / p[P_JROT]
     p[P_HOVER_OMEGA2] = p[P_MASS] * p[P_GRAVITY] / (4.0 * p[P_KF])
     p[P_V_DRAG] = p[P_KV_MOTOR] * p[P_RES] * p[P_KT]
+    # Steady motor speed at V_max: V = Omega / K_v + K_v R k_t Omega^2, solved for Omega.
+    b = p[P_INV_KV]
+    a = p[P_V_DRAG]
+    omega_max = (-b + math.sqrt(b * b + 4.0 * a * p[P_VMAX])) / (2.0 * a)
+    p[P_T_MAX] = 4.0 * p[P_KF] * omega_max * omega_max
+    p[P_TAN_TILT] = math.tan(p[P_MAX_TILT])
 
 
 @_inline
@@ -158,26 +198,30 @@ def steady_voltage(p, omega):
     return omega * p[P_INV_KV] + p[P_V_DRAG] * omega * abs(omega)
 
 
-@njit(cache=True, error_model="numpy")
-def _voltages(x, cmd, p):
-    """Velocity + attitude controller, eqs. (17)-(21) with the sign fixes in the module doc."""
-    _, cphi = _sc(x[6])
-    _, cth = _sc(x[7])
-    spsi, cpsi = _sc(x[8])
-    return _voltages_t(x, cmd, p, cphi, cth, cpsi, spsi)
+@_inline
+def _attitude_mix(x, p, phi_des, theta_des, r_cmd, u_z):
+    """(19)-(21)'s attitude PD loops and the mixer (17): four clipped voltages."""
+    u_phi = p[P_K_PHI] * (phi_des - x[6]) - p[P_KD_PHI] * x[9]  # (19)
+    u_theta = p[P_K_THETA] * (theta_des - x[7]) - p[P_KD_THETA] * x[10]  # (20)
+    r_max = p[P_MAX_YAW_RATE]
+    r_des = min(max(r_cmd, -r_max), r_max)  # deviation 11
+    u_psi = p[P_KD_PSI] * (r_des - x[11])  # (21), deviation 3
+    vmin = p[P_VMIN]
+    vmax = p[P_VMAX]
+    # (17) with the roll column of deviation 2; clipped (deviation 7).
+    v1 = min(max(u_z - u_phi - u_theta - u_psi, vmin), vmax)
+    v2 = min(max(u_z - u_phi + u_theta + u_psi, vmin), vmax)
+    v3 = min(max(u_z + u_phi + u_theta - u_psi, vmin), vmax)
+    v4 = min(max(u_z + u_phi - u_theta + u_psi, vmin), vmax)
+    return v1, v2, v3, v4
 
 
 @_inline
-def _voltages_t(x, cmd, p, cphi, cth, cpsi, spsi):
-    """_voltages with the trigonometric functions of the attitude precomputed."""
-    phi = x[6]
-    theta = x[7]
-    wx = x[9]
-    wy = x[10]
-    wz = x[11]
+def _cascade_t(x, vx, vy, vz, r_cmd, p, cphi, cth, cpsi, spsi):
+    """The paper's velocity cascade (18)-(20) with the sign fixes in the module doc."""
     # Velocity error rotated into the heading frame (deviation 4).
-    ex = cmd[0] - x[3]
-    ey = cmd[1] - x[4]
+    ex = vx - x[3]
+    ey = vy - x[4]
     ehx = cpsi * ex + spsi * ey
     ehy = -spsi * ex + cpsi * ey
     # Gain K_v; optionally K_v_near for errors below v_knee (deviation 10).
@@ -200,26 +244,114 @@ def _voltages_t(x, cmd, p, cphi, cth, cpsi, spsi):
     phi_des = -scale * ehy  # (19), deviation 1
     # (18) with u_hover(phi, theta), deviation 6.
     omega_h = hover_motor_speed(p, cphi * cth)
-    u_z = p[P_K_VZ] * (cmd[2] - x[5]) + steady_voltage(p, omega_h)
-    u_phi = p[P_K_PHI] * (phi_des - phi) - p[P_KD_PHI] * wx  # (19)
-    u_theta = p[P_K_THETA] * (theta_des - theta) - p[P_KD_THETA] * wy  # (20)
-    r_max = p[P_MAX_YAW_RATE]
-    r_des = min(max(cmd[3], -r_max), r_max)  # deviation 11
-    u_psi = p[P_KD_PSI] * (r_des - wz)  # (21), deviation 3
-    vmin = p[P_VMIN]
-    vmax = p[P_VMAX]
-    # (17) with the roll column of deviation 2; clipped (deviation 7).
-    v1 = min(max(u_z - u_phi - u_theta - u_psi, vmin), vmax)
-    v2 = min(max(u_z - u_phi + u_theta + u_psi, vmin), vmax)
-    v3 = min(max(u_z + u_phi + u_theta - u_psi, vmin), vmax)
-    v4 = min(max(u_z + u_phi - u_theta + u_psi, vmin), vmax)
-    return v1, v2, v3, v4
+    u_z = p[P_K_VZ] * (vz - x[5]) + steady_voltage(p, omega_h)
+    return _attitude_mix(x, p, phi_des, theta_des, r_cmd, u_z)
+
+
+@_inline
+def _px4_t(x, vx, vy, vz, r_cmd, p, cpsi, spsi):
+    """PX4 v1.16's velocity PID and thrust/attitude target (deviation 12).
+
+    Returns the four voltages, the integral's derivative (3) and the filtered velocity's (3).
+    """
+    g = p[P_GRAVITY]
+    wc = p[P_VELD_WC]
+    dfx = wc * (x[3] - x[19])
+    dfy = wc * (x[4] - x[20])
+    dfz = wc * (x[5] - x[21])
+    ex = vx - x[3]
+    ey = vy - x[4]
+    ez = vz - x[5]
+    kp = p[P_XY_VP]
+    kd = p[P_XY_VD]
+    ax = kp * ex + x[16] - kd * dfx
+    ay = kp * ey + x[17] - kd * dfy
+    az = p[P_Z_VP] * ez + x[18] - p[P_Z_VD] * dfz
+    # Thrust along (a_x, a_y, g), the tilt limited: |a_xy| <= g tan(max_tilt).
+    h2 = ax * ax + ay * ay
+    h_max = g * p[P_TAN_TILT]
+    hx = ax
+    hy = ay
+    if h2 > h_max * h_max:
+        f = h_max / math.sqrt(h2)
+        hx = ax * f
+        hy = ay * f
+    inv_n = 1.0 / math.sqrt(hx * hx + hy * hy + g * g)
+    bx = hx * inv_n
+    by = hy * inv_n
+    bz = g * inv_n
+    t_max = p[P_T_MAX]
+    t_min = p[P_THR_MIN] * t_max
+    thrust = p[P_MASS] * (g + az) / bz
+    sat_z = 0
+    if thrust >= t_max:
+        thrust = t_max
+        sat_z = 1
+    elif thrust <= t_min:
+        thrust = t_min
+        sat_z = -1
+    # Anti-windup: vertical while saturated in the error's direction, horizontal tracking.
+    if (sat_z > 0 and ez > 0.0) or (sat_z < 0 and ez < 0.0):
+        ez = 0.0
+    acc = thrust * p[P_INV_MASS]
+    prod_x = acc * bx
+    prod_y = acc * by
+    if h2 > prod_x * prod_x + prod_y * prod_y:
+        arw = 2.0 / kp
+        ex -= arw * (ax - prod_x)
+        ey -= arw * (ay - prod_y)
+    di_x = p[P_XY_VI] * ex
+    di_y = p[P_XY_VI] * ey
+    di_z = p[P_Z_VI] * ez
+    if (x[18] >= g and di_z > 0.0) or (x[18] <= -g and di_z < 0.0):
+        di_z = 0.0
+    # Attitude that points the thrust (heading frame): R e3 = (s_th c_phi, -s_phi, c_th c_phi).
+    bxh = cpsi * bx + spsi * by
+    byh = -spsi * bx + cpsi * by
+    phi_des = -math.asin(min(1.0, max(-1.0, byh)))
+    theta_des = math.atan2(bxh, bz)
+    omega = math.sqrt(thrust / (4.0 * p[P_KF]))
+    v1, v2, v3, v4 = _attitude_mix(x, p, phi_des, theta_des, r_cmd, steady_voltage(p, omega))
+    return v1, v2, v3, v4, di_x, di_y, di_z, dfx, dfy, dfz
+
+
+@_inline
+def _control_t(x, sp, p, cphi, cth, cpsi, spsi):
+    """The selected loop on setpoint sp: voltages (4), d integral (3), d filtered velocity (3)."""
+    vx = sp[0]
+    vy = sp[1]
+    vz = sp[2]
+    if sp[7] > 0.5:  # position given: PX4's position P (deviation 13)
+        kxy = p[P_XY_P]
+        vx += kxy * (sp[4] - x[0])
+        vy += kxy * (sp[5] - x[1])
+        vz += p[P_Z_P] * (sp[6] - x[2])
+    if p[P_LOOP] > 0.5:
+        return _px4_t(x, vx, vy, vz, sp[3], p, cpsi, spsi)
+    v1, v2, v3, v4 = _cascade_t(x, vx, vy, vz, sp[3], p, cphi, cth, cpsi, spsi)
+    return v1, v2, v3, v4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+
+
+@_inline
+def _sp_from(cmd):
+    """A velocity command (4,) as a setpoint tuple (no position)."""
+    return (cmd[0], cmd[1], cmd[2], cmd[3], 0.0, 0.0, 0.0, 0.0)
+
+
+@njit(cache=True, error_model="numpy")
+def _voltages(x, sp, p):
+    _, cphi = _sc(x[6])
+    _, cth = _sc(x[7])
+    spsi, cpsi = _sc(x[8])
+    c = _control_t(x, sp, p, cphi, cth, cpsi, spsi)
+    return c[0], c[1], c[2], c[3]
 
 
 @njit(cache=True, error_model="numpy")
 def controller_voltages(x, cmd, p, volts_out):
-    """Write the four clipped motor voltages (V) of eqs. (17)-(21) into volts_out (4,)."""
-    v1, v2, v3, v4 = _voltages(x, cmd, p)
+    """Write the four clipped motor voltages (V) of the loop for velocity command cmd (4,) in
+    state x (MODEL_DIM,) into volts_out (4,)."""
+    v1, v2, v3, v4 = _voltages(x, _sp_from(cmd), p)
     volts_out[0] = v1
     volts_out[1] = v2
     volts_out[2] = v3
@@ -310,33 +442,51 @@ def _plant_t(x, v1, v2, v3, v4, p, fx, fy, fz, sphi, cphi, sth, cth, spsi, cpsi)
 
 @_inline
 def _load(x):
-    """The state array x (16,) as a 16-tuple."""
+    """The state array x (MODEL_DIM,) as a MODEL_DIM-tuple."""
     return (
-        x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7],
-        x[8], x[9], x[10], x[11], x[12], x[13], x[14], x[15],
+        x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], x[9], x[10],
+        x[11], x[12], x[13], x[14], x[15], x[16], x[17], x[18], x[19], x[20], x[21],
     )  # fmt: skip
 
 
 @_inline
 def _store(t, out):
-    for i in range(STATE_DIM):
+    for i in range(len(t)):
         out[i] = t[i]
 
 
 @_inline
 def _axpy(x, k, h):
-    """x + h k for 16-tuples."""
+    """x + h k for MODEL_DIM-tuples."""
     return (
-        x[0] + h * k[0], x[1] + h * k[1], x[2] + h * k[2], x[3] + h * k[3],
-        x[4] + h * k[4], x[5] + h * k[5], x[6] + h * k[6], x[7] + h * k[7],
-        x[8] + h * k[8], x[9] + h * k[9], x[10] + h * k[10], x[11] + h * k[11],
-        x[12] + h * k[12], x[13] + h * k[13], x[14] + h * k[14], x[15] + h * k[15],
-    )  # fmt: skip
+        x[0] + h * k[0],
+        x[1] + h * k[1],
+        x[2] + h * k[2],
+        x[3] + h * k[3],
+        x[4] + h * k[4],
+        x[5] + h * k[5],
+        x[6] + h * k[6],
+        x[7] + h * k[7],
+        x[8] + h * k[8],
+        x[9] + h * k[9],
+        x[10] + h * k[10],
+        x[11] + h * k[11],
+        x[12] + h * k[12],
+        x[13] + h * k[13],
+        x[14] + h * k[14],
+        x[15] + h * k[15],
+        x[16] + h * k[16],
+        x[17] + h * k[17],
+        x[18] + h * k[18],
+        x[19] + h * k[19],
+        x[20] + h * k[20],
+        x[21] + h * k[21],
+    )
 
 
 @_inline
 def _rk4_sum(x, a, b, c, d, h):
-    """x + h (a + 2 b + 2 c + d) for 16-tuples."""
+    """x + h (a + 2 b + 2 c + d) for MODEL_DIM-tuples."""
     return (
         x[0] + h * (a[0] + 2.0 * b[0] + 2.0 * c[0] + d[0]),
         x[1] + h * (a[1] + 2.0 * b[1] + 2.0 * c[1] + d[1]),
@@ -354,6 +504,12 @@ def _rk4_sum(x, a, b, c, d, h):
         x[13] + h * (a[13] + 2.0 * b[13] + 2.0 * c[13] + d[13]),
         x[14] + h * (a[14] + 2.0 * b[14] + 2.0 * c[14] + d[14]),
         x[15] + h * (a[15] + 2.0 * b[15] + 2.0 * c[15] + d[15]),
+        x[16] + h * (a[16] + 2.0 * b[16] + 2.0 * c[16] + d[16]),
+        x[17] + h * (a[17] + 2.0 * b[17] + 2.0 * c[17] + d[17]),
+        x[18] + h * (a[18] + 2.0 * b[18] + 2.0 * c[18] + d[18]),
+        x[19] + h * (a[19] + 2.0 * b[19] + 2.0 * c[19] + d[19]),
+        x[20] + h * (a[20] + 2.0 * b[20] + 2.0 * c[20] + d[20]),
+        x[21] + h * (a[21] + 2.0 * b[21] + 2.0 * c[21] + d[21]),
     )
 
 
@@ -364,18 +520,22 @@ def plant_derivative(x, volts, p, force_w, out):
 
 
 @_inline
-def _closed_t(x, cmd, p, fx, fy, fz):
-    """Closed-loop derivative as a 16-tuple; the attitude's sin/cos computed once."""
+def _closed_t(x, sp, p, fx, fy, fz):
+    """Closed-loop derivative as a MODEL_DIM-tuple; the attitude's sin/cos computed once."""
     sphi, cphi = _sc(x[6])
     sth, cth = _sc(x[7])
     spsi, cpsi = _sc(x[8])
-    return _closed_tt(x, cmd, p, fx, fy, fz, sphi, cphi, sth, cth, spsi, cpsi)
+    return _closed_tt(x, sp, p, fx, fy, fz, sphi, cphi, sth, cth, spsi, cpsi)
 
 
 @_inline
-def _closed_tt(x, cmd, p, fx, fy, fz, sphi, cphi, sth, cth, spsi, cpsi):
-    v1, v2, v3, v4 = _voltages_t(x, cmd, p, cphi, cth, cpsi, spsi)
-    return _plant_t(x, v1, v2, v3, v4, p, fx, fy, fz, sphi, cphi, sth, cth, spsi, cpsi)
+def _closed_tt(x, sp, p, fx, fy, fz, sphi, cphi, sth, cth, spsi, cpsi):
+    c = _control_t(x, sp, p, cphi, cth, cpsi, spsi)
+    d = _plant_t(x, c[0], c[1], c[2], c[3], p, fx, fy, fz, sphi, cphi, sth, cth, spsi, cpsi)
+    return (
+        d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], d[10], d[11],
+        d[12], d[13], d[14], d[15], c[4], c[5], c[6], c[7], c[8], c[9],
+    )  # fmt: skip
 
 
 _I2, _I6, _I12, _I20, _I30, _I42, _I56, _I72 = (
@@ -408,17 +568,19 @@ def _sc_shift(s, c, d):
 
 
 @njit(cache=True, error_model="numpy")
-def derivative(x, cmd, p, force_w, out):
-    """Closed-loop derivative dx/dt of the 16-state model under velocity command cmd (4,).
+def derivative(x, sp, p, force_w, out):
+    """Closed-loop derivative dx/dt (MODEL_DIM,) of the model under setpoint sp
+    (SETPOINT_DIM,: velocity, yaw rate, position, position used).
 
     force_w (3,) is an external force on the centre of mass in newtons, world frame.
     """
-    _store(_closed_t(x, cmd, p, force_w[0], force_w[1], force_w[2]), out)
+    t = (sp[0], sp[1], sp[2], sp[3], sp[4], sp[5], sp[6], sp[7])
+    _store(_closed_t(x, t, p, force_w[0], force_w[1], force_w[2]), out)
 
 
 @_inline
-def _rk4_t(x, cmd, p, fx, fy, fz, dt_s):
-    """One classic RK4 step on a 16-tuple state; returns the new 16-tuple.
+def _rk4_t(x, spt, p, fx, fy, fz, dt_s):
+    """One classic RK4 step on a MODEL_DIM-tuple state under setpoint tuple sp.
 
     The stages' sin/cos come from the step start's by the angle-addition formula
     (_sc_shift), so a step costs three libm sin/cos pairs instead of twelve.
@@ -427,52 +589,72 @@ def _rk4_t(x, cmd, p, fx, fy, fz, dt_s):
     sf, cf = _sc(x[6])
     st, ct = _sc(x[7])
     sp, cp = _sc(x[8])
-    k1 = _closed_tt(x, cmd, p, fx, fy, fz, sf, cf, st, ct, sp, cp)
+    k1 = _closed_tt(x, spt, p, fx, fy, fz, sf, cf, st, ct, sp, cp)
     sf2, cf2 = _sc_shift(sf, cf, h * k1[6])
     st2, ct2 = _sc_shift(st, ct, h * k1[7])
     sp2, cp2 = _sc_shift(sp, cp, h * k1[8])
-    k2 = _closed_tt(_axpy(x, k1, h), cmd, p, fx, fy, fz, sf2, cf2, st2, ct2, sp2, cp2)
+    k2 = _closed_tt(_axpy(x, k1, h), spt, p, fx, fy, fz, sf2, cf2, st2, ct2, sp2, cp2)
     sf3, cf3 = _sc_shift(sf, cf, h * k2[6])
     st3, ct3 = _sc_shift(st, ct, h * k2[7])
     sp3, cp3 = _sc_shift(sp, cp, h * k2[8])
-    k3 = _closed_tt(_axpy(x, k2, h), cmd, p, fx, fy, fz, sf3, cf3, st3, ct3, sp3, cp3)
+    k3 = _closed_tt(_axpy(x, k2, h), spt, p, fx, fy, fz, sf3, cf3, st3, ct3, sp3, cp3)
     sf4, cf4 = _sc_shift(sf, cf, dt_s * k3[6])
     st4, ct4 = _sc_shift(st, ct, dt_s * k3[7])
     sp4, cp4 = _sc_shift(sp, cp, dt_s * k3[8])
-    k4 = _closed_tt(_axpy(x, k3, dt_s), cmd, p, fx, fy, fz, sf4, cf4, st4, ct4, sp4, cp4)
+    k4 = _closed_tt(_axpy(x, k3, dt_s), spt, p, fx, fy, fz, sf4, cf4, st4, ct4, sp4, cp4)
     return _rk4_sum(x, k1, k2, k3, k4, _SIXTH * dt_s)
 
 
 @njit(cache=True, error_model="numpy")
-def rk4_step(x, cmd, p, force_w, dt_s, work):
-    """One classic RK4 step of the closed loop, x (16,) updated in place.
-
-    work (5, 16) is caller-owned scratch kept in the signature for stability; the stages
-    currently live in registers and work is left untouched.
-    """
-    _store(_rk4_t(_load(x), cmd, p, force_w[0], force_w[1], force_w[2], dt_s), x)
-
-
-# The backup command: zero velocity, zero yaw rate (a read-only global, a constant to numba).
-BACKUP_CMD = np.zeros(CMD_DIM)
-BACKUP_CMD.setflags(write=False)
+def rk4_step(x, sp, p, force_w, dt_s):
+    """One classic RK4 step of the closed loop under setpoint sp (SETPOINT_DIM,); x
+    (MODEL_DIM,) updated in place."""
+    t = (sp[0], sp[1], sp[2], sp[3], sp[4], sp[5], sp[6], sp[7])
+    _store(_rk4_t(_load(x), t, p, force_w[0], force_w[1], force_w[2], dt_s), x)
 
 
 @njit(cache=True, error_model="numpy")
-def rollout(x0, cmd_hold, hold_steps, p, dt_s, n_steps, work, traj):
-    """Backup-flow rollout: traj[0] = x0, then n_steps RK4 steps with zero external force.
+def rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj):
+    """Backup-flow rollout of a plan; the one rollout of the model (the filter's plans, the
+    model's stopping distances and the fits all use it). Returns the number of steps n.
 
-    Steps k < hold_steps use cmd_hold; later steps the backup command (zero velocity, zero
-    yaw rate). traj has shape (n_steps + 1, 16); work is (5, 16) scratch (see rk4_step).
-    A state outside the model's domain (|theta| -> pi/2, absurd speeds) may produce
-    non-finite rows: callers must treat a non-finite trajectory as unsafe.
+    traj[0] = x0 (MODEL_DIM,); then steps_a RK4 steps under velocity command cmd_a (4,),
+    steps_b under cmd_b (4,), then n_backup steps of the backup, all with zero external force.
+    The backup is zero velocity and yaw rate, or, with p[P_BACKUP_HOLD] = 1, a hold of the
+    position where it begins. anchor (4,) says whether a hold is already under way (anchor[3]
+    > 0.5, with p[P_BACKUP_HOLD] = 1): then the first segment (the setpoint still in flight)
+    is that hold of anchor[0:3] instead of cmd_a, and a plan with steps_b = 0 (no new
+    candidate) continues it. traj has >= n + 1 rows of MODEL_DIM. A state outside the
+    model's domain (|theta| -> pi/2, absurd speeds) may produce non-finite rows: callers must
+    treat a non-finite trajectory as unsafe.
     """
     s = _load(x0)
     _store(s, traj[0])
-    hold = (cmd_hold[0], cmd_hold[1], cmd_hold[2], cmd_hold[3])
-    backup = (0.0, 0.0, 0.0, 0.0)
-    for k in range(n_steps):
-        # One inlined copy of the step: select the command, not the code path.
-        cmd = hold if k < hold_steps else backup
-        s = _rk4_t(s, cmd, p, 0.0, 0.0, 0.0, dt_s)
+    hold = p[P_BACKUP_HOLD] > 0.5
+    active = hold and anchor[3] > 0.5
+    held = (0.0, 0.0, 0.0, 0.0, anchor[0], anchor[1], anchor[2], 1.0)
+    sp_a = (cmd_a[0], cmd_a[1], cmd_a[2], cmd_a[3], 0.0, 0.0, 0.0, 0.0)
+    if active:
+        sp_a = held
+    sp_b = (cmd_b[0], cmd_b[1], cmd_b[2], cmd_b[3], 0.0, 0.0, 0.0, 0.0)
+    backup = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    k_b = steps_a + steps_b
+    n = k_b + n_backup
+    if hold and k_b == 0:
+        backup = held if active else (0.0, 0.0, 0.0, 0.0, s[0], s[1], s[2], 1.0)
+    for k in range(n):
+        # One inlined copy of the step: select the setpoint, not the code path.
+        if k < steps_a:
+            sp = sp_a
+        elif k < k_b:
+            sp = sp_b
+        else:
+            sp = backup
+        s = _rk4_t(s, sp, p, 0.0, 0.0, 0.0, dt_s)
         _store(s, traj[k + 1])
+        if hold and k + 1 == k_b:
+            if active and steps_b == 0:
+                backup = held
+            else:
+                backup = (0.0, 0.0, 0.0, 0.0, s[0], s[1], s[2], 1.0)
+    return n

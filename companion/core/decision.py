@@ -214,6 +214,10 @@ class Decision:
             the order v_perf ("candidate"), v_b, zero; least_unsafe if none passed it.
         margin_inflation_m: extra margin applied for a stale-ish cloud.
         command_clamped: the command's speed or yaw rate was clamped.
+        hold_position_m: (3,) core frame, or None. When set, the setpoint to send is a hold
+            of this point (a position setpoint, v_safe its velocity feed-forward, zero): the
+            backup of a model whose backup is "position_hold" (PX4 does not stop on a
+            zero-velocity setpoint; see params.PX4_V116).
     """
 
     now_s: float
@@ -236,6 +240,7 @@ class Decision:
     command_clamped: bool = False
     least_unsafe: bool = False
     recovering: bool = False
+    hold_position_m: np.ndarray | None = None
 
     @property
     def intervening(self) -> bool:
@@ -266,12 +271,20 @@ class Decision:
         nearest_point: np.ndarray | None = None,
         nearest_distance_m: float = math.inf,
         h_now_m: float = -math.inf,
+        hold_position_m: object | None = None,
     ) -> Decision:
-        """A zero-velocity decision (the backup policy's command) for a fail-safe ``reason``.
+        """The backup policy's command for a fail-safe ``reason``: zero velocity, or a hold
+        of ``hold_position_m`` (core frame) when given (finite, else zero velocity).
 
-        Use ``Reason.DEADLINE_MISSED`` when the daemon's step did not finish in time.
-        Non-finite ``v_des`` is recorded as zeros (a record must stay finite).
+        Use ``Reason.DEADLINE_MISSED`` when the daemon's step did not finish in time
+        (``SafetyFilter.backup_decision`` picks the hold). Non-finite ``v_des`` is recorded
+        as zeros (a record must stay finite).
         """
+        hold = None
+        if hold_position_m is not None:
+            hp = np.array(hold_position_m, dtype=np.float64).reshape(-1)
+            if hp.shape == (3,) and np.all(np.isfinite(hp)):
+                hold = _ro(hp)
         vd = np.array(v_des, dtype=np.float64).reshape(-1)
         if vd.shape != (3,) or not np.all(np.isfinite(vd)):
             vd = np.zeros(3)
@@ -294,6 +307,7 @@ class Decision:
             nearest_distance_m=float(nearest_distance_m),
             reason=reason,
             commit="none",
+            hold_position_m=hold,
         )
 
     def to_record(self) -> dict:
@@ -327,6 +341,8 @@ class Decision:
             rec["infl"] = r(self.margin_inflation_m)
         if self.command_clamped:
             rec["clamped"] = True
+        if self.hold_position_m is not None:
+            rec["hold"] = rv(self.hold_position_m)
         if self.least_unsafe:
             rec["least_unsafe"] = True
         if self.recovering:

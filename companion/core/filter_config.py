@@ -61,7 +61,29 @@ FIELD_SPECS: dict[str, FieldSpec] = {
         0.01, 100.0, "h_b = (stop_speed - |v_T|) * this: metres, comparable to h"
     ),
     "stop_coast_time_s": FieldSpec(
-        0.0, 30.0, "the last sample's h is lowered by |v_T| * this (residual travel after T)"
+        0.0,
+        30.0,
+        "the last sample's h is lowered by |v_T| * this (residual travel after T); None = the "
+        "model preset's",
+    ),
+    "commit_hold_s": FieldSpec(
+        0.0,
+        2.0,
+        "a committed candidate is checked held this long (at least one command period): the "
+        "longest a setpoint can stay in force at the autopilot (measured gaps 25-164 ms)",
+    ),
+    "estimate_position_error_m": FieldSpec(
+        0.0,
+        5.0,
+        "rho: bound on the change of the position estimate's error between a cloud point's "
+        "scan and a predicted sample (the cloud lives in the estimate frame); grows every "
+        "predicted position",
+    ),
+    "estimate_velocity_bias_mps": FieldSpec(
+        0.0,
+        5.0,
+        "beta: bound on the velocity estimate's bias; grows the predicted positions by beta x "
+        "the velocity-controlled time (a position hold stops the growth)",
     ),
     "tail_box_m": FieldSpec(
         0.0, 0.05, "backup samples at the end that fit a box this big are bounded together"
@@ -135,8 +157,11 @@ class FilterConfig:
     link_latency_s: float = 0.01
     stop_speed_mps: float = 0.3
     stop_barrier_time_s: float = 10.0
-    # >= the px4 preset's creep time constant 1 / (g K_v_near) ~ 4.9 s (see params.PX4).
-    stop_coast_time_s: float = 5.0
+    # None: the preset's (params.ModelParams.stop_coast_time_s: 5 s for the creeping px4).
+    stop_coast_time_s: float | None = None
+    commit_hold_s: float = 0.2
+    estimate_position_error_m: float = 0.0
+    estimate_velocity_bias_mps: float = 0.0
     tail_box_m: float = 0.0
     max_speed_mps: float = 5.0
     max_yaw_rate_radps: float = 2.0
@@ -163,7 +188,7 @@ class FilterConfig:
             if f.name == "model_preset":
                 continue
             value = getattr(self, f.name)
-            if f.name == "horizon_s" and value is None:
+            if f.name in _OPTIONAL and value is None:
                 continue
             spec = FIELD_SPECS[f.name]
             _check_range(f.name, value, spec)
@@ -215,7 +240,7 @@ class FilterConfig:
                     raise ValueError(f"model_preset = {value!r} must be a preset name")
                 kwargs[key] = value
                 continue
-            if key == "horizon_s" and value is None:
+            if key in _OPTIONAL and value is None:
                 kwargs[key] = None
                 continue
             spec = FIELD_SPECS[key]
@@ -249,6 +274,16 @@ class FilterConfig:
             name = self.model_preset if self.model_preset is not None else _params.DEFAULT_PRESET
             model_params = _params.get_preset(name)
         return float(model_params.recommended_horizon_s)  # type: ignore[attr-defined]
+
+    def resolved_coast_time_s(self, model_params: object) -> float:
+        """``stop_coast_time_s``, or the model's (``ModelParams.stop_coast_time_s``)."""
+        if self.stop_coast_time_s is not None:
+            return float(self.stop_coast_time_s)
+        return float(model_params.stop_coast_time_s)  # type: ignore[attr-defined]
+
+
+# Keys whose None means "the model preset's value".
+_OPTIONAL = ("horizon_s", "stop_coast_time_s")
 
 
 def _check_range(key: str, value: object, spec: FieldSpec) -> None:

@@ -5,7 +5,9 @@ dtypes and finiteness and raises ``ValueError`` on bad input. State and command 
 the DESIGN's shared conventions (core world frame z-up, body FLU):
 
 - state (16,): [0:3] position m, [3:6] velocity m/s, [6:9] phi, theta, psi rad,
-  [9:12] body rates rad/s, [12:16] motor speeds rad/s;
+  [9:12] body rates rad/s, [12:16] motor speeds rad/s; the kernels' state (22,) adds PX4's
+  velocity integral [16:19] m/s^2 and its low-passed velocity [19:22] m/s (used by the px4
+  loop only); methods accept either and answer in the same length;
 - command (4,): [0:3] desired world-frame velocity m/s, [3] desired yaw rate rad/s.
 """
 
@@ -19,6 +21,7 @@ from companion.core import _model_kernels as mk
 from companion.core.params import ModelParams
 
 STATE_DIM = mk.STATE_DIM
+MODEL_DIM = mk.MODEL_DIM
 CMD_DIM = mk.CMD_DIM
 
 # Speed below which the vehicle counts as stopped (stopping_time_s / stopping_distance_m).
@@ -61,7 +64,6 @@ class PredictionModel:
         self.params = params.validate()
         self._p = params.as_array()
         self._p.setflags(write=False)
-        self._work = np.zeros((5, STATE_DIM))
 
     @property
     def param_vector(self) -> np.ndarray:
@@ -108,19 +110,44 @@ class PredictionModel:
         return x
 
     def _check_state(self, x) -> np.ndarray:
-        arr = _vector("x", x, STATE_DIM)
+        """x as a MODEL_DIM state: a 16-state gets a zero integral and the filtered velocity
+        at the velocity (no derivative yet)."""
+        try:
+            n = np.asarray(x, dtype=np.float64).reshape(-1).shape[0]
+        except (TypeError, ValueError):
+            n = STATE_DIM
+        arr = _vector("x", x, MODEL_DIM if n == MODEL_DIM else STATE_DIM)
         if abs(arr[7]) >= 0.5 * math.pi - 1e-3:
             raise ValueError(f"x pitch {arr[7]} too close to +-pi/2 (T(xi) singular)")
-        return arr
+        if arr.shape[0] == MODEL_DIM:
+            return arr
+        full = np.zeros(MODEL_DIM)
+        full[:STATE_DIM] = arr
+        full[mk.S_VF : mk.S_VF + 3] = arr[3:6]
+        return full
+
+    def model_state(self, x, integral_mps2=None) -> np.ndarray:
+        """The kernels' MODEL_DIM state for a 16-state x and the loop's integral (m/s^2)."""
+        full = self._check_state(x).copy()
+        if integral_mps2 is not None:
+            full[mk.S_INT : mk.S_INT + 3] = _vector("integral_mps2", integral_mps2, 3)
+        return full
+
+    @staticmethod
+    def _setpoint(cmd) -> np.ndarray:
+        c = _vector("cmd", cmd, CMD_DIM)
+        sp = np.zeros(mk.SETPOINT_DIM)
+        sp[0:4] = c
+        return sp
 
     def derivative(self, x, cmd, force_w=None) -> np.ndarray:
-        """dx/dt of the closed loop (eqs. (13)-(21))."""
+        """dx/dt of the closed loop (eqs. (13)-(21)); the same length as x (16 or 22)."""
+        n = np.asarray(x).reshape(-1).shape[0]
         xs = self._check_state(x)
-        c = _vector("cmd", cmd, CMD_DIM)
         f = np.zeros(3) if force_w is None else _vector("force_w", force_w, 3)
-        out = np.empty(STATE_DIM)
-        mk.derivative(xs, c, self._p, f, out)
-        return out
+        out = np.empty(MODEL_DIM)
+        mk.derivative(xs, self._setpoint(cmd), self._p, f, out)
+        return out[:n].copy() if n == STATE_DIM else out
 
     def voltages(self, x, cmd) -> np.ndarray:
         """The clipped motor voltages (4,) the controller applies in state x."""
@@ -131,13 +158,14 @@ class PredictionModel:
         return out
 
     def step(self, x, cmd, dt_s: float, force_w=None) -> np.ndarray:
-        """One RK4 step of dt_s seconds; returns the new state (input untouched)."""
+        """One RK4 step of dt_s seconds; returns the new state (input untouched), the same
+        length as x."""
+        n = np.asarray(x).reshape(-1).shape[0]
         xs = self._check_state(x).copy()
-        c = _vector("cmd", cmd, CMD_DIM)
         dt = _scalar("dt_s", dt_s, 1e-6, self.MAX_DT_S)
         f = np.zeros(3) if force_w is None else _vector("force_w", force_w, 3)
-        mk.rk4_step(xs, c, self._p, f, dt, self._work)
-        return xs
+        mk.rk4_step(xs, self._setpoint(cmd), self._p, f, dt)
+        return xs[:n].copy() if n == STATE_DIM else xs
 
     def _n_steps(self, name: str, duration_s: float, dt_s: float) -> int:
         n = int(round(duration_s / dt_s))
@@ -147,11 +175,16 @@ class PredictionModel:
             )
         return n
 
-    def rollout(self, x0, cmd_hold, hold_s: float, horizon_s: float, dt_s: float) -> np.ndarray:
-        """Hold cmd_hold for hold_s, then the backup (zero velocity and yaw rate) until horizon_s.
+    def rollout(
+        self, x0, cmd_hold, hold_s: float, horizon_s: float, dt_s: float, anchor_m=None
+    ) -> np.ndarray:
+        """Hold cmd_hold for hold_s, then the preset's backup until horizon_s.
 
-        Returns traj (n + 1, 16) with n = round(horizon_s / dt_s); traj[k] is at k * dt_s.
+        The backup is zero velocity and yaw rate, or (``backup = "position_hold"``) a hold of
+        ``anchor_m`` (default: the position where the backup begins). Returns traj
+        (n + 1, len(x0)) with n = round(horizon_s / dt_s); traj[k] is at k * dt_s.
         """
+        n_cols = np.asarray(x0).reshape(-1).shape[0]
         xs = self._check_state(x0)
         c = _vector("cmd_hold", cmd_hold, CMD_DIM)
         dt = _scalar("dt_s", dt_s, 1e-6, self.MAX_DT_S)
@@ -159,12 +192,16 @@ class PredictionModel:
         hold = _scalar("hold_s", hold_s, 0.0, 1e5)
         n = self._n_steps("horizon_s", horizon, dt)
         hold_steps = min(n, int(round(hold / dt)))
-        traj = np.empty((n + 1, STATE_DIM))
-        mk.rollout(xs, c, hold_steps, self._p, dt, n, self._work, traj)
-        return traj
+        anchor = np.zeros(4)
+        if anchor_m is not None:
+            anchor[0:3] = _vector("anchor_m", anchor_m, 3)
+            anchor[3] = 1.0
+        traj = np.empty((n + 1, MODEL_DIM))
+        mk.rollout(xs, c, hold_steps, c, 0, anchor, self._p, dt, n - hold_steps, traj)
+        return traj[:, :n_cols].copy() if n_cols == STATE_DIM else traj
 
     def simulate(self, x0, cmd, duration_s: float, dt_s: float) -> np.ndarray:
-        """Constant command cmd for duration_s; traj (n + 1, 16)."""
+        """Constant command cmd for duration_s; traj (n + 1, len(x0))."""
         return self.rollout(x0, cmd, duration_s, duration_s, dt_s)
 
     def _brake(self, speed_mps: float, dt_s: float, horizon_s: float):
@@ -192,9 +229,11 @@ class PredictionModel:
     def stopping_distance_m(
         self, speed_mps: float, dt_s: float = 0.01, horizon_s: float = 20.0
     ) -> float:
-        """Distance (m) from the start to where the speed stays below 0.1 m/s under the
-        backup; math.inf if the model does not settle within horizon_s."""
+        """The backup's farthest distance (m) from the start, up to where the speed stays below
+        0.1 m/s; math.inf if the model does not settle within horizon_s."""
         traj, k = self._brake(speed_mps, dt_s, horizon_s)
         if k is None:
             return math.inf
-        return float(np.linalg.norm(traj[k, 0:3] - traj[0, 0:3]))
+        # The farthest point from the start: a position-hold backup overshoots its anchor and
+        # comes back, so the settled point is not the stopping distance.
+        return float(np.max(np.linalg.norm(traj[: k + 1, 0:3] - traj[0, 0:3], axis=1)))

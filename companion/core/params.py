@@ -154,6 +154,30 @@ class VelocityControllerGains:
 
 
 @dataclass(frozen=True)
+class Px4LoopGains:
+    """PX4 v1.16's position and velocity loops (mc_pos_control), as the model flies them.
+
+    Defaults are PX4 v1.16's parameter defaults (docs.px4.io parameter reference); the names
+    are PX4's. Used when ``ModelParams.loop == "px4"`` (deviation 12 in _model_kernels).
+    """
+
+    MPC_XY_P: float = _f("1/s", 0.0, 2.0, "PX4 default; horizontal position P", default=0.95)
+    MPC_Z_P: float = _f("1/s", 0.1, 1.5, "PX4 default; vertical position P", default=1.0)
+    MPC_XY_VEL_P_ACC: float = _f("1/s", 1.2, 5.0, "PX4 default; velocity P", default=1.8)
+    MPC_XY_VEL_I_ACC: float = _f("1/s^2", 0.0, 60.0, "PX4 default; velocity I", default=0.4)
+    MPC_XY_VEL_D_ACC: float = _f("-", 0.0, 2.0, "PX4 default; velocity D", default=0.2)
+    MPC_Z_VEL_P_ACC: float = _f("1/s", 2.0, 15.0, "PX4 default; vertical P", default=4.0)
+    MPC_Z_VEL_I_ACC: float = _f("1/s^2", 0.2, 3.0, "PX4 default; vertical I", default=2.0)
+    MPC_Z_VEL_D_ACC: float = _f("-", 0.0, 2.0, "PX4 default; vertical D", default=0.0)
+    MPC_VELD_LP: float = _f("Hz", 0.1, 10.0, "PX4 default; derivative low-pass", default=5.0)
+    MPC_THR_MIN: float = _f("-", 0.0, 1.0, "PX4 default; min collective thrust", default=0.12)
+
+
+LOOPS = ("cascade", "px4")
+BACKUPS = ("zero_velocity", "position_hold")
+
+
+@dataclass(frozen=True)
 class ModelParams:
     """A complete prediction model: airframe + controller + gravity.
 
@@ -164,19 +188,34 @@ class ModelParams:
     name: str
     airframe: Airframe = field(default_factory=Airframe)
     gains: VelocityControllerGains = field(default_factory=VelocityControllerGains)
+    # "cascade": the paper's (17)-(21); "px4": PX4 v1.16's velocity PID (px4_loop), with the
+    # attitude PD of (19)-(21) in gains.
+    loop: str = "cascade"
+    px4_loop: Px4LoopGains = field(default_factory=Px4LoopGains)
+    # What the safety filter sends to stop: "zero_velocity" (the paper's backup) or
+    # "position_hold" (a position setpoint at the point where the backup begins).
+    backup: str = "zero_velocity"
     gravity_mps2: float = _f("m/s^2", 9.0, 10.5, "standard gravity 9.80665", default=9.81)
     recommended_horizon_s: float = _f(
         "s", 0.1, 30.0, "stopping time from 5 m/s plus margin", default=2.0
+    )
+    stop_coast_time_s: float = _f(
+        "s", 0.0, 30.0, "residual travel after T per m/s of |v_T| (a creeping loop)", default=0.0
     )
 
     def validate(self) -> ModelParams:
         """Check every field against its range; return self. Raises ValueError."""
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"ModelParams.name must be a non-empty string, got {self.name!r}")
+        if self.loop not in LOOPS:
+            raise ValueError(f"loop = {self.loop!r}; accepted: {', '.join(LOOPS)}")
+        if self.backup not in BACKUPS:
+            raise ValueError(f"backup = {self.backup!r}; accepted: {', '.join(BACKUPS)}")
         for obj, prefix in (
             (self, ""),
             (self.airframe, "airframe."),
             (self.gains, "gains."),
+            (self.px4_loop, "px4_loop."),
         ):
             for f in dataclasses.fields(obj):
                 if "range" not in f.metadata:
@@ -228,6 +267,19 @@ class ModelParams:
         p[mk.P_K_V_NEAR] = g.K_v_near
         p[mk.P_V_KNEE] = g.v_knee_mps
         p[mk.P_MAX_YAW_RATE] = g.max_yaw_rate_radps
+        lp = self.px4_loop
+        p[mk.P_LOOP] = 1.0 if self.loop == "px4" else 0.0
+        p[mk.P_XY_P] = lp.MPC_XY_P
+        p[mk.P_Z_P] = lp.MPC_Z_P
+        p[mk.P_XY_VP] = lp.MPC_XY_VEL_P_ACC
+        p[mk.P_XY_VI] = lp.MPC_XY_VEL_I_ACC
+        p[mk.P_XY_VD] = lp.MPC_XY_VEL_D_ACC
+        p[mk.P_Z_VP] = lp.MPC_Z_VEL_P_ACC
+        p[mk.P_Z_VI] = lp.MPC_Z_VEL_I_ACC
+        p[mk.P_Z_VD] = lp.MPC_Z_VEL_D_ACC
+        p[mk.P_VELD_WC] = 2.0 * math.pi * lp.MPC_VELD_LP
+        p[mk.P_THR_MIN] = lp.MPC_THR_MIN
+        p[mk.P_BACKUP_HOLD] = 1.0 if self.backup == "position_hold" else 0.0
         mk.fill_derived(p)
         return p
 
@@ -255,7 +307,11 @@ def _check(name: str, value, meta) -> None:
 def describe(params: ModelParams) -> str:
     """A table of every field: name, value, unit, range, source."""
     lines = [f"preset {params.name}"]
-    for obj, prefix in ((params, ""), (params.airframe, "airframe."), (params.gains, "gains.")):
+    groups = ((params, ""), (params.airframe, "airframe."), (params.gains, "gains."))
+    if params.loop == "px4":
+        groups += ((params.px4_loop, "px4_loop."),)
+    lines.append(f"  loop {params.loop}, backup {params.backup}")
+    for obj, prefix in groups:
         for f in dataclasses.fields(obj):
             if "range" in f.metadata:
                 m = f.metadata
@@ -286,6 +342,8 @@ PX4 = ModelParams(
         max_tilt_rad=0.4632,
     ),
     recommended_horizon_s=20.0,
+    # >= the creep time constant 1 / (g K_v_near) ~ 4.9 s (see below).
+    stop_coast_time_s=5.0,
 )
 """The default airframe answering like PX4 v1.16 (SIH), fitted by companion.core.px4_fit.
 
@@ -316,7 +374,22 @@ would integrate away; the model over-predicts the braking travel from low speeds
 the shim's from 1-2 m/s), which is the safe side.
 """
 
-PRESETS: dict[str, ModelParams] = {"paper": PAPER, "px4": PX4}
+PX4_V116 = ModelParams(
+    name="px4-v1.16",
+    airframe=Airframe(drag_coeff_kgps=1.5),
+    gains=VelocityControllerGains(max_tilt_rad=round(math.radians(45.0), 4)),
+    loop="px4",
+    backup="position_hold",
+    recommended_horizon_s=6.0,
+)
+"""PX4 v1.16's own loop (position P, velocity PID with its integral, tilt limit
+MPC_TILTMAX_AIR 45 deg) with its parameter defaults, on the default airframe with SIH's linear
+drag (SIH_KDV 1 N/(m/s) on SIH's 1 kg: 1 s^-1, so 1.5 kg/s here). The backup holds the point
+where it begins (a position setpoint): PX4's integral and its biased velocity estimate do not
+let a zero-velocity setpoint stop the vehicle (data/px4_sih_v1.16_position_brake.summary.txt).
+"""
+
+PRESETS: dict[str, ModelParams] = {"paper": PAPER, "px4": PX4, "px4-v1.16": PX4_V116}
 
 DEFAULT_PRESET = "px4"
 """px4 is the default: Backstop sits beside a PX4 autopilot, and PX4 needs about three times

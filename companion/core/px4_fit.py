@@ -79,12 +79,12 @@ def load_phases(path: str | Path) -> list[Phase]:
 def simulate_phase(p: np.ndarray, phase: Phase) -> np.ndarray:
     """Model velocity (n, 3) at the phase's sample times, from hover + truth initial velocity."""
     n = int(math.ceil(phase.t_s[-1] / DT_S)) + 1
-    x0 = np.zeros(mk.STATE_DIM)
+    x0 = np.zeros(mk.MODEL_DIM)
     x0[3:6] = phase.vel_mps[0]
     x0[12:16] = mk.hover_motor_speed(p, 1.0)
-    traj = np.empty((n + 1, mk.STATE_DIM))
-    work = np.zeros((5, mk.STATE_DIM))
-    mk.rollout(x0, phase.cmd, n, p, DT_S, n, work, traj)
+    x0[mk.S_VF : mk.S_VF + 3] = phase.vel_mps[0]
+    traj = np.empty((n + 1, mk.MODEL_DIM))
+    mk.rollout(x0, phase.cmd, n, phase.cmd, 0, np.zeros(4), p, DT_S, 0, traj)
     grid = np.arange(n + 1) * DT_S
     return np.stack([np.interp(phase.t_s, grid, traj[:, 3 + i]) for i in range(3)], axis=1)
 
@@ -187,12 +187,13 @@ def brake_travel(params: ModelParams, speed_mps: float, duration_s: float = BRAK
     along x, over duration_s (the time is duration_s if it never gets that slow)."""
     p = params.as_array()
     n = int(round(duration_s / DT_S))
-    x0 = np.zeros(mk.STATE_DIM)
+    x0 = np.zeros(mk.MODEL_DIM)
     x0[3] = speed_mps
     x0[12:16] = mk.hover_motor_speed(p, 1.0)
-    traj = np.empty((n + 1, mk.STATE_DIM))
-    work = np.zeros((5, mk.STATE_DIM))
-    mk.rollout(x0, np.zeros(mk.CMD_DIM), 0, p, DT_S, n, work, traj)
+    x0[mk.S_VF] = speed_mps
+    traj = np.empty((n + 1, mk.MODEL_DIM))
+    zero = np.zeros(mk.CMD_DIM)
+    mk.rollout(x0, zero, 0, zero, 0, np.zeros(4), p, DT_S, n, traj)
     speed = np.linalg.norm(traj[:, 3:6], axis=1)
     slow = np.flatnonzero(speed >= 0.1)
     t_stop = duration_s if slow.size == 0 or slow[-1] == n else (slow[-1] + 1) * DT_S

@@ -85,6 +85,7 @@ import math
 import numpy as np
 
 from companion.core import _filter_kernels as fk
+from companion.core import _model_kernels as mk
 from companion.core.decision import (
     CloudSnapshot,
     Command,
@@ -137,14 +138,30 @@ class SafetyFilter:
         self.dt_s = config.dt_s
         self.n_backup = max(1, int(round(self.horizon_s / self.dt_s)))
         self.latency_steps = _steps(config.link_latency_s, self.dt_s)
+        # A committed candidate must stay safe as long as it can stay in force at PX4.
         self.period_steps = max(1, _steps(config.command_period_s, self.dt_s))
-        rows = self.latency_steps + self.period_steps + self.n_backup + 2
+        hold_s = max(config.command_period_s, config.commit_hold_s)
+        self.commit_steps = max(1, _steps(hold_s, self.dt_s))
+        self.coast_time_s = config.resolved_coast_time_s(model_params)
+        self.holds_position = model_params.backup == "position_hold"
+        self._px4_loop = model_params.loop == "px4"
+        # Steady-state prior of the velocity integral when it is not observed: at constant
+        # speed it carries the linear drag, c/m v (horizontal; PX4's integral has no drag
+        # feed-forward to share it with).
+        self._drag_per_mass = model_params.airframe.drag_coeff_kgps / model_params.airframe.mass_kg
+        rows = self.latency_steps + self.commit_steps + self.n_backup + 2
         self._ws = fk.make_workspace(rows, config.max_neighbours, config.max_directions)
         self._cover_tilt = config.cover_tilt
         self._band_table = band_table(self.config, self.model_params)
         self._prev_cmd = np.zeros(4)
         self._v_des = np.zeros(3)
-        self._x = np.zeros(16)
+        self._x = np.zeros(mk.MODEL_DIM)
+        # The hold under way (position-hold backups): [x, y, z, 1] while the last sent
+        # setpoint was a hold of that point, [.., 0] otherwise.
+        self._anchor = self._ws["anchor"]
+        self._ws["tube"][0] = config.estimate_position_error_m
+        self._ws["tube"][1] = config.estimate_velocity_bias_mps
+        self._last_position = None  # the last valid state's position (fail-safe holds)
         self.last_queries = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -152,14 +169,32 @@ class SafetyFilter:
     def reset(self) -> None:
         """Forget the in-flight command (assume the backup is what the vehicle flies)."""
         self._prev_cmd[:] = 0.0
+        self._anchor[:] = 0.0
+        self._last_position = None
 
-    def note_sent(self, command: object) -> None:
-        """Tell the filter what was actually sent when it was not ``Decision.command``
-        (e.g. the daemon sent the backup after a missed deadline). (4,) [vx, vy, vz, yaw]."""
+    def note_sent(self, command: object, hold_position_m: object | None = None) -> None:
+        """Tell the filter what was actually sent when it was not the decision's setpoint
+        (e.g. the daemon sent the backup after a missed deadline): the velocity command (4,)
+        [vx, vy, vz, yaw], or a hold of ``hold_position_m`` (3,)."""
         c = np.asarray(command, dtype=np.float64).reshape(-1)
         if c.shape != (4,) or not np.all(np.isfinite(c)):
             raise ValueError(f"command must be a finite (4,) array, got {command!r}")
         self._prev_cmd[:] = c
+        self._anchor[:] = 0.0
+        if hold_position_m is not None:
+            hp = np.asarray(hold_position_m, dtype=np.float64).reshape(-1)
+            if hp.shape != (3,) or not np.all(np.isfinite(hp)):
+                raise ValueError(f"hold_position_m must be finite (3,), got {hold_position_m!r}")
+            self._anchor[0:3] = hp
+            self._anchor[3] = 1.0
+
+    def backup_decision(
+        self, now_s: float, reason: Reason, v_des: object = (0.0, 0.0, 0.0), yaw_des: float = 0.0
+    ) -> Decision:
+        """The fail-safe stop for ``reason``, recorded as sent: for a position-hold backup a
+        hold of the hold under way, else of the last valid state's position; zero velocity if
+        neither exists (or for a zero-velocity backup)."""
+        return self._failsafe(float(now_s), reason, np.asarray(v_des, dtype=float), yaw_des)
 
     def warm_up(self) -> None:
         """Compile (or load from cache) every kernel on a tiny cloud, then reset."""
@@ -204,6 +239,8 @@ class SafetyFilter:
         if not (-cfg.state_max_age_s <= age <= cfg.state_max_age_s):
             return self._failsafe(now, Reason.STALE_STATE, v_des, yaw_des)
 
+        self._last_position = state.x[0:3].copy()
+
         # Cloud.
         if cloud is None:
             return self._failsafe(now, Reason.NO_CLOUD, v_des, yaw_des)
@@ -224,20 +261,30 @@ class SafetyFilter:
         ws = self._ws
         out = ws["out"]
         x = self._x
-        x[:] = state.x
+        x[0:16] = state.x
+        # PX4's velocity integral: observed, or its steady-state prior (see __init__).
+        if state.velocity_integral_mps2 is not None and self._px4_loop:
+            x[16:19] = state.velocity_integral_mps2
+        elif self._px4_loop:
+            x[16] = self._drag_per_mass * state.x[3]
+            x[17] = self._drag_per_mass * state.x[4]
+            x[18] = 0.0
+        else:
+            x[16:19] = 0.0
+        x[19:22] = state.x[3:6]  # the derivative filter at rest
         self._v_des[:] = v_des
         fk.filter_core(
             x, self._v_des, yaw_des, self._prev_cmd, self._p, self.dt_s,
-            self.latency_steps, self.period_steps, self.n_backup, tree, ptree,
+            self.latency_steps, self.commit_steps, self.n_backup, tree, ptree,
             self.vehicle_radius_m, cfg.hard_margin_m + inflation,
             cfg.soft_margin_m + inflation, cfg.band_m, self._band_table, BAND_TABLE_DV_MPS,
             cfg.approach_tolerance_mps,
             cfg.push_gain_per_s, cfg.push_max_mps,
             cfg.max_directions, cfg.cover_slack_m, self._cover_tilt, cfg.stop_speed_mps,
-            cfg.stop_barrier_time_s, cfg.stop_coast_time_s, cfg.tail_box_m,
+            cfg.stop_barrier_time_s, self.coast_time_s, cfg.tail_box_m,
             _UPPER_M, ws["idx"], ws["stack"], ws["planes"], ws["dirs"],
-            ws["clear"], ws["b0"], ws["push"], ws["bvec"], ws["work"], ws["traj"], ws["ck"],
-            ws["box"], ws["cmd"], ws["force0"], out,
+            ws["clear"], ws["b0"], ws["push"], ws["bvec"], ws["anchor"], ws["tube"],
+            ws["traj"], ws["ck"], ws["box"], ws["cmd"], out,
         )  # fmt: skip
         self.last_queries = int(out[fk.O_QUERIES])
         v_safe = out[fk.O_V_SAFE : fk.O_V_SAFE + 3].copy()
@@ -255,6 +302,13 @@ class SafetyFilter:
         reason = self._reason(commit, least_unsafe, lam, v_safe, v_perf, v_des, cmd_reason)
         self._prev_cmd[0:3] = v_safe
         self._prev_cmd[3] = yaw_safe
+        hold = None
+        if commit == fk.C_ZERO and self.holds_position:
+            hold = out[fk.O_ANCHOR : fk.O_ANCHOR + 3].copy()
+            self._anchor[0:3] = hold
+            self._anchor[3] = 1.0
+        else:
+            self._anchor[3] = 0.0
         i_now = int(out[fk.O_I_NOW])
         nearest = None if i_now < 0 else tree[0][i_now].copy()
         d_now = float(out[fk.O_D_NOW]) if i_now >= 0 else math.inf
@@ -279,6 +333,7 @@ class SafetyFilter:
             recovering=recovering,
             margin_inflation_m=inflation,
             command_clamped=clamped,
+            hold_position_m=None if hold is None else _ro(hold),
         )
 
     # ------------------------------------------------------------------ helpers
@@ -321,7 +376,16 @@ class SafetyFilter:
 
     def _failsafe(self, now: float, reason: Reason, v_des: np.ndarray, yaw: float) -> Decision:
         self._prev_cmd[:] = 0.0
-        return Decision.backup(now, reason, v_des, yaw)
+        hold = None
+        if self.holds_position:
+            if self._anchor[3] > 0.5:
+                hold = self._anchor[0:3].copy()
+            elif self._last_position is not None:
+                hold = self._last_position.copy()
+        if hold is not None:
+            self._anchor[0:3] = hold
+            self._anchor[3] = 1.0
+        return Decision.backup(now, reason, v_des, yaw, hold_position_m=hold)
 
     @staticmethod
     def _reason(commit, least_unsafe, lam, v_safe, v_perf, v_des, cmd_reason) -> Reason:

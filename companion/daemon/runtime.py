@@ -166,6 +166,7 @@ class Runtime:
             "cloud_errors": 0,
             "steps": 0,
             "setpoints_sent": 0,
+            "holds_sent": 0,
             "immediate_steps": 0,
             "handler_errors": 0,
             "cloud_pose_waits": 0,
@@ -528,18 +529,29 @@ class Runtime:
         self.counters["steps"] += 1
         if step_s > self.deadline_s:
             self.counters["deadline_missed"] += 1
-            decision = Decision.backup(now, Reason.DEADLINE_MISSED, decision.v_des)
-            self.filter.note_sent(decision.command)
+            decision = self.filter.backup_decision(now, Reason.DEADLINE_MISSED, decision.v_des)
         if self._decision_log is not None:
             self._decision_log.write_step(now, vstate, command, cloud_id, decision)
-        v_ned = (float(decision.v_safe[0]), -float(decision.v_safe[1]), -float(decision.v_safe[2]))
-        sp = mc.velocity_setpoint(
-            self._boot_ms(local),
-            self.cfg.autopilot.target_system,
-            self.cfg.autopilot.target_component,
-            v_ned,
-            -float(decision.yaw_rate_safe),
-        )
+        ap = self.cfg.autopilot
+        if decision.hold_position_m is not None:
+            hp = decision.hold_position_m  # core frame (z-up, y west) -> NED
+            sp = mc.position_setpoint(
+                self._boot_ms(local),
+                ap.target_system,
+                ap.target_component,
+                (float(hp[0]), -float(hp[1]), -float(hp[2])),
+                0.0,
+            )
+            self.counters["holds_sent"] += 1
+        else:
+            v = decision.v_safe
+            sp = mc.velocity_setpoint(
+                self._boot_ms(local),
+                ap.target_system,
+                ap.target_component,
+                (float(v[0]), -float(v[1]), -float(v[2])),
+                -float(decision.yaw_rate_safe),
+            )
         self._send(AUTOPILOT, sp)
         self._note_sent(time.monotonic())
         if self._pending_arrival_s is not None:

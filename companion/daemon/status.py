@@ -66,7 +66,9 @@ JSON document on Zenoh ``backstop/status`` (≥ 10 Hz), ``StatusReporter.documen
                       ``bad_signature``, ``malformed``, ``parser_error``;
                       ``state``: ``odometry``, ``attitude``, ``local_position``,
                       ``state_rejected``, ``time_resets``;
-                      ``daemon``: ``steps``, ``setpoints_sent``, ``immediate_steps``,
+                      ``daemon``: ``steps``, ``setpoints_sent``, ``holds_sent`` (of
+                      them, position holds: the backup of a position-hold preset),
+                      ``immediate_steps``,
                       ``deadline_missed``, ``send_errors``, ``handler_errors``,
                       ``clouds_superseded``, ``twists_dropped``, ``cloud_errors``,
                       ``cloud_pose_waits`` (scans held for the pose after their stamp),

@@ -164,9 +164,11 @@ def run_one(
     away_speed_mps: float = AWAY_SPEED_MPS,
     away_s: float = AWAY_S,
     stop: threading.Event | None = None,
+    daemon_sets: tuple[str, ...] = (),
 ) -> dict:
     """One flight of the planner through ``backstop run`` at ``wall``; the run's record.
-    ``stop``, once set (by a signal handler), ends the flight early: outcome 'interrupted'."""
+    ``stop``, once set (by a signal handler), ends the flight early: outcome 'interrupted'.
+    ``daemon_sets``: extra ``--set section.key=value`` for the daemon (after the ports)."""
     stop = stop if stop is not None else threading.Event()
     run_dir = out_dir / f"{wall.name}-seed{seed}"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -180,7 +182,7 @@ def run_one(
     try:
         extra = ["--seed", str(seed), *wall.shim_extra]
         children.start("shim", shim_args(ports, WORLD, PAIRING, summary_path, extra))
-        children.start("daemon", daemon_args(ports, EXAMPLE_CONFIG))
+        children.start("daemon", daemon_args(ports, EXAMPLE_CONFIG, daemon_sets))
         time.sleep(0.3)
         monitor = Monitor(ports)
 
@@ -247,6 +249,7 @@ def run_one(
         "exit_codes": codes,
         "wall_time_s": round(time.monotonic() - t_start, 1),
         "log_dir": str(run_dir),
+        "daemon_sets": list(daemon_sets),
     }
 
 
@@ -329,6 +332,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="folder for the per-run logs (default: a temp)")
     p.add_argument("--stop-at-first", action="store_true", help="stop at the first violation")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument(
+        "--daemon-set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help='extra backstop run --set (repeatable), e.g. filter.model_preset="px4-v1.16"',
+    )
     args = p.parse_args(argv)
     try:
         seeds = parse_seeds(args.seeds)
@@ -354,6 +364,7 @@ def main(argv: list[str] | None = None) -> int:
                 toward_s=args.toward_s,
                 away_speed_mps=args.away_speed,
                 away_s=args.away_s,
+                daemon_sets=tuple(args.daemon_set),
             )
     finally:
         signals.restore()

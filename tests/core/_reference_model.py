@@ -4,6 +4,11 @@ Written independently of companion.core._model_kernels from the paper's equation
 and the sign fixes documented there: rotation matrices are built and multiplied as matrices,
 the mixing (15b) and the controller mixing (17) are explicit matrices, T(xi) is the matrix of
 (14), the rigid body uses an explicit cross product. Only floats and lists, no numpy.
+
+The PX4 loop (``loop == "px4"``, deviation 12 of _model_kernels) is written from PX4 v1.16's
+PositionControl structure: the tilt limit as an angle (atan2 of the horizontal demand over
+g, clipped), the attitude by rotating the thrust direction into the heading frame. Its
+states (integral, low-passed velocity) follow the 16 of the paper: 22 in all.
 """
 
 from __future__ import annotations
@@ -61,6 +66,9 @@ class ReferenceModel:
         self.drag = af.drag_coeff_kgps
         self.g = params.gravity_mps2
         self.gains = g
+        self.px4 = params.px4_loop
+        self.loop = params.loop
+        self.hold = params.backup == "position_hold"
         # (15b): rows tau_x, tau_y, tau_z; columns Omega_1^2 .. Omega_4^2.
         lk = self.l * self.kf
         self.mix = [[-lk, -lk, lk, lk], [-lk, lk, lk, -lk], [-self.kt, self.kt, -self.kt, self.kt]]
@@ -71,6 +79,67 @@ class ReferenceModel:
         c = max(math.cos(phi) * math.cos(theta), 0.3)
         om = math.sqrt(self.m * self.g / (4.0 * self.kf * c))
         return om / self.Kv_motor + self.Kv_motor * self.R * self.kt * om * om
+
+    def velocity_setpoint(self, x, sp):
+        """(v_sp, yaw rate) of a setpoint [vx, vy, vz, r, px, py, pz, position used]."""
+        v = list(sp[0:3])
+        if len(sp) > 4 and sp[7] > 0.5:
+            k = [self.px4.MPC_XY_P, self.px4.MPC_XY_P, self.px4.MPC_Z_P]
+            v = [v[i] + k[i] * (sp[4 + i] - x[i]) for i in range(3)]
+        return v, sp[3]
+
+    def px4_control(self, x, v_sp, r_cmd):
+        """PX4 v1.16 velocity PID -> (voltages, d integral, d filtered velocity)."""
+        lp, g = self.px4, self.gains
+        wc = 2.0 * math.pi * lp.MPC_VELD_LP
+        dvf = [wc * (x[3 + i] - x[19 + i]) for i in range(3)]
+        e = [v_sp[i] - x[3 + i] for i in range(3)]
+        kp = [lp.MPC_XY_VEL_P_ACC, lp.MPC_XY_VEL_P_ACC, lp.MPC_Z_VEL_P_ACC]
+        ki = [lp.MPC_XY_VEL_I_ACC, lp.MPC_XY_VEL_I_ACC, lp.MPC_Z_VEL_I_ACC]
+        kd = [lp.MPC_XY_VEL_D_ACC, lp.MPC_XY_VEL_D_ACC, lp.MPC_Z_VEL_D_ACC]
+        a = [kp[i] * e[i] + x[16 + i] - kd[i] * dvf[i] for i in range(3)]
+        a_h = math.hypot(a[0], a[1])
+        tilt = min(math.atan2(a_h, self.g), g.max_tilt_rad)
+        ux, uy = (a[0] / a_h, a[1] / a_h) if a_h > 0.0 else (0.0, 0.0)
+        b = [math.sin(tilt) * ux, math.sin(tilt) * uy, math.cos(tilt)]
+        t_max = 4.0 * self.kf * self.omega_at(self.vmax) ** 2
+        thrust = self.m * (self.g + a[2]) / b[2]
+        sat = 0
+        if thrust >= t_max:
+            thrust, sat = t_max, 1
+        elif thrust <= lp.MPC_THR_MIN * t_max:
+            thrust, sat = lp.MPC_THR_MIN * t_max, -1
+        e_i = list(e)
+        if sat * e[2] > 0.0:
+            e_i[2] = 0.0
+        produced = [thrust / self.m * b[0], thrust / self.m * b[1]]
+        if a[0] ** 2 + a[1] ** 2 > produced[0] ** 2 + produced[1] ** 2:
+            for i in range(2):
+                e_i[i] -= 2.0 / kp[0] * (a[i] - produced[i])
+        di = [ki[i] * e_i[i] for i in range(3)]
+        if (x[18] >= self.g and di[2] > 0.0) or (x[18] <= -self.g and di[2] < 0.0):
+            di[2] = 0.0
+        b_h = _matvec(rot_z(-x[8]), b)
+        phi_des = -math.asin(max(-1.0, min(1.0, b_h[1])))
+        theta_des = math.atan2(b_h[0], b_h[2])
+        om = math.sqrt(thrust / (4.0 * self.kf))
+        u_z = om / self.Kv_motor + self.Kv_motor * self.R * self.kt * om * om
+        return self.attitude_voltages(x, phi_des, theta_des, r_cmd, u_z), di, dvf
+
+    def omega_at(self, volts):
+        """Steady motor speed of (16) at a constant voltage."""
+        a = self.Kv_motor * self.R * self.kt
+        b = 1.0 / self.Kv_motor
+        return (-b + math.sqrt(b * b + 4.0 * a * volts)) / (2.0 * a)
+
+    def attitude_voltages(self, x, phi_des, theta_des, r_cmd, u_z):
+        g = self.gains
+        u_phi = g.K_phi * (phi_des - x[6]) - g.k_phi * x[9]
+        u_theta = g.K_theta * (theta_des - x[7]) - g.k_theta * x[10]
+        r_des = min(max(r_cmd, -g.max_yaw_rate_radps), g.max_yaw_rate_radps)
+        u_psi = g.k_psi * (r_des - x[11])
+        volts = _matvec(self.ctrl_mix, [u_z, u_phi, u_theta, u_psi])
+        return [min(max(v, self.vmin), self.vmax) for v in volts]
 
     def voltages(self, x, cmd):
         g = self.gains
@@ -95,7 +164,15 @@ class ReferenceModel:
         return [min(max(v, self.vmin), self.vmax) for v in volts]
 
     def derivative(self, x, cmd, force=(0.0, 0.0, 0.0)):
-        volts = self.voltages(x, cmd)
+        """dx/dt for a 16-state (paper) or 22-state x; cmd a velocity (4) or setpoint (8)."""
+        v_sp, r = self.velocity_setpoint(x, cmd)
+        extra = []
+        if self.loop == "px4":
+            volts, di, dvf = self.px4_control(x, v_sp, r)
+            extra = di + dvf
+        else:
+            volts = self.voltages(x, v_sp + [r])
+            extra = [0.0] * (len(x) - 16)
         om = x[12:16]
         sq = [o * abs(o) for o in om]
         f_z = self.kf * sum(sq)
@@ -121,7 +198,7 @@ class ReferenceModel:
             / self.Jrot
             for i in range(4)
         ]
-        return list(x[3:6]) + acc + xi_dot + w_dot + om_dot
+        return list(x[3:6]) + acc + xi_dot + w_dot + om_dot + extra
 
     def rk4(self, x, cmd, dt, force=(0.0, 0.0, 0.0)):
         def add(a, b, h):
@@ -134,10 +211,18 @@ class ReferenceModel:
         return [x[i] + dt / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]) for i in range(len(x))]
 
     def rollout(self, x0, cmd_hold, hold_steps, dt, n_steps):
-        traj = [list(x0)]
+        """Hold cmd_hold, then the backup: zero velocity, or a hold of the point where it
+        begins. A 16-state x0 gets the PX4 loop's states (zero integral, filtered velocity at
+        the velocity) when the loop is px4."""
         x = list(x0)
+        if self.loop == "px4" and len(x) == 16:
+            x = x + [0.0, 0.0, 0.0] + list(x[3:6])
+        traj = [list(x)]
+        backup = [0.0] * 8
         for k in range(n_steps):
-            cmd = cmd_hold if k < hold_steps else [0.0, 0.0, 0.0, 0.0]
+            if k == hold_steps and self.hold:
+                backup = [0.0, 0.0, 0.0, 0.0, x[0], x[1], x[2], 1.0]
+            cmd = list(cmd_hold) + [0.0] * 4 if k < hold_steps else backup
             x = self.rk4(x, cmd, dt)
             traj.append(x)
-        return traj
+        return [row[: len(x0)] for row in traj]

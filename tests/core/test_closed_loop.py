@@ -102,19 +102,20 @@ def assert_never_violates(f: Flight) -> None:
 
 @pytest.mark.parametrize("perf_voxel_m", [None, 0.1])
 def test_head_on_into_a_wall_stops_and_holds(perf_voxel_m):
-    # GIVEN a wall 3 m ahead and a pilot commanding 5 m/s straight at it
-    world = _worlds.wall(3.0)
-    # WHEN the filtered vehicle flies for 4 s
-    f = fly(world, (5.0, 0.0, 0.0), 4.0, perf_voxel_m=perf_voxel_m)
+    # GIVEN a wall 4 m ahead and a pilot commanding 5 m/s straight at it (4 m, not 3: the
+    # commit check holds a candidate for commit_hold_s = 0.2 s, ~0.6 m more per plan at 3 m/s)
+    world = _worlds.wall(4.0)
+    # WHEN the filtered vehicle flies for 5 s
+    f = fly(world, (5.0, 0.0, 0.0), 5.0, perf_voxel_m=perf_voxel_m)
     # THEN it never comes closer than the hard margin, ...
     assert_never_violates(f)
     # ... it was fast before the wall and has stopped at the end, ...
     assert np.linalg.norm(f.vel_mps, axis=1).max() > 3.0
     assert np.linalg.norm(f.vel_mps[-1]) < 0.15
     # ... and it holds there instead of drifting through (last second: barely moves)
-    late = f.pos_m[f.after(3.0)]
+    late = f.pos_m[f.after(4.0)]
     assert np.ptp(late[:, 0]) < 0.1
-    assert f.pos_m[:, 0].max() < 3.0 - f.radius_m - f.hard_margin_m
+    assert f.pos_m[:, 0].max() < 4.0 - f.radius_m - f.hard_margin_m
     assert any(d.intervening for d in f.decisions)
 
 
@@ -152,11 +153,11 @@ def test_into_a_corner_stops_without_ping_pong(perf_voxel_m):
     # GIVEN a concave corner at (2, 2) and a 5 m/s command straight into it
     s = 5.0 / math.sqrt(2.0)
     world = _worlds.corner(2.0)
-    # WHEN the vehicle flies for 4 s
-    f = fly(world, (s, s, 0.0), 4.0, perf_voxel_m=perf_voxel_m)
-    # THEN no violation, it stops, ...
+    # WHEN the vehicle flies for 5 s
+    f = fly(world, (s, s, 0.0), 5.0, perf_voxel_m=perf_voxel_m)
+    # THEN no violation, it stops (by 3.5 s: the commit hold of 0.2 s slows the approach), ...
     assert_never_violates(f)
-    late = f.after(2.5)
+    late = f.after(3.5)
     assert np.linalg.norm(f.vel_mps[late], axis=1).max() < 0.2
     # ... and does not bounce between the two walls: the motion across the bisector stays
     # small and the cross-bisector velocity does not keep reversing.

@@ -135,9 +135,12 @@ def test_horizontal_velocity_step_goes_the_right_way_and_settles(model, axis, si
     assert _t63(t, v, 5.0) < 1.2
     assert v[-1] == pytest.approx(5.0, abs=0.5)
     assert np.max(v) < 5.5
-    # AND it does not wander sideways or vertically
+    # AND it does not wander sideways or vertically: PX4's loop raises the collective thrust
+    # for the target tilt before the vehicle has tilted (the PX4 v1.16 SIH recording's
+    # estimate climbs 0.29-0.35 m/s in its 5 m/s steps, data/px4_sih_v1.16_velocity_v2.csv)
     assert np.max(np.abs(other)) < 1e-6
-    assert np.max(np.abs(traj[:, 5])) < 0.15
+    vertical_bound = 0.5 if model.params.loop == "px4" else 0.15
+    assert np.max(np.abs(traj[:, 5])) < vertical_bound
 
 
 def test_paper_preset_settles_tightly():
@@ -154,7 +157,10 @@ def test_paper_preset_settles_tightly():
 def test_vertical_step(model, vz):
     # GIVEN hover and a climb or descent command
     x0 = model.hover_state([0, 0, 10.0])
-    traj = model.simulate(x0, [0, 0, vz, 0], 5.0, DT_S)
+    # PX4's PI loop against the SIH drag (1 s^-1) has a slow pole: s^2 + (P + c) s + I with
+    # MPC_Z_VEL_P/I_ACC 4, 2 gives -0.44 1/s (2.3 s), so it needs ~10 s to be within 2 %.
+    duration_s = 12.0 if model.params.loop == "px4" else 5.0
+    traj = model.simulate(x0, [0, 0, vz, 0], duration_s, DT_S)
     t = np.arange(len(traj)) * DT_S
     # THEN the vertical speed goes the commanded way, 63 % within 1 s, settled by 5 s
     # (within 2 %: the px4 preset's drag leaves a small proportional-loop offset)
@@ -243,8 +249,13 @@ def test_stopping_from_5mps_fits_each_presets_horizon(model):
     x0[3] = 5.0
     traj = model.rollout(x0, np.zeros(4), 0.0, horizon, DT_S)
     assert np.linalg.norm(traj[-1, 3:6]) < 0.1
-    # AND it overshoots the stop by less than 5 % of the initial speed
-    assert np.min(traj[:, 3]) > -0.25
+    if model.params.backup == "position_hold":
+        # AND a hold comes back to its point no faster than the position P's setpoint at the
+        # farthest point (MPC_XY_P x the stopping distance)
+        assert np.min(traj[:, 3]) > -model.params.px4_loop.MPC_XY_P * d_stop
+    else:
+        # AND it overshoots the stop by less than 5 % of the initial speed
+        assert np.min(traj[:, 3]) > -0.25
 
 
 def test_recommended_horizons():
@@ -274,10 +285,11 @@ def test_rollout_kernel_writes_into_caller_buffers():
     m = PredictionModel(get_preset("paper"))
     p = m.param_vector
     x0 = m.hover_state([0, 0, 0])
-    work = np.zeros((5, 16))
-    traj = np.full((51, 16), np.nan)
+    x0 = m.model_state(x0)
+    traj = np.full((51, mk.MODEL_DIM), np.nan)
     # WHEN the kernel rolls out 50 steps with no hold
-    mk.rollout(x0, np.array([9.0, 9.0, 9.0, 9.0]), 0, p, DT_S, 50, work, traj)
+    cmd = np.array([9.0, 9.0, 9.0, 9.0])
+    mk.rollout(x0, cmd, 0, cmd, 0, np.zeros(4), p, DT_S, 50, traj)
     # THEN every row is written and the hold command was never used (still at hover)
     assert np.all(np.isfinite(traj))
     assert np.max(np.abs(traj[:, 0:6])) < 1e-9

@@ -37,8 +37,12 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
     return CloudSnapshot(0.0, PointIndex.build(_worlds.wall(distance_m).points(0.05)))
 
 
-def brute_barrier(traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s):
-    """The definition of the tightened h_T^Ω, by querying every sample against every point."""
+def brute_barrier(
+    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, rho=0.0, beta=0.0, k_vel=0
+):
+    """The definition of the tightened h_T^Ω, by querying every sample against every point;
+    the estimator tube rho + beta x (velocity-controlled time up to the sample, k_vel steps
+    at most) grows every sample."""
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
     d = np.sqrt(((traj[:, None, 0:3] - pts[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
@@ -46,6 +50,7 @@ def brute_barrier(traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s):
         speeds, np.maximum(np.r_[speeds[0], speeds[:-1]], np.r_[speeds[1:], speeds[-1]])
     )
     c = clear_radius + 0.5 * dt_s * vmax
+    c += rho + beta * dt_s * np.minimum(np.arange(n + 1), k_vel)
     c[n] += coast_s * speeds[n]
     h_min = float((d - c).min())
     h_b = (stop_speed - speeds[n]) * hb_time
@@ -62,14 +67,19 @@ def brute_barrier(traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s):
     st.floats(0.0, 8.0),
     st.floats(0.0, 3.0),
     st.one_of(st.none(), st.integers(1, 60)),
+    st.floats(0.0, 0.5),
+    st.floats(0.0, 1.0),
+    st.integers(0, 70),
 )
-def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_at):
+def test_pruned_barrier_equals_brute_force(
+    seed, n_points, speed, coast_s, stop_at, rho, beta, k_vel
+):
     # GIVEN a random cloud and a random smooth trajectory (positions and velocities)
     rng = np.random.default_rng(seed)
     pts = rng.uniform(-3.0, 3.0, size=(n_points, 3))
     n = 60
     dt = 0.02
-    traj = np.zeros((n + 1, 16))
+    traj = np.zeros((n + 1, 22))
     vel = rng.normal(size=3)
     vel *= speed / max(np.linalg.norm(vel), 1e-9)
     pos = rng.uniform(-1.0, 1.0, size=3)
@@ -85,10 +95,11 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_
     ck = np.zeros(n + 1)
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
-    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s)
+    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, rho, beta, k_vel)
+    tube = np.array([rho, beta])
     for tail_box_m in (0.0, 0.01):
         h_t, h_min, h_b, _, queries = fk.trajectory_barrier(
-            traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tail_box_m, 1e3, ck, box
+            traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3, ck, box
         )
         # THEN they agree exactly (to rounding) without a tail box; with one, the result is
         # never above the definition and at most the box diagonal below it
@@ -196,14 +207,14 @@ def test_commit_check_equals_a_python_rollout_of_the_plan():
     # the backup for T) is rolled out step by step in Python and h_T^Ω evaluated by brute force
     traj = [x.copy()]
     xs = x.copy()
-    n_total = filt.latency_steps + filt.period_steps + filt.n_backup
+    n_total = filt.latency_steps + filt.commit_steps + filt.n_backup
     for k in range(n_total):
-        in_hold = filt.latency_steps <= k < filt.latency_steps + filt.period_steps
+        in_hold = filt.latency_steps <= k < filt.latency_steps + filt.commit_steps
         xs = MODEL.step(xs, d.command if in_hold else np.zeros(4), cfg.dt_s)
         traj.append(xs)
     ref = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, RADIUS + cfg.hard_margin_m,
-        cfg.stop_speed_mps, cfg.stop_barrier_time_s, cfg.stop_coast_time_s,
+        cfg.stop_speed_mps, cfg.stop_barrier_time_s, filt.coast_time_s,
     )  # fmt: skip
     # THEN the filter's h_commit is that value
     assert d.h_commit_m == pytest.approx(ref[0], abs=1e-9)
@@ -349,12 +360,12 @@ def _plan_h(filt: SafetyFilter, x: np.ndarray, cloud: CloudSnapshot, cmd4) -> fl
     """h_T^Ω of the plan "zero in flight for the latency, cmd4 for one period, then backup"."""
     ws = filt._ws
     cfg = filt.config
+    x_model = PredictionModel(filt.model_params).model_state(x)
     h, *_ = fk.plan_barrier(
-        x, np.zeros(4), filt.latency_steps, np.asarray(cmd4, dtype=float), filt.period_steps,
-        filt._p, filt.dt_s, filt.n_backup, ws["force0"], ws["work"], ws["traj"],
-        cloud.index.tree, RADIUS + cfg.hard_margin_m, cfg.stop_speed_mps,
-        cfg.stop_barrier_time_s, cfg.stop_coast_time_s, cfg.tail_box_m, 1e3, ws["ck"],
-        ws["box"],
+        x_model, np.zeros(4), filt.latency_steps, np.asarray(cmd4, dtype=float),
+        filt.commit_steps, filt._p, filt.dt_s, filt.n_backup, np.zeros(4), ws["tube"],
+        ws["traj"], cloud.index.tree, RADIUS + cfg.hard_margin_m, cfg.stop_speed_mps,
+        cfg.stop_barrier_time_s, filt.coast_time_s, cfg.tail_box_m, 1e3, ws["ck"], ws["box"],
     )  # fmt: skip
     return float(h)
 

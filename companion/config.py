@@ -1145,7 +1145,7 @@ def example_toml() -> str:
         out.append(f"# {fspec.meaning}. {kind} in [{_fmt(fspec.lo)}, {_fmt(fspec.hi)}]")
         value = getattr(defaults, name)
         if value is None:
-            out.append(f"# {name} = <unset: the model preset's recommended horizon>")
+            out.append(f"# {name} = <unset: the model preset's>")
         else:
             out.append(f"# {name} = {_toml_value(value)}")
     presets = ", ".join(repr(p) for p in sorted(_params.PRESETS))

@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 
 from companion.core import _filter_kernels as fk
 from companion.core.filter_config import FilterConfig
-from companion.core.model import PredictionModel
-from companion.core.params import get_preset
-from companion.core.performance_filter import PerformanceFilter
+from companion.core.model import STOPPED_SPEED_MPS, PredictionModel
+from companion.core.params import PRESETS, get_preset
+from companion.core.performance_filter import BAND_MAX_M, BAND_TABLE_DV_MPS, PerformanceFilter
 from companion.core.spatial_index import PointIndex
 from tests.core import _worlds
 
@@ -69,22 +69,34 @@ def test_never_a_larger_approach_towards_any_close_obstacle(scene):
     assert np.all(np.isfinite(r.v_perf))
 
 
+@st.composite
+def away_scenes(draw, min_clearance_m=0.01):
+    """A command and 1-4 obstacle points, each at least ~0.6 deg behind the plane normal to
+    the command (so the command points away from every one of them), within reach."""
+    w = draw(unit_vectors())
+    t = np.cross(w, (1.0, 0.0, 0.0) if abs(w[0]) < 0.9 else (0.0, 1.0, 0.0))
+    t /= np.linalg.norm(t)
+    b = np.cross(w, t)
+    reach = CFG.soft_margin_m + CFG.band_m
+    pts = []
+    for _ in range(draw(st.integers(1, 4))):
+        polar = draw(st.floats(0.0, 0.5 * math.pi - 0.01))  # angle from -w
+        az = draw(st.floats(0.0, 2.0 * math.pi))
+        u = -math.cos(polar) * w + math.sin(polar) * (math.cos(az) * t + math.sin(az) * b)
+        pts.append(u * (RADIUS_M + draw(st.floats(min_clearance_m, reach - 1e-3))))
+    return np.array(pts), draw(st.floats(0.0, 5.0)) * w
+
+
 @settings(max_examples=300, deadline=None)
-@given(scenes(min_clearance_m=CFG.soft_margin_m), st.floats(0.0, 1.0))
-def test_away_pointing_commands_pass_unchanged(scene, blend):
+@given(away_scenes(min_clearance_m=CFG.soft_margin_m))
+def test_away_pointing_commands_pass_unchanged(scene):
     # GIVEN obstacles outside the soft margin and a command pointing away from all of them
-    pts, _ = scene
-    dirs, _ = PF.directions(np.zeros(3), pts)
-    away = -dirs.sum(axis=0)
-    v = 3.0 * away / max(np.linalg.norm(away), 1e-9)
-    if np.any(dirs @ v > 0.0):
-        # no common away direction for this draw: use a tangent-free blend of one of them
-        v = -3.0 * dirs[0] * blend
-        if np.any(dirs @ v > 0.0):
-            return
+    pts, v = scene
     # WHEN filtered
     r = PF.apply(np.zeros(3), v, pts)
-    # THEN it is returned exactly
+    # THEN every obstacle direction found is one the command leaves, and it is returned exactly
+    assert len(r.directions) >= 1
+    assert np.all(r.directions @ v <= 0.0)
     assert np.array_equal(r.v_perf, v)
     assert not r.limited
 
@@ -278,29 +290,62 @@ def test_no_obstacles_passes_and_empty_cloud_is_free_space():
 
 
 # ---------------------------------------------------------------------------- braking curve
+#
+# Every braking-curve test runs once per model preset (sorted(PRESETS): presets added later
+# are covered).
 
-PX4_PARAMS = get_preset("px4")
 CFG_BRAKE = FilterConfig(band_stop_factor=1.0)
-PF_BRAKE = PerformanceFilter(CFG_BRAKE, RADIUS_M, PX4_PARAMS)
+BRAKE_PRESETS = sorted(PRESETS)
+DV = BAND_TABLE_DV_MPS
+# The band table's own sampling of the stopping distance (performance_filter.band_table).
+TABLE_DT_S, TABLE_HORIZON_S = 0.02, 30.0
+
+# Presets whose stopping distance (level flight, the backup) is known not to grow with speed.
+NON_MONOTONIC_STOPPING = {
+    "px4": (
+        "found by test_stopping_distance_grows_with_speed: the px4 preset stops over 8.17 m "
+        "from 2.0 m/s but 7.80 m from 3.25 m/s (8.17, 8.15, 8.09, 8.01, 7.90, 7.80 m at "
+        "2.0-3.25 m/s in 0.25 m/s steps). Braking from higher up builds more tilt, which "
+        "carries the speed further below the knee (1.75 m/s) before the weak near gain takes "
+        "over (1.20 against 1.34 m/s one second after the knee), so the ~4.9 s creep starts "
+        "slower. PX4 itself brakes further from higher speeds (7.4 m from 2.7 m/s, 8.3-8.9 m "
+        "from 5 m/s). The filter stays conservative: band_table takes the running maximum "
+        "(test_band_table_is_the_least_non_decreasing_cover_of_the_stopping_distance)"
+    ),
+}
+
+
+@pytest.fixture(scope="module", params=BRAKE_PRESETS)
+def brake(request):
+    """(preset name, model, the braking-curve filter, the raw stopping-distance table)."""
+    params = get_preset(request.param)
+    model = PredictionModel(params)
+    n = int(math.ceil(CFG_BRAKE.max_speed_mps / DV - 1e-9)) + 1
+    raw = np.array(
+        [0.0]
+        + [model.stopping_distance_m(i * DV, TABLE_DT_S, TABLE_HORIZON_S) for i in range(1, n)]
+    )
+    return request.param, model, PerformanceFilter(CFG_BRAKE, RADIUS_M, params), raw
 
 
 @st.composite
-def wide_scenes(draw):
+def wide_scenes(draw, reach_m):
     """Obstacle points up to the braking filter's reach, and a command."""
     n = draw(st.integers(1, 4))
     pts = []
     for _ in range(n):
         u = draw(unit_vectors())
-        c = draw(st.floats(0.01, PF_BRAKE.reach_m - RADIUS_M - 1e-3))
+        c = draw(st.floats(0.01, reach_m - RADIUS_M - 1e-3))
         pts.append(u * (RADIUS_M + c))
     v = draw(unit_vectors()) * draw(st.floats(0.0, 5.0))
     return np.array(pts), v
 
 
-def test_the_braking_curve_is_off_by_default_and_without_a_model():
+@pytest.mark.parametrize("name", BRAKE_PRESETS)
+def test_the_braking_curve_is_off_by_default_and_without_a_model(name):
     # GIVEN the default config (band_stop_factor = 0) with a model, and a factor without one
     pts = _worlds.wall(4.0).points(0.1)
-    with_model = PerformanceFilter(CFG, RADIUS_M, PX4_PARAMS)
+    with_model = PerformanceFilter(CFG, RADIUS_M, get_preset(name))
     no_model = PerformanceFilter(CFG_BRAKE, RADIUS_M)
     # THEN both are the fixed-band filter
     assert with_model.band_table.size == 0
@@ -312,16 +357,17 @@ def test_the_braking_curve_is_off_by_default_and_without_a_model():
         )
         np.testing.assert_array_equal(no_model.apply((x, 0.0, 0.0), (5.0, 1.0, 0.0), pts).v_perf, v)
     with pytest.raises(ValueError, match="model_params"):
-        PerformanceFilter(CFG_BRAKE, RADIUS_M, "px4")
+        PerformanceFilter(CFG_BRAKE, RADIUS_M, name)
 
 
-@settings(max_examples=150, deadline=None)
-@given(wide_scenes())
-def test_braking_curve_never_a_larger_approach_nor_faster(scene):
+@settings(max_examples=75, deadline=None)
+@given(data=st.data())
+def test_braking_curve_never_a_larger_approach_nor_faster(brake, data):
     # GIVEN obstacles within the braking filter's reach and any command
-    pts, v = scene
-    # WHEN filtered with the braking curve of the px4 preset
-    r = PF_BRAKE.apply(np.zeros(3), v, pts)
+    _, _, pf, _ = brake
+    pts, v = data.draw(wide_scenes(pf.reach_m))
+    # WHEN filtered with the preset's braking curve
+    r = pf.apply(np.zeros(3), v, pts)
     # THEN no direction is approached faster than by the input, and outside the soft margin
     # the output is no faster than the input
     assert np.all(np.isfinite(r.v_perf))
@@ -332,51 +378,101 @@ def test_braking_curve_never_a_larger_approach_nor_faster(scene):
 
 
 @pytest.mark.parametrize("clearance_m", [0.6, 1.0, 2.0, 4.0, 7.0])
-def test_braking_curve_keeps_the_approach_stoppable_and_the_parallel_speed(clearance_m):
-    # GIVEN the px4 preset's braking curve and a wall ahead at a clearance within its reach
-    model = PredictionModel(PX4_PARAMS)
+def test_braking_curve_keeps_the_approach_stoppable_and_the_parallel_speed(brake, clearance_m):
+    # GIVEN the preset's braking curve and a wall ahead at a clearance within its reach
+    _, model, pf, raw = brake
     wall_x = 10.0
     pts = _worlds.wall(wall_x, -12.0, 12.0).points(0.1)
     x = wall_x - RADIUS_M - clearance_m
     # WHEN commanded 5 m/s at 45 deg to the wall
     diag = 5.0 / math.sqrt(2.0)
-    r = PF_BRAKE.apply((x, 0.0, 0.0), (diag, diag, 0.0), pts)
+    r = pf.apply((x, 0.0, 0.0), (diag, diag, 0.0), pts)
     # THEN the approach is at most one the model can stop from before the soft margin (up to
     # the table's interpolation), less than the fixed band would allow beyond it, and the
     # speed along the wall is kept
     approach_mps = float(r.v_perf[0])
     assert approach_mps <= PF.apply((x, 0.0, 0.0), (diag, diag, 0.0), pts).v_perf[0] + TOL
-    stop_m = model.stopping_distance_m(approach_mps, 0.02, 30.0) if approach_mps > 0.1 else 0.0
-    assert stop_m <= clearance_m - CFG.soft_margin_m + 0.3
+    stop_m = model.stopping_distance_m(max(approach_mps, 0.0), TABLE_DT_S, TABLE_HORIZON_S)
+    # Linear interpolation between table speeds under-estimates a curve by at most
+    # |f''| dv^2 / 8, and |f''| dv^2 is the table's second difference around the approach;
+    # the stop is detected on a dt grid: STOPPED_SPEED_MPS * dt of travel.
+    i = min(int(approach_mps / DV), len(raw) - 2)
+    second_diff = np.abs(np.diff(raw, 2)[max(i - 1, 0) : i + 1]).max()
+    tol_m = second_diff / 8.0 + STOPPED_SPEED_MPS * TABLE_DT_S
+    assert stop_m <= max(clearance_m - CFG.soft_margin_m, 0.0) + tol_m
     assert r.v_perf[1] == pytest.approx(diag, abs=1e-6)
 
 
-def test_braking_curve_ignores_the_ground_ring_below():
+def test_braking_curve_ignores_the_ground_ring_below(brake):
     # GIVEN a ring of ground points 40 deg below horizontal (how a lidar sees the ground)
+    _, _, pf, _ = brake
     az = np.linspace(0.0, 2.0 * math.pi, 24, endpoint=False)
     el = math.radians(-40.0)
     ring = 2.5 * np.stack(
         [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.full(az.size, math.sin(el))], axis=1
     )
     # WHEN commanded horizontally at 5 m/s
-    r = PF_BRAKE.apply(np.zeros(3), (5.0, 0.0, 0.0), ring)
+    r = pf.apply(np.zeros(3), (5.0, 0.0, 0.0), ring)
     # THEN the braking curve leaves those steep directions to the fixed band: unchanged
     np.testing.assert_allclose(r.v_perf, PF.apply(np.zeros(3), (5.0, 0.0, 0.0), ring).v_perf)
     np.testing.assert_allclose(r.v_perf, (5.0, 0.0, 0.0), atol=1e-9)
 
 
-def test_braking_speed_inverts_the_table():
-    # GIVEN the px4 preset's scaled stopping-distance table
-    table = PF_BRAKE.band_table
-    dv = 0.25
-    # THEN braking_speed is its piecewise-linear inverse, 0 at 0 and unbounded beyond its end
-    assert fk.braking_speed(0.0, table, dv) == 0.0
-    assert fk.braking_speed(table[-1] + 0.1, table, dv) == math.inf
-    for i in (1, 2, 4, 6):
-        assert fk.braking_speed(float(table[i]), table, dv) >= i * dv - 1e-9
+def test_stopping_distance_grows_with_speed(request, brake):
+    # GIVEN the preset's stopping distance from level flight at each table speed
+    name, _, _, raw = brake
+    if name in NON_MONOTONIC_STOPPING:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=NON_MONOTONIC_STOPPING[name]))
+    # THEN a faster start never stops shorter (what PX4 and the paper cascade do)
+    drops = [(i * DV, raw[i], raw[i + 1]) for i in range(len(raw) - 1) if raw[i + 1] < raw[i]]
+    assert drops == []
+
+
+def test_band_table_is_the_least_non_decreasing_cover_of_the_stopping_distance(brake):
+    # GIVEN the preset's scaled stopping-distance table (the filter's braking curve) and the
+    # model's stopping distances at the same speeds, capped at the widest band
+    _, _, pf, raw = brake
+    table = pf.band_table
+    needed = np.minimum(CFG_BRAKE.band_stop_factor * raw, BAND_MAX_M)
+    # THEN it starts at 0, never shrinks as the approach grows (braking_speed inverts it by
+    # bisection), never under-estimates the stop at a table speed, and is no wider than the
+    # stop from that speed or a lower one requires
+    assert table.shape == needed.shape
+    assert table[0] == 0.0
     assert np.all(np.diff(table) >= 0.0)
-    assert PF_BRAKE.band_m(3.0) > 5.0
-    assert PF_BRAKE.band_m(0.0) == CFG.band_m
+    assert np.all(table >= needed)
+    for i in range(len(table)):
+        assert table[i] == needed[: i + 1].max()
+
+
+def test_braking_speed_allows_only_speeds_that_stop_in_time(brake):
+    # GIVEN the preset's braking curve and clearances across its range
+    _, _, pf, raw = brake
+    table = pf.band_table
+    needed = np.minimum(CFG_BRAKE.band_stop_factor * raw, BAND_MAX_M)
+    speeds = DV * np.arange(len(table))
+    for dist_m in np.linspace(0.0, 1.1 * table[-1], 97):
+        v = fk.braking_speed(float(dist_m), table, DV)
+        # THEN from every table speed up to the allowed one the model stops within it ...
+        assert np.all(needed[speeds <= v] <= dist_m + 1e-12), (dist_m, v)
+        # ... and every table speed from which it and all slower ones stop in time is allowed
+        ok = np.nonzero(np.maximum.accumulate(needed) <= dist_m)[0]
+        assert v >= speeds[ok[-1]] - 1e-9
+
+
+def test_braking_speed_inverts_the_table(brake):
+    # GIVEN the preset's scaled stopping-distance table
+    _, _, pf, _ = brake
+    table = pf.band_table
+    # THEN braking_speed is its piecewise-linear inverse, 0 at 0 and unbounded beyond its end
+    assert fk.braking_speed(0.0, table, DV) == 0.0
+    assert fk.braking_speed(table[-1] + 0.1, table, DV) == math.inf
+    for i in range(1, len(table) - 1):
+        if table[i + 1] > table[i]:  # on a flat stretch it answers the stretch's last speed
+            assert fk.braking_speed(float(table[i]), table, DV) == pytest.approx(i * DV)
+    # AND the band is the fixed one at rest and the table's entry (if wider) at a table speed
+    assert pf.band_m(0.0) == CFG.band_m
+    assert pf.band_m(3.0) == pytest.approx(max(CFG.band_m, table[round(3.0 / DV)]))
 
 
 # ---------------------------------------------------------------------------- push-out speed

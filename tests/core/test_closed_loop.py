@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from companion.core.filter_config import FilterConfig
-from companion.core.model import PredictionModel
-from companion.core.params import get_preset
+from companion.core.model import STOPPED_SPEED_MPS, PredictionModel
+from companion.core.params import PRESETS, get_preset
 from companion.core.safety_filter import (
     CloudSnapshot,
     Command,
@@ -40,6 +40,9 @@ class Flight:
     decisions: list
     hard_margin_m: float
     radius_m: float
+    x_final: np.ndarray  # (16,) the plant's full state at the end
+    config: FilterConfig
+    preset: str
 
     def after(self, t_s: float) -> np.ndarray:
         return self.t_s >= t_s
@@ -86,8 +89,18 @@ def fly(
         sent = new
         t += period * cfg.dt_s
     return Flight(
-        np.array(ts), np.array(ps), np.array(vs), np.array(cs), ds, cfg.hard_margin_m, radius
-    )
+        np.array(ts), np.array(ps), np.array(vs), np.array(cs), ds, cfg.hard_margin_m, radius,
+        x, cfg, preset,
+    )  # fmt: skip
+
+
+def rest_position(f: Flight) -> np.ndarray:
+    """Where the vehicle comes to rest if the backup (zero velocity) is flown from the end of
+    the flight on (the plant is the prediction model, so this is exact up to RK4)."""
+    model = PredictionModel(get_preset(f.preset))
+    traj = model.rollout(f.x_final, np.zeros(4), 0.0, 60.0, 0.02)
+    assert np.linalg.norm(traj[-1, 3:6]) < 1e-3  # at rest
+    return traj[-1, 0:3]
 
 
 def assert_never_violates(f: Flight) -> None:
@@ -108,12 +121,17 @@ def test_head_on_into_a_wall_stops_and_holds(perf_voxel_m):
     f = fly(world, (5.0, 0.0, 0.0), 4.0, perf_voxel_m=perf_voxel_m)
     # THEN it never comes closer than the hard margin, ...
     assert_never_violates(f)
-    # ... it was fast before the wall and has stopped at the end, ...
+    # ... it was fast before the wall and has stopped at the end (the model's "stopped":
+    # below STOPPED_SPEED_MPS) inside the performance band, soft margin + band_m, where the
+    # performance filter removes the approach (stopping farther out would waste room), ...
     assert np.linalg.norm(f.vel_mps, axis=1).max() > 3.0
-    assert np.linalg.norm(f.vel_mps[-1]) < 0.15
-    # ... and it holds there instead of drifting through (last second: barely moves)
+    assert np.linalg.norm(f.vel_mps[-1]) < STOPPED_SPEED_MPS
+    cfg = f.config
+    assert f.clearance_m[-1] <= cfg.soft_margin_m + cfg.band_m
+    # ... and it holds there instead of drifting through: in the last second it moves less
+    # than a vehicle below STOPPED_SPEED_MPS could
     late = f.pos_m[f.after(3.0)]
-    assert np.ptp(late[:, 0]) < 0.1
+    assert np.ptp(late[:, 0]) < STOPPED_SPEED_MPS * 1.0
     assert f.pos_m[:, 0].max() < 3.0 - f.radius_m - f.hard_margin_m
     assert any(d.intervening for d in f.decisions)
 
@@ -127,10 +145,16 @@ def test_45_degrees_into_a_wall_slides_along_it(perf_voxel_m):
     f = fly(world, (s, s, 0.0), 4.0, perf_voxel_m=perf_voxel_m)
     # THEN it never violates the hard margin, ...
     assert_never_violates(f)
-    # ... it does not cross the wall, and once sliding it keeps most of the parallel speed
+    # ... it does not cross the wall, and once sliding it keeps most of the parallel speed:
+    # the performance filter keeps the speed along the wall and holds the vehicle outside the
+    # soft margin, where the backup (sliding to a stop along the wall) has h_T^Ω >= Δm - (the
+    # barrier's sample padding dt/2 * |v|), so eq. (23) gives λ >= 1 - exp(-3 (that) / Δm)
+    # and eq. (22) keeps λ of the parallel command (v_b = 0 outside the soft margin)
+    cfg = f.config
     assert f.pos_m[:, 0].max() < 2.0
     sliding = f.vel_mps[f.after(2.5)]
-    assert sliding[:, 1].mean() >= 0.6 * s
+    h_min = cfg.margin_gap_m - 0.5 * cfg.dt_s * s
+    assert sliding[:, 1].mean() >= (1.0 - math.exp(-3.0 * h_min / cfg.margin_gap_m)) * s
     assert abs(sliding[:, 0].mean()) < 0.2
 
 
@@ -144,7 +168,9 @@ def test_down_a_corridor_1_5_m_wide(perf_voxel_m):
     assert_never_violates(f)
     assert f.pos_m[-1, 0] > 8.0
     assert f.vel_mps[f.after(1.5), 0].mean() > 4.0
-    assert np.abs(f.pos_m[:, 1]).max() < 0.05
+    # and it stays on the centre line: the corridor, its cloud and the command are symmetric
+    # about it, so any sideways motion is rounding
+    assert np.abs(f.pos_m[:, 1]).max() < 1e-9
 
 
 @pytest.mark.parametrize("perf_voxel_m", [None, 0.1])
@@ -190,17 +216,42 @@ def test_through_a_row_of_pillars():
 def test_head_on_with_the_px4_preset():
     # GIVEN the px4 preset (slow, acceleration-limited) and a wall 6 m ahead
     params = get_preset("px4")
-    horizon = FilterConfig().resolved_horizon_s(params)
-    world = _worlds.wall(6.0)
+    cfg = FilterConfig()
+    horizon = cfg.resolved_horizon_s(params)
+    wall_x = 6.0
+    world = _worlds.wall(wall_x)
     # WHEN the pilot commands 5 m/s at it
     f = fly(world, (5.0, 0.0, 0.0), min(8.0, 2.0 + 1.5 * horizon), preset="px4")
-    # THEN no violation, and it ends slow and short of the wall
+    # THEN no violation, and it stays short of the wall, ...
     assert_never_violates(f)
-    assert f.pos_m[:, 0].max() < 6.0 - f.radius_m - f.hard_margin_m
-    assert np.linalg.norm(f.vel_mps[-1]) < 0.3
+    boundary_x = wall_x - f.radius_m - f.hard_margin_m  # body centre at the hard margin
+    slack = _worlds.sampling_slack_m(SPACING_M, f.radius_m + f.hard_margin_m)
+    assert f.pos_m[:, 0].max() < boundary_x
+    # ... the backup from where it ended still stops it outside the hard margin (this is what
+    # "ends slow" has to mean for a vehicle that needs ~8 m to stop from 2 m/s) ...
+    rest_x = rest_position(f)[0]
+    assert rest_x <= boundary_x + slack
+    # ... AND it used the room it had instead of stopping early. The commit check refuses a
+    # plan only when holding the next command for hold_s (one period plus the link latency)
+    # would violate; that adds at most a_max * hold_s of speed (a_max: the largest
+    # acceleration of the flight, 3.8 m/s^2 <= g tan(max_tilt)), which moves the stop by at
+    # most that times dSD/dv (the model's stopping distance per m/s up to the peak speed),
+    # and the last passing plan was shortened by stop_coast_time_s * |v_T| (eq. 9's coast).
+    model = PredictionModel(params)
+    speed = np.linalg.norm(f.vel_mps, axis=1)
+    a_max = float(np.abs(np.diff(f.vel_mps[:, 0])).max() / cfg.dt_s)
+    hold_s = cfg.command_period_s + cfg.link_latency_s
+    grid = 0.25 * np.arange(int(speed.max() / 0.25) + 2)
+    sd = [model.stopping_distance_m(v, 0.02, 30.0) for v in grid]
+    dsd_dv = float(np.max(np.diff(sd)) / 0.25)
+    x_peak = model.hover_state(np.zeros(3))
+    x_peak[3] = speed.max()
+    v_t = np.linalg.norm(model.rollout(x_peak, np.zeros(4), 0.0, horizon, cfg.dt_s)[-1, 3:6])
+    room_left_m = a_max * hold_s * dsd_dv + cfg.stop_coast_time_s * v_t  # 0.64 m here
+    assert rest_x >= boundary_x - room_left_m, (rest_x, boundary_x, room_left_m)
 
 
-@pytest.mark.parametrize("preset", ["paper"])
+@pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_free_space_passes_unchanged(preset):
     # GIVEN nothing within reach (a far wall)
     world = _worlds.wall(60.0)

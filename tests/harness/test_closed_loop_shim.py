@@ -13,6 +13,8 @@ import math
 import numpy as np
 import pytest
 
+from companion.core.filter_config import FilterConfig
+from companion.core.model import STOPPED_SPEED_MPS
 from sitl_shim.harness import crosscheck as cc
 from sitl_shim.harness.campaign import LongestFreeRayPlanner
 from sitl_shim.harness.closed_loop import (
@@ -29,7 +31,8 @@ from sitl_shim.worlds import load_world
 
 WALL_X_M = 10.0
 RADIUS_M = 0.25
-HARD_M = 0.2
+CFG = FilterConfig()  # what run_closed_loop flies unless told otherwise
+HARD_M = CFG.hard_margin_m  # the paper's 0.2 m
 DIAG = 5.0 / math.sqrt(2.0)
 
 PX4_SLIDE_REASON = (
@@ -63,9 +66,11 @@ def _head_on(preset: str, duration_s: float) -> dict:
 
 def _assert_stopped_before_wall(r: dict) -> None:
     _assert_safe(r)
-    assert _speed(r["final_velocity_core_mps"]) < 0.1, r
+    assert _speed(r["final_velocity_core_mps"]) < STOPPED_SPEED_MPS, r  # the model's "stopped"
     assert r["final_position_core_m"][0] < WALL_X_M - RADIUS_M - HARD_M, r
-    assert r["final_position_core_m"][0] > 5.0, r  # it did fly towards the wall
+    # it did fly up to the wall: it ends inside the performance band (soft margin + band_m),
+    # where the performance filter removes the approach; stopping farther out wastes room
+    assert r["final_position_core_m"][0] > WALL_X_M - RADIUS_M - CFG.soft_margin_m - CFG.band_m, r
     assert r["filter"]["interventions"] > 0
 
 
@@ -128,7 +133,8 @@ def test_corridor_px4_no_violation_and_progress():
     # THEN no violation, and it makes progress through the corridor
     _assert_safe(r)
     assert r["final_position_core_m"][0] > 15.0, r
-    assert abs(r["final_position_core_m"][1]) < 0.3, r
+    # 0.75 m half-width - radius - hard margin: the body stays outside both hard margins
+    assert abs(r["final_position_core_m"][1]) < 0.75 - RADIUS_M - HARD_M, r
     assert r["speed_retention"] > 0.3, r
 
 

@@ -63,9 +63,10 @@ def test_rk4_rollout_matches_plain_python_reference(name):
     assert np.max(np.abs(traj - expected) / scale) < 1e-9
 
 
-def test_derivative_matches_reference_with_external_force():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_derivative_matches_reference_with_external_force(name):
     # GIVEN an arbitrary state, command and external force
-    params = get_preset("paper")
+    params = get_preset(name)
     m = PredictionModel(params)
     ref = ReferenceModel(params)
     x = m.state_from_kinematics([0, 0, 0], [1.0, 2.0, -1.0], [0.2, 0.1, -1.0], [0.5, 0.4, -0.3])
@@ -81,13 +82,14 @@ def test_derivative_matches_reference_with_external_force():
     np.testing.assert_allclose(got[3:6] - no_force[3:6], force / params.airframe.mass_kg)
 
 
-def test_kernels_run_without_jit():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_kernels_run_without_jit(name):
     # GIVEN NUMBA_DISABLE_JIT=1 (plain Python semantics, used for coverage runs)
     code = (
         "import numpy as np\n"
         "from companion.core.model import PredictionModel\n"
         "from companion.core.params import get_preset\n"
-        "m = PredictionModel(get_preset('px4'))\n"
+        f"m = PredictionModel(get_preset({name!r}))\n"
         "x = m.hover_state([0, 0, 0]); x[3] = 3.0\n"
         "t = m.rollout(x, np.array([1.0, 0, 0, 0]), 0.1, 0.3, 0.01)\n"
         "assert np.all(np.isfinite(t)) and t.shape == (31, 16)\n"
@@ -192,9 +194,9 @@ def test_velocity_command_is_world_frame_at_any_heading(model):
     assert abs(traj[-1, 4]) < 0.05
 
 
-def test_tilt_signs_follow_the_rotation_convention():
+def test_tilt_signs_follow_the_rotation_convention(model):
     # GIVEN the open-loop plant at hover thrust
-    m = PredictionModel(get_preset("paper"))
+    m = model
     volts = np.full(4, m.voltages(m.hover_state([0, 0, 0]), np.zeros(4))[0])
     p = m.param_vector
     out = np.empty(16)
@@ -212,9 +214,9 @@ def test_tilt_signs_follow_the_rotation_convention():
     assert abs(out[3]) < 1e-12
 
 
-def test_mixing_produces_the_torque_each_loop_asks_for():
+def test_mixing_produces_the_torque_each_loop_asks_for(model):
     # GIVEN level hover, at rest, and velocity errors that ask for +pitch, +roll, +yaw rate
-    m = PredictionModel(get_preset("paper"))
+    m = model
     x = m.hover_state([0, 0, 0])
     # WHEN +x velocity is wanted: theta_des > 0, rear motors (2, 3) speed up
     v = m.voltages(x, [1.0, 0, 0, 0])
@@ -269,9 +271,9 @@ def test_rollout_holds_then_backs_up(model):
     assert traj[-1, 3] < traj[len(held) - 1, 3]
 
 
-def test_rollout_kernel_writes_into_caller_buffers():
+def test_rollout_kernel_writes_into_caller_buffers(model):
     # GIVEN caller-owned work and trajectory buffers
-    m = PredictionModel(get_preset("paper"))
+    m = model
     p = m.param_vector
     x0 = m.hover_state([0, 0, 0])
     work = np.zeros((5, 16))
@@ -283,9 +285,9 @@ def test_rollout_kernel_writes_into_caller_buffers():
     assert np.max(np.abs(traj[:, 0:6])) < 1e-9
 
 
-def test_voltages_stay_within_limits():
+def test_voltages_stay_within_limits(model):
     # GIVEN an absurd command and a violently tumbling state
-    m = PredictionModel(get_preset("paper"))
+    m = model
     af = m.params.airframe
     x = m.state_from_kinematics([0, 0, 0], [30, -30, 10], [1.0, -1.2, 3.0], [20, -20, 10])
     for cmd in ([1e6, -1e6, 1e6, 1e6], [-1e6, 1e6, -1e6, -1e6], [0, 0, 0, 0]):
@@ -382,8 +384,8 @@ def test_other_bad_inputs_raise():
         PredictionModel({"mass_kg": 1.0})
 
 
-def test_step_does_not_modify_its_input():
-    m = PredictionModel(get_preset("paper"))
+def test_step_does_not_modify_its_input(model):
+    m = model
     x = m.hover_state([0, 0, 0])
     before = x.copy()
     new = m.step(x, [1.0, 0, 0, 0], DT_S)
@@ -391,14 +393,15 @@ def test_step_does_not_modify_its_input():
     assert not np.array_equal(new, before)
 
 
-def test_state_from_kinematics_defaults_motors_to_hover_for_the_tilt():
+def test_state_from_kinematics_defaults_motors_to_hover_for_the_tilt(model):
     # GIVEN a tilted attitude and no motor speeds (the daemon only knows ODOMETRY)
-    m = PredictionModel(get_preset("px4"))
+    m = model
     x = m.state_from_kinematics([1, 2, 3], [0.5, 0, 0], [0.2, 0.1, 0.0], [0, 0, 0])
     af = m.params.airframe
     # THEN total thrust times cos(phi) cos(theta) equals the weight
     f_z = 4 * af.k_f * x[12] ** 2
-    assert f_z * math.cos(0.2) * math.cos(0.1) == pytest.approx(af.mass_kg * 9.81)
+    weight_n = af.mass_kg * m.params.gravity_mps2
+    assert f_z * math.cos(0.2) * math.cos(0.1) == pytest.approx(weight_n)
 
 
 # --- parameters ------------------------------------------------------------------------------

@@ -1,4 +1,9 @@
-"""Safety filter: h, h_b, h_T^Ω (eq. 9), λ (eqs. 22-23), the commit check, config, records."""
+"""Safety filter: h, h_b, h_T^Ω (eq. 9), λ (eqs. 22-23), the commit check, config, records.
+
+The properties of the filter run once per model preset (``PRESET_NAMES``: every preset, so
+presets added later are covered), each with its recommended horizon; scenes whose outcome
+depends on how far the preset needs to stop are placed by its stopping distance.
+"""
 
 from __future__ import annotations
 
@@ -27,10 +32,22 @@ MODEL = PredictionModel(PAPER)
 RADIUS = PAPER.airframe.vehicle_radius_m
 CFG = FilterConfig(horizon_s=2.0)
 CFG_PX4 = FilterConfig()  # the px4 preset's recommended horizon
+PRESET_NAMES = sorted(PRESETS)
 
 
 def make_filter(cfg: FilterConfig = CFG) -> SafetyFilter:
     return SafetyFilter(cfg, PAPER)
+
+
+def preset_rig(name: str, cfg: FilterConfig | None = None):
+    """(filter with cfg or the preset's recommended horizon, its model) for a preset."""
+    params = get_preset(name)
+    return SafetyFilter(cfg or FilterConfig(), params), PredictionModel(params)
+
+
+def stop_distance_m(name: str, speed_mps: float) -> float:
+    """The preset's stopping distance from level flight at speed_mps (the backup)."""
+    return PredictionModel(get_preset(name)).stopping_distance_m(speed_mps)
 
 
 def wall_cloud(distance_m: float) -> CloudSnapshot:
@@ -41,7 +58,12 @@ def brute_barrier(traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s):
     """The definition of the tightened h_T^Ω, by querying every sample against every point."""
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
-    d = np.sqrt(((traj[:, None, 0:3] - pts[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+    d = np.concatenate(
+        [
+            np.sqrt(((chunk[:, None, 0:3] - pts[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+            for chunk in np.array_split(traj, max(1, len(traj) // 64))
+        ]
+    )
     vmax = np.maximum(
         speeds, np.maximum(np.r_[speeds[0], speeds[:-1]], np.r_[speeds[1:], speeds[-1]])
     )
@@ -104,26 +126,31 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_
         assert queries <= (n + 1) + (n + 8) // 8 + 1
 
 
-def test_hover_in_front_of_a_wall_h_equals_distance_minus_radius_and_margin():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_hover_in_front_of_a_wall_h_equals_distance_minus_radius_and_margin(name):
     # GIVEN the vehicle hovering 1.0 m from a wall (its closest point straight ahead)
-    filt = make_filter()
-    x = MODEL.hover_state(np.zeros(3))
+    filt, model = preset_rig(name)
+    radius = model.params.airframe.vehicle_radius_m
+    x = model.hover_state(np.zeros(3))
     d = filt.step(VehicleState(0.0, x), wall_cloud(1.0), Command(0.0, (0.0, 0.0, 0.0)), 0.0)
     # THEN h = 1.0 - (radius + hard margin), and h_T^Ω is that too (the backup holds still),
     # h_b = stop_speed * stop_barrier_time (at rest), and λ follows eq. (23)
-    expected_h = 1.0 - (RADIUS + CFG.hard_margin_m)
+    expected_h = 1.0 - (radius + filt.config.hard_margin_m)
     assert d.h_now_m == pytest.approx(expected_h, abs=1e-9)
     assert d.h_T_m == pytest.approx(expected_h, abs=1e-6)
-    assert d.h_b == pytest.approx(CFG.stop_speed_mps * CFG.stop_barrier_time_s, abs=1e-6)
-    assert d.lambda_ == pytest.approx(1.0 - math.exp(-3.0 * d.h_T_m / CFG.margin_gap_m))
+    assert d.h_b == pytest.approx(
+        filt.config.stop_speed_mps * filt.config.stop_barrier_time_s, abs=1e-6
+    )
+    assert d.lambda_ == pytest.approx(1.0 - math.exp(-3.0 * d.h_T_m / filt.config.margin_gap_m))
     np.testing.assert_allclose(d.nearest_point, (1.0, 0.0, 0.0), atol=1e-12)
     assert d.nearest_distance_m == pytest.approx(1.0)
 
 
-def test_h_b_is_negative_when_the_horizon_is_too_short_to_stop():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_h_b_is_negative_when_the_horizon_is_too_short_to_stop(name):
     # GIVEN a horizon far too short to stop from 5 m/s, in free space
-    filt = make_filter(FilterConfig(horizon_s=0.3))
-    x = MODEL.hover_state(np.zeros(3))
+    filt, model = preset_rig(name, FilterConfig(horizon_s=0.3))
+    x = model.hover_state(np.zeros(3))
     x[3] = 5.0
     d = filt.step(VehicleState(0.0, x), wall_cloud(80.0), Command(0.0, (5.0, 0.0, 0.0)), 0.0)
     # THEN the end-set term fails, h_T^Ω <= 0, λ = 0 and the backup (v_b = 0) is sent
@@ -154,17 +181,21 @@ def test_default_horizon_stops_each_preset_from_max_speed(name):
     assert d.h_T_m > 0.0
 
 
-def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed():
-    # GIVEN the vehicle at 3 m/s towards a wall, at a range of distances
-    filt = make_filter()
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
+    # GIVEN the vehicle at 3 m/s towards a wall, at a range of distances from inside the
+    # soft margin to about twice where the backup from 3 m/s reaches the hard margin
+    filt, model = preset_rig(name)
+    radius = model.params.airframe.vehicle_radius_m
+    reach_m = radius + filt.config.hard_margin_m + stop_distance_m(name, 3.0)
     seen = set()
-    for dist in np.linspace(0.8, 4.0, 33):
+    for dist in np.linspace(0.8, 2.3 * reach_m, 33):
         filt.reset()
-        x = MODEL.hover_state(np.zeros(3))
+        x = model.hover_state(np.zeros(3))
         x[3] = 3.0
         d = filt.step(VehicleState(0.0, x), wall_cloud(dist), Command(0.0, (4.0, 1.0, 0.0)), 0.0)
         seen.add(d.commit)
-        lam = 0.0 if d.h_T_m <= 0 else 1.0 - math.exp(-3.0 * d.h_T_m / CFG.margin_gap_m)
+        lam = 0.0 if d.h_T_m <= 0 else 1.0 - math.exp(-3.0 * d.h_T_m / filt.config.margin_gap_m)
         # THEN λ is eq. (23) of h_T^Ω
         assert d.lambda_ == pytest.approx(lam, abs=1e-12)
         if d.commit == "candidate":
@@ -183,13 +214,16 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed():
     assert seen & {"v_b", "zero"}
 
 
-def test_commit_check_equals_a_python_rollout_of_the_plan():
-    # GIVEN a decision whose candidate was committed
-    cfg = CFG
-    filt = make_filter(cfg)
-    x = MODEL.hover_state(np.zeros(3))
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_commit_check_equals_a_python_rollout_of_the_plan(name):
+    # GIVEN a decision whose candidate was committed (the wall 1.2 m beyond the stop from
+    # the current 2 m/s)
+    filt, model = preset_rig(name)
+    radius = model.params.airframe.vehicle_radius_m
+    cfg = filt.config
+    x = model.hover_state(np.zeros(3))
     x[3] = 2.0
-    cloud = wall_cloud(2.5)
+    cloud = wall_cloud(radius + cfg.hard_margin_m + stop_distance_m(name, 2.0) + 1.2)
     d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (3.0, 0.5, 0.0)), 0.0)
     assert d.commit == "candidate"
     # WHEN the plan (previous command = zero for the latency, candidate for one period, then
@@ -199,21 +233,22 @@ def test_commit_check_equals_a_python_rollout_of_the_plan():
     n_total = filt.latency_steps + filt.period_steps + filt.n_backup
     for k in range(n_total):
         in_hold = filt.latency_steps <= k < filt.latency_steps + filt.period_steps
-        xs = MODEL.step(xs, d.command if in_hold else np.zeros(4), cfg.dt_s)
+        xs = model.step(xs, d.command if in_hold else np.zeros(4), cfg.dt_s)
         traj.append(xs)
     ref = brute_barrier(
-        np.array(traj), cfg.dt_s, cloud.index.points, RADIUS + cfg.hard_margin_m,
+        np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
         cfg.stop_speed_mps, cfg.stop_barrier_time_s, cfg.stop_coast_time_s,
     )  # fmt: skip
     # THEN the filter's h_commit is that value
     assert d.h_commit_m == pytest.approx(ref[0], abs=1e-9)
 
 
-def test_in_flight_command_is_part_of_the_next_plan():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_in_flight_command_is_part_of_the_next_plan(name):
     # GIVEN two filters in the same state; one has just sent a fast command towards the wall
-    x = MODEL.hover_state(np.zeros(3))
+    (a, model), (b, _) = preset_rig(name), preset_rig(name)
+    x = model.hover_state(np.zeros(3))
     cloud = wall_cloud(1.2)
-    a, b = make_filter(), make_filter()
     b.note_sent((5.0, 0.0, 0.0, 0.0))
     # WHEN both filter the same command
     da = a.step(VehicleState(0.0, x), cloud, Command(0.0, (0.0, 0.0, 0.0)), 0.0)
@@ -224,7 +259,8 @@ def test_in_flight_command_is_part_of_the_next_plan():
         b.note_sent((math.nan, 0.0, 0.0, 0.0))
 
 
-def test_kernels_run_without_jit_and_agree():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_kernels_run_without_jit_and_agree(name):
     # GIVEN one filter step computed with numba and the same in plain Python
     script = (
         "import numpy as np, json\n"
@@ -234,7 +270,7 @@ def test_kernels_run_without_jit_and_agree():
         "from companion.core.safety_filter import *\n"
         "from companion.core.spatial_index import PointIndex\n"
         "from tests.core import _worlds\n"
-        "p = get_preset('paper'); m = PredictionModel(p)\n"
+        f"p = get_preset({name!r}); m = PredictionModel(p)\n"
         "f = SafetyFilter(FilterConfig(horizon_s=0.5), p)\n"
         "x = m.hover_state(np.zeros(3)); x[3] = 2.0\n"
         "c = CloudSnapshot(0.0, PointIndex.build(_worlds.corner(1.2).points(0.1)))\n"
@@ -424,15 +460,22 @@ def test_least_unsafe_sends_zero_when_every_plan_hits():
     np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
 
 
-def test_a_failing_blend_with_a_passing_zero_plan_is_not_least_unsafe():
-    # GIVEN a fine scan towards a wall across the distance where the blend starts failing
-    filt = make_filter()
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_a_failing_blend_with_a_passing_zero_plan_is_not_least_unsafe(name):
+    # GIVEN a fine scan towards a wall across the distance where the blend starts failing:
+    # from where h_T^Ω of the backup from 3 m/s is 0 (h_T^Ω moves 1:1 with a wall straight
+    # ahead, so one step at the level-flight stopping distance locates it), 15 cm on
+    filt, model = preset_rig(name)
+    radius = model.params.airframe.vehicle_radius_m
+    x = model.hover_state(np.zeros(3))
+    x[3] = 3.0
+    probe_m = radius + filt.config.hard_margin_m + stop_distance_m(name, 3.0)
+    go = Command(0.0, (5.0, 0.0, 0.0))
+    wall_h0_m = probe_m - filt.step(VehicleState(0.0, x), wall_cloud(probe_m), go, 0.0).h_T_m
     seen = 0
-    for dist in np.linspace(1.7, 1.85, 31):
+    for dist in np.linspace(wall_h0_m - 0.01, wall_h0_m + 0.14, 31):
         filt.reset()
-        x = MODEL.hover_state(np.zeros(3))
-        x[3] = 3.0
-        d = filt.step(VehicleState(0.0, x), wall_cloud(dist), Command(0.0, (5.0, 0.0, 0.0)), 0.0)
+        d = filt.step(VehicleState(0.0, x), wall_cloud(dist), go, 0.0)
         if d.commit in ("v_b", "zero") and d.h_T_m >= 0.0:
             # THEN a fallback whose plan passes is not flagged as least unsafe
             assert not d.least_unsafe
@@ -443,10 +486,11 @@ def test_a_failing_blend_with_a_passing_zero_plan_is_not_least_unsafe():
     assert seen > 0
 
 
-def test_a_passing_plan_is_not_least_unsafe():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_a_passing_plan_is_not_least_unsafe(name):
     # GIVEN free space THEN the candidate passes and the decision is not a fallback
-    filt = make_filter()
-    x = MODEL.hover_state(np.zeros(3))
+    filt, model = preset_rig(name)
+    x = model.hover_state(np.zeros(3))
     d = filt.step(VehicleState(0.0, x), wall_cloud(50.0), Command(0.0, (1.0, 0.0, 0.0)), 0.0)
     assert d.commit == "candidate"
     assert not d.least_unsafe
@@ -476,13 +520,13 @@ def _fly(filt: SafetyFilter, params, x, cloud, v_cmd, duration_s: float):
     return decisions, np.array(states)
 
 
-@pytest.mark.parametrize("preset", ["paper", "px4"])
+@pytest.mark.parametrize("preset", PRESET_NAMES)
 def test_inside_the_hard_margin_a_command_away_is_sent_and_the_vehicle_leaves(preset):
     # GIVEN the vehicle hovering 0.15 m (clearance) from a wall, inside the 0.2 m hard margin
     params = get_preset(preset)
     filt = SafetyFilter(FilterConfig(), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
-    cloud = wall_cloud(RADIUS + 0.15)
+    cloud = wall_cloud(params.airframe.vehicle_radius_m + 0.15)
     # WHEN the command points away from the wall
     d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (-2.0, 0.0, 0.0)), 0.0)
     # THEN the filter recovers: the away command passes the recovery rule and is sent
@@ -506,7 +550,7 @@ def test_inside_the_hard_margin_a_command_away_is_sent_and_the_vehicle_leaves(pr
     st.floats(0.02, 0.19),
     st.floats(-math.pi / 2.5, math.pi / 2.5),
     st.floats(0.1, 5.0),
-    st.sampled_from(["paper", "px4"]),
+    st.sampled_from(PRESET_NAMES),
 )
 def test_inside_the_hard_margin_a_command_into_the_wall_never_approaches(
     clearance_m, angle_rad, speed_mps, preset
@@ -515,7 +559,7 @@ def test_inside_the_hard_margin_a_command_into_the_wall_never_approaches(
     params = get_preset(preset)
     filt = SafetyFilter(FilterConfig(), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
-    cloud = wall_cloud(RADIUS + clearance_m)
+    cloud = wall_cloud(params.airframe.vehicle_radius_m + clearance_m)
     # WHEN the command points into the wall (up to 72 deg off its normal)
     v = speed_mps * np.array([math.cos(angle_rad), math.sin(angle_rad), 0.0])
     decisions, xs = _fly(filt, params, x, cloud, v, 0.6)
@@ -528,11 +572,13 @@ def test_inside_the_hard_margin_a_command_into_the_wall_never_approaches(
     assert min(d.h_now_m for d in decisions) >= decisions[0].h_now_m - 1e-6
 
 
-def test_exactly_at_the_hard_margin_the_commit_rule_is_unchanged():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_exactly_at_the_hard_margin_the_commit_rule_is_unchanged(name):
     # GIVEN the vehicle at rest with h exactly 0 (one obstacle point at radius + hard margin)
-    filt = make_filter()
-    x = MODEL.hover_state(np.zeros(3))
-    px = RADIUS + CFG.hard_margin_m
+    filt, model = preset_rig(name)
+    radius = model.params.airframe.vehicle_radius_m
+    x = model.hover_state(np.zeros(3))
+    px = radius + filt.config.hard_margin_m
     cloud = CloudSnapshot(0.0, PointIndex.build(np.array([[px, 0.0, 0.0]])))
     # WHEN the command points away
     d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (-2.0, 0.0, 0.0)), 0.0)

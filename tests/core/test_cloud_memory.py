@@ -299,8 +299,10 @@ def test_memory_recovers_the_floor_a_single_scan_cannot_see():
     # WHEN the nearest obstacle is asked from the last scan alone and from the memory
     single = PointIndex.build(scan).nearest(position)[0]
     remembered = mem.build_index(stamp, position, crop_radius_m=10.0).nearest(position)[0]
-    # THEN the single scan sees only the walls (3 m); the memory knows the floor 1 m below
-    assert single > 2.9
+    # THEN the single scan sees only the walls (every hit is >= 3 m away: the walls are at
+    # y = +-3 m, and the -15 deg ring meets the floor 1 / sin(15 deg) = 3.9 m out); the
+    # memory knows the floor 1 m below
+    assert single >= 3.0 - 1e-9
     assert remembered == pytest.approx(1.0, abs=0.05 * math.sqrt(3.0))
 
 

@@ -61,13 +61,13 @@ def test_heading_east_is_psi_minus_90_deg():
 def test_nose_down_pitch_tilts_thrust_forward_in_the_core():
     # GIVEN PX4 pitch -0.2 rad (nose down, accelerating north)
     phi, theta, psi = frames.ned_euler_to_core(0.0, -0.2, 0.0)
-    # THEN core theta is +0.2 and the thrust axis leans to +x (north)
+    # THEN core theta is +0.2 and the thrust axis leans to +x (north) by sin(0.2)
     thrust = frames.core_euler_rotation_matrix(phi, theta, psi) @ [0.0, 0.0, 1.0]
     assert theta == pytest.approx(0.2)
-    assert thrust[0] > 0.19
+    np.testing.assert_allclose(thrust, (math.sin(0.2), 0.0, math.cos(0.2)), atol=1e-12)
     # AND PX4 roll +0.2 (right side down, accelerating east) leans thrust to -y (east)
     thrust = frames.core_euler_rotation_matrix(*frames.ned_euler_to_core(0.2, 0.0, 0.0)) @ [0, 0, 1]
-    assert thrust[1] < -0.19
+    np.testing.assert_allclose(thrust, (0.0, -math.sin(0.2), math.cos(0.2)), atol=1e-12)
 
 
 def test_body_rates():

@@ -89,12 +89,25 @@ def _target_for(sim: Simulation, phase) -> PositionTarget | str:
         if getattr(phase, "kind", "") == "brake" and getattr(phase, "variant", None) in ("a", "b"):
             p = np.array(est.position_ned, dtype=np.float64)
             if phase.variant == "b":
-                v = np.array(est.velocity_ned[:2], dtype=np.float64)
-                p[:2] += v * math.hypot(v[0], v[1]) / _STOP_THERE_DIVISOR
-        return PositionTarget(
-            FRAME_LOCAL_NED, _MASK_POSITION, position_ned=tuple(float(x) for x in p)
-        )
+                p = stop_there_position(est.position_ned, est.velocity_ned)
+        return position_target(p)
     raise ValueError(f"phase {phase.name}: command kind {kind!r} cannot be replayed")
+
+
+def position_target(position_ned) -> PositionTarget:
+    """A position-only SET_POSITION_TARGET_LOCAL_NED (mask 0x0DF8, as the recordings sent)."""
+    return PositionTarget(
+        FRAME_LOCAL_NED, _MASK_POSITION, position_ned=tuple(float(x) for x in position_ned)
+    )
+
+
+def stop_there_position(position_ned, velocity_ned) -> np.ndarray:
+    """Brake (b)'s point, "stop there": p + v |v| / 8 horizontally (v the horizontal velocity),
+    at the same altitude."""
+    p = np.array(position_ned, dtype=np.float64).reshape(3)
+    v = np.array(velocity_ned[:2], dtype=np.float64)
+    p[:2] += v * math.hypot(v[0], v[1]) / _STOP_THERE_DIVISOR
+    return p
 
 
 def playback_estimator(flight, t0_s: float) -> PlaybackEstimator:
@@ -102,6 +115,67 @@ def playback_estimator(flight, t0_s: float) -> PlaybackEstimator:
     t, vel_err, pos_err = rec.estimator_errors_ned(flight)
     ok = np.all(np.isfinite(pos_err), axis=1) & np.all(np.isfinite(vel_err), axis=1)
     return PlaybackEstimator(t[ok], pos_err[ok], vel_err[ok], t0_s=t0_s)
+
+
+class FlightRecorder:
+    """Samples a simulation (truth, estimate, attitude, PX4's own setpoints) into a ``Flight``
+    in a time base of one's choosing (``t_rec``: the sample's time there)."""
+
+    def __init__(self) -> None:
+        self._samples = _Samples([], [], [], [], [], [], [], [], [], [])
+
+    def sample(self, sim: Simulation, t_rec: float) -> None:
+        _sample(sim, self._samples, t_rec)
+
+    def flight(self, name: str, phases) -> rec.Flight:
+        return _as_flight(name, self._samples, phases)
+
+
+def airborne_simulation(
+    *,
+    pairing_name: str = "px4-v1.16",
+    seed: int = 0,
+    start_ned=(0.0, 0.0, 0.0),
+    altitude_m: float = 10.0,
+    params: dict[str, float] | None = None,
+    estimator=None,
+) -> Simulation:
+    """A simulation of ``pairing_name`` (``estimator`` overrides its model) armed, taken off
+    from ``start_ned`` to ``altitude_m`` and settled in Hold (at least 6 s after the climb)."""
+    sim = Simulation(
+        **pairing(pairing_name).simulation_kwargs(estimator),
+        start_ned=np.array(start_ned, dtype=np.float64),
+        mavlink=False,
+        truth=False,
+        seed=seed,
+        params=params,
+    )
+    if not sim.arm().accepted:
+        raise RuntimeError("the shim refused to arm")
+    sim.takeoff(float(altitude_m))
+    sim.run_for(climb_duration_s(altitude_m))
+    return sim
+
+
+def climb_duration_s(altitude_m: float) -> float:
+    """How long :func:`airborne_simulation` flies the take-off (climb at 1.5 m/s, then 6 s)."""
+    return max(_SETTLE_BEFORE_S, abs(float(altitude_m)) / 1.5 + _SETTLE_BEFORE_S)
+
+
+def apply_command(sim: Simulation, target: PositionTarget | str, what: str = "") -> None:
+    """Stream ``target`` at 50 Hz (switching to offboard if not there yet: PX4 wants the stream
+    first), or ``"hold"``: stop the stream and switch to PX4 Hold."""
+    if isinstance(target, str):
+        if target != "hold":
+            raise ValueError(f"{what}: unknown command {target!r}")
+        sim.set_offboard_target(None)
+        sim.hold()
+        return
+    sim.set_offboard_target(target)
+    if sim.mode is not FlightMode.OFFBOARD:
+        sim.run_for(SAMPLE_DT_S)
+        if not sim.start_offboard().accepted:
+            raise RuntimeError(f"{what}: offboard refused")
 
 
 def _sample(sim: Simulation, s: _Samples, t_rec: float) -> None:
@@ -149,45 +223,32 @@ def replay(
     k0 = int(np.searchsorted(flight.est_t_s, first.start_s))
     k0 = min(k0, len(flight.est_t_s) - 1)
     p_start = np.array(flight.est_pos_ned[k0], dtype=np.float64)
-    climb_s = max(_SETTLE_BEFORE_S, abs(p_start[2]) / 1.5 + _SETTLE_BEFORE_S)
     if isinstance(estimator, str) and estimator == "playback":
+        climb_s = climb_duration_s(p_start[2])
         estimator = playback_estimator(flight, t0_s=first.start_s - climb_s)
-    sim = Simulation(
-        **pairing(pairing_name).simulation_kwargs(estimator),
-        start_ned=np.array([p_start[0], p_start[1], 0.0]),
-        mavlink=False,
-        truth=False,
+    sim = airborne_simulation(
+        pairing_name=pairing_name,
         seed=seed,
+        start_ned=(p_start[0], p_start[1], 0.0),
+        altitude_m=-float(p_start[2]),
         params=params,
+        estimator=estimator,
     )
-    if not sim.arm().accepted:
-        raise RuntimeError("the shim refused to arm")
-    sim.takeoff(-float(p_start[2]))
-    sim.run_for(climb_s)
     offset = sim.t_s - first.start_s
-    samples = _Samples([], [], [], [], [], [], [], [], [], [])
+    recorder = FlightRecorder()
     for phase in phases:
-        target = _target_for(sim, phase)
-        if target == "hold":
-            sim.set_offboard_target(None)
-            sim.hold()
-        else:
-            sim.set_offboard_target(target)
-            if sim.mode is not FlightMode.OFFBOARD:
-                sim.run_for(SAMPLE_DT_S)
-                if not sim.start_offboard().accepted:
-                    raise RuntimeError(f"{phase.name}: offboard refused")
+        apply_command(sim, _target_for(sim, phase), phase.name)
         end = phase.end_s + offset
         while sim.t_s < end - 0.5 * sim.dt_s:
             sim.run_until(min(end, sim.t_s + SAMPLE_DT_S))
-            _sample(sim, samples, sim.t_s - offset)
-    return _as_flight(flight, samples, pairing_name, seed)
+            recorder.sample(sim, sim.t_s - offset)
+    return recorder.flight(f"{flight.name} (shim {pairing_name}, seed {seed})", flight.phases)
 
 
-def _as_flight(flight, s: _Samples, pairing_name: str, seed: int):
+def _as_flight(name: str, s: _Samples, phases):
     t = np.array(s.t)
     return rec.Flight(
-        name=f"{flight.name} (shim {pairing_name}, seed {seed})",
+        name=name,
         truth_t_s=t,
         truth_pos_ned=np.array(s.truth_pos),
         truth_vel_ned=np.array(s.truth_vel),
@@ -200,7 +261,7 @@ def _as_flight(flight, s: _Samples, pairing_name: str, seed: int):
         vel_sp_ned=np.array(s.vel_sp),
         acc_sp_ned=np.array(s.acc_sp),
         pos_sp_pos_ned=np.array(s.pos_sp),
-        phases=tuple(flight.phases),
+        phases=tuple(phases),
         origin_lla=np.full(3, np.nan),
         truth_offset_ned=np.zeros(3),
     )
@@ -427,18 +488,23 @@ def fit_report(data_dir: Path, seed: int = 0) -> list[Check]:
     checks = velocity_checks(v2, replay(v2, seed=seed, estimator="playback"), "velocity")
     checks += accff_checks(accff, replay(accff, seed=seed, estimator="playback"))
     checks += estimator_checks(v2, [replay(v2, seed=seed + k) for k in range(ESTIMATOR_SEEDS)])
-    runs = []
-    for suffix in ("", "_rep2", "_rep3"):
-        runs.append(
-            rec.load_position_brake_recording(
-                d / f"px4_sih_v1.16_position_brake{suffix}.csv.gz",
-                d / f"px4_sih_v1.16_position_brake{suffix}.diag.csv.gz",
-            )
-        )
+    runs = position_brake_runs(d)
     checks += position_brake_checks(
         runs, [replay(f, seed=seed, estimator="playback") for f in runs]
     )
     return checks
+
+
+def position_brake_runs(data_dir: Path) -> list:
+    """The three position-brake recordings in ``data_dir``, as ``Flight`` s."""
+    d = Path(data_dir)
+    return [
+        rec.load_position_brake_recording(
+            d / f"px4_sih_v1.16_position_brake{suffix}.csv.gz",
+            d / f"px4_sih_v1.16_position_brake{suffix}.diag.csv.gz",
+        )
+        for suffix in ("", "_rep2", "_rep3")
+    ]
 
 
 def format_checks(checks: list[Check]) -> str:
@@ -456,7 +522,8 @@ def format_checks(checks: list[Check]) -> str:
     return "\n".join(lines)
 
 
-def _default_data_dir() -> Path:
+def default_data_dir() -> Path:
+    """The recordings' folder in this repository (tests/data)."""
     return Path(__file__).resolve().parent.parent / "tests" / "data"
 
 
@@ -464,9 +531,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m sitl_shim.px4_replay", description=__doc__.split("\n")[0]
     )
-    p.add_argument(
-        "--data", type=Path, default=_default_data_dir(), help="folder of the recordings"
-    )
+    p.add_argument("--data", type=Path, default=default_data_dir(), help="folder of the recordings")
     p.add_argument("--seed", type=int, default=0, help="seed of the drawn estimator")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
@@ -486,4 +551,18 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["SAMPLE_DT_S", "Check", "fit_report", "format_checks", "replay"]
+__all__ = [
+    "SAMPLE_DT_S",
+    "Check",
+    "FlightRecorder",
+    "airborne_simulation",
+    "apply_command",
+    "climb_duration_s",
+    "default_data_dir",
+    "fit_report",
+    "format_checks",
+    "position_brake_runs",
+    "position_target",
+    "replay",
+    "stop_there_position",
+]

@@ -64,11 +64,11 @@ STOP_TIMEOUT_S = 10.0
 PAIRINGS = {
     "px4": ("px4", "px4"),
     "paper": ("paper", "paper"),
-    "px4-v1.16": ("px4-v1.16", "px4"),
+    "px4-v1.16": ("px4-v1.16", "px4-v1.16"),
 }
 """name -> (shim --pairing, daemon filter.model_preset). ``px4-v1.16`` flies the shim's PX4
-v1.16 position control and biased estimator against the daemon's shipped ``px4`` preset: the
-pairing on which today's Backstop fails as it did on a real PX4 (``harness.px4_failure``)."""
+v1.16 position control and biased estimator against the daemon's ``px4-v1.16`` preset (PX4's
+loop with its integral, a position-hold backup)."""
 
 
 class Children:

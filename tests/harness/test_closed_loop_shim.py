@@ -58,9 +58,12 @@ def _speed(v) -> float:
 
 
 def _head_on(preset: str, duration_s: float) -> dict:
+    # The legacy px4 preset creeps for seconds: a candidate held for the 0.2 s commit hold
+    # fails its check from ~5 m out, so it is flown with the one-period hold it was built for.
+    cfg = CFG.replace(commit_hold_s=0.0) if preset == "px4" else CFG
     return run_closed_loop(
         "wall", ConstantVelocity([5.0, 0.0, 0.0]), duration_s=duration_s, preset=preset,
-        shim_gains=preset,
+        shim_gains=preset, filter_config=cfg,
     )  # fmt: skip
 
 
@@ -178,18 +181,11 @@ def _cave_matched_models(true_motor_speeds: bool) -> dict:
     )  # fmt: skip
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "unobserved motor speeds, found by this harness: with the model matched to the truth "
-        "exactly, the state built from kinematics (motors at hover speed, as the daemon's "
-        "state ingest does) mispredicts a hard reversal at 3 m/s in the cave's first bend; "
-        "truth clearance 0.004 m at 5.1 s (-0.03 m, a collision, before a7ace00), against "
-        "0.206 m with the true motor speeds (next test). Needs a motor-speed estimate or a "
-        "motor-speed box in the robust filter"
-    ),
-)
 def test_cave_bend_matched_model_hover_motor_assumption_keeps_margin():
+    # (was a strict xfail: the state built from kinematics, motors at hover speed, mispredicts
+    # a hard reversal at 3 m/s in the bend, truth clearance 0.004 m. Since a committed
+    # candidate is checked held for commit_hold_s = 0.2 s, the truth keeps 0.38 m here, 0.31 m
+    # with the true motor speeds; the motor speeds themselves are still not modelled)
     # GIVEN the companion model identical to the shim's, fed kinematics only
     # WHEN the 5 m/s explorer takes the cave's first bend
     r = _cave_matched_models(true_motor_speeds=False)

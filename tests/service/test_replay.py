@@ -48,8 +48,10 @@ def test_a_real_run_replays_with_zero_differences(scene_log):
     assert report.max_abs_v_safe_error_mps == 0.0
     finite_h = [d.h_now_m for d in decisions if np.isfinite(d.h_now_m)]
     assert report.min_h_m == pytest.approx(min(finite_h), abs=1e-6)
-    # AND the run did exercise the filter (it slowed down for the wall)
-    assert report.reasons.get("blended", 0) > 0
+    # AND the run did exercise the filter (it slowed down for the wall: blended, or a
+    # candidate held for commit_hold_s failed the commit check)
+    guarded = ("blended", "backup_commit", "backup_commit_zero")
+    assert sum(report.reasons.get(r, 0) for r in guarded) > 0
 
 
 def _tampered_log(path, step_index: int, **changes):

@@ -231,6 +231,28 @@ class Estimator:
         return rotation_ned_from_frd @ self.velocity_error_frd
 
 
+def simulate_errors(
+    model: EstimatorModel, duration_s: float, *, dt_s: float = 0.02, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The model's error processes alone, ``duration_s`` long from the stationary start of
+    :class:`Estimator` (``seed``): (t_s (n,), velocity error (n, 3), position error NED (n, 3)),
+    in the shape of ``px4_recordings.estimator_errors_ned``.
+
+    The vehicle is taken level and facing north, so the body FRD velocity error is also the
+    NED one; the horizontal magnitude of either does not depend on the yaw.
+    """
+    est = Estimator(model, seed=seed)
+    n = int(math.floor(float(duration_s) / float(dt_s))) + 1
+    pos = np.empty((n, 3))
+    vel = np.empty((n, 3))
+    for k in range(n):
+        if k:
+            est.advance(dt_s)
+        pos[k] = est.position_error_ned
+        vel[k] = est.velocity_error_frd
+    return dt_s * np.arange(n), vel, pos
+
+
 class PlaybackEstimator(Estimator):
     """Plays back a recorded estimate error (estimate - truth, NED) instead of drawing one.
 
@@ -281,4 +303,12 @@ class PlaybackEstimator(Estimator):
         return self._vel_ned.copy()
 
 
-__all__ = ["IDEAL", "PRESETS", "PX4_SIH", "Estimator", "EstimatorModel", "PlaybackEstimator"]
+__all__ = [
+    "IDEAL",
+    "PRESETS",
+    "PX4_SIH",
+    "Estimator",
+    "EstimatorModel",
+    "PlaybackEstimator",
+    "simulate_errors",
+]

@@ -1110,6 +1110,191 @@ def estimator_error_stats(flight: Flight) -> EstimatorErrorStats:
 
 
 # --------------------------------------------------------------------------------------------
+# Estimator error distributions (the safety filter's estimator tube)
+
+ERROR_GRID_DT_S = 0.02
+"""Error series are resampled (linear interpolation) onto a uniform grid of this step before
+their distributions are taken, so every second of every series weighs the same whatever its
+sample rate (~30 Hz in the velocity recordings, ~48 Hz in position_brake)."""
+ERROR_WINDOWS_S = (0.1, 0.2, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+"""Windows tau of the position-error increments and the velocity-error integrals."""
+ERROR_QUANTILES = (50.0, 99.0, 99.9, 100.0)
+"""The percentiles tabulated: p50, p99, p99.9 and the maximum ..."""
+ERROR_QUANTILE_NAMES = ("p50", "p99", "p99.9", "max")
+"""... and their names in JSON."""
+
+
+@dataclass(frozen=True)
+class ErrorQuantiles:
+    """ERROR_QUANTILES (p50, p99, p99.9, max) of a horizontal magnitude hypot(n, e) and a
+    vertical one |d|, in m or m/s."""
+
+    horizontal: tuple[float, ...]
+    vertical: tuple[float, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class ErrorDistribution:
+    """Distributions of estimate - truth over one or more error series (see
+    :func:`error_distribution`): ``position`` |b_p|; ``velocity`` |b_v|;
+    ``position_increments[tau]`` |b_p(t + tau) - b_p(t)|; ``velocity_integrals[tau]``
+    |integral of b_v from t to t + tau| (the drift of a vehicle that regulates its estimated
+    velocity). ``seconds`` is the total length of the series, ``series`` their number."""
+
+    seconds: float
+    series: int
+    position: ErrorQuantiles
+    velocity: ErrorQuantiles
+    position_increments: dict[float, ErrorQuantiles]
+    velocity_integrals: dict[float, ErrorQuantiles]
+
+    def as_dict(self) -> dict:
+        """JSON-ready: quantile names -> values, windows as strings ("0.5")."""
+
+        def q(eq: ErrorQuantiles) -> dict:
+            return {
+                "horizontal": dict(zip(ERROR_QUANTILE_NAMES, eq.horizontal, strict=True)),
+                "vertical": dict(zip(ERROR_QUANTILE_NAMES, eq.vertical, strict=True)),
+            }
+
+        return {
+            "seconds": self.seconds,
+            "series": self.series,
+            "position": q(self.position),
+            "velocity": q(self.velocity),
+            "position_increments": {f"{k:g}": q(v) for k, v in self.position_increments.items()},
+            "velocity_integrals": {f"{k:g}": q(v) for k, v in self.velocity_integrals.items()},
+        }
+
+
+def _magnitude_quantiles(chunks: list[np.ndarray]) -> ErrorQuantiles:
+    x = np.concatenate(chunks) if chunks else np.zeros((0, 3))
+    if x.shape[0] == 0:
+        nan = (math.nan,) * len(ERROR_QUANTILES)
+        return ErrorQuantiles(nan, nan)
+    h = np.percentile(np.hypot(x[:, 0], x[:, 1]), ERROR_QUANTILES)
+    v = np.percentile(np.abs(x[:, 2]), ERROR_QUANTILES)
+    return ErrorQuantiles(tuple(float(a) for a in h), tuple(float(a) for a in v))
+
+
+def error_distribution(
+    series, *, windows_s=ERROR_WINDOWS_S, dt_s: float = ERROR_GRID_DT_S
+) -> ErrorDistribution:
+    """The distributions of :class:`ErrorDistribution` over ``series``, an iterable of
+    ``(t_s (n,), velocity error NED (n, 3), position error NED (n, 3))`` as
+    :func:`estimator_errors_ned` returns them (estimate - truth).
+
+    Definition: each series is resampled linearly onto t_0 + k dt_s (k = 0, 1, ... up to its
+    last sample); the integral of b_v is the trapezoidal one on that grid; an increment or
+    integral over tau (rounded to a whole number of steps) pairs grid points k and
+    k + tau / dt_s of the same series only. The quantiles (ERROR_QUANTILES, numpy's linear
+    interpolation) are over the pooled grid points of all series. The samples are strongly
+    correlated (3-15 s), so a p99.9 over ~1400 s rests on a few hundred independent windows
+    and is little below the maximum.
+    """
+    windows = tuple(float(w) for w in windows_s)
+    steps = [max(1, int(round(w / dt_s))) for w in windows]
+    pos, vel = [], []
+    inc: list[list[np.ndarray]] = [[] for _ in windows]
+    integ: list[list[np.ndarray]] = [[] for _ in windows]
+    seconds = 0.0
+    count = 0
+    for t, dv, dp in series:
+        t = np.asarray(t, dtype=float)
+        if t.size < 2 or not t[-1] > t[0]:
+            continue
+        grid = t[0] + dt_s * np.arange(int(math.floor((t[-1] - t[0]) / dt_s)) + 1)
+        keep = np.concatenate([[True], np.diff(t) > 0.0])  # np.interp wants distinct times
+        p = _interp_rows(grid, t[keep], np.asarray(dp, dtype=float)[keep])
+        v = _interp_rows(grid, t[keep], np.asarray(dv, dtype=float)[keep])
+        cum = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * dt_s * (v[1:] + v[:-1]), 0)])
+        pos.append(p)
+        vel.append(v)
+        for j, k in enumerate(steps):
+            if k < grid.size:
+                inc[j].append(p[k:] - p[:-k])
+                integ[j].append(cum[k:] - cum[:-k])
+        seconds += float(grid[-1] - grid[0])
+        count += 1
+    return ErrorDistribution(
+        seconds=seconds,
+        series=count,
+        position=_magnitude_quantiles(pos),
+        velocity=_magnitude_quantiles(vel),
+        position_increments={w: _magnitude_quantiles(c) for w, c in zip(windows, inc, strict=True)},
+        velocity_integrals={
+            w: _magnitude_quantiles(c) for w, c in zip(windows, integ, strict=True)
+        },
+    )
+
+
+def recorded_error_distribution(flights, **kwargs) -> ErrorDistribution:
+    """:func:`error_distribution` of estimate - truth (:func:`estimator_errors_ned`) over
+    ``flights``. In the v2 velocity recordings the truth was aligned by a fitted constant
+    offset (see :class:`Flight`), so their |b_p| is about its mean; the increments and the
+    velocity figures do not depend on it."""
+    return error_distribution([estimator_errors_ned(f) for f in flights], **kwargs)
+
+
+SIH_LINEAR_DRAG_PER_S = 1.0
+"""SIH's linear drag as an acceleration per m/s (SIH_KDV / mass: 1 N/(m/s) on its 1 kg
+airframe): what the accff recording's feed-forward of 1.0 x the velocity cancels."""
+GRAVITY_MPS2 = 9.80665
+HOVER_MAX_SPEED_MPS = 0.3
+"""Tilt error: only truth samples slower than this (the drag term, modelled, < 0.3 m/s^2) ..."""
+HOVER_MAX_ACCELERATION_MPS2 = 0.3
+"""... and accelerating less than this (so the streams' relative timing barely matters)."""
+TILT_SLOPE_HALF_WINDOW_S = 0.1
+"""The true acceleration: least-squares slope of the truth velocity over +-0.1 s."""
+_SLOPE_CHUNK_S = 10.0
+
+
+def hover_tilt_errors_deg(flight: Flight) -> np.ndarray:
+    """The tilt error of PX4's attitude estimate (degrees) at the truth samples where the
+    vehicle hovers: an indirect measure, since the recordings hold no true attitude.
+
+    SIH's thrust acts along the body z axis and the only other forces are gravity and linear
+    drag (no wind), so the true body z axis is z = -f / |f| with f = a - g + k v (a the true
+    acceleration, :data:`TILT_SLOPE_HALF_WINDOW_S`; g = (0, 0, 9.80665) NED; k =
+    :data:`SIH_LINEAR_DRAG_PER_S`). The error is the angle between that and PX4's estimated
+    body z axis (the att rows' roll, pitch and yaw, interpolated to the truth times), over the
+    samples with |v| < HOVER_MAX_SPEED_MPS and |a| < HOVER_MAX_ACCELERATION_MPS2 within the
+    flight's phases. The yaw error cannot be seen this way.
+    """
+    t0, t1 = flight.phases[0].start_s, flight.phases[-1].end_s
+    t, vel = flight.truth_t_s, flight.truth_vel_ned
+    keep = np.concatenate([[True], np.diff(t) > 0.0])
+    t, vel = t[keep], vel[keep]
+    acc = np.full(vel.shape, np.nan)
+    half = TILT_SLOPE_HALF_WINDOW_S
+    for start in np.arange(t[0], t[-1] + _SLOPE_CHUNK_S, _SLOPE_CHUNK_S):
+        inside = (t >= start) & (t < start + _SLOPE_CHUNK_S)
+        if not np.any(inside):
+            continue
+        near = (t >= start - 2.0 * half) & (t < start + _SLOPE_CHUNK_S + 2.0 * half)
+        for j in range(3):
+            acc[inside, j] = _lsq_slopes(t[near], vel[near, j], t[inside], half)
+    f = acc - np.array([0.0, 0.0, GRAVITY_MPS2]) + SIH_LINEAR_DRAG_PER_S * vel
+    z_true = -f / np.linalg.norm(f, axis=1)[:, None]
+    roll, pitch, yaw = (
+        np.interp(t, flight.att_t_s, np.unwrap(flight.att_euler_rad[:, k])) for k in range(3)
+    )
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    z_est = np.stack([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr], axis=1)
+    cos_angle = np.clip(np.einsum("ij,ij->i", z_true, z_est), -1.0, 1.0)
+    with np.errstate(invalid="ignore"):
+        hover = (
+            (t >= t0)
+            & (t <= t1)
+            & (np.linalg.norm(vel, axis=1) < HOVER_MAX_SPEED_MPS)
+            & (np.linalg.norm(acc, axis=1) < HOVER_MAX_ACCELERATION_MPS2)
+        )
+    return np.degrees(np.arccos(cos_angle[hover]))
+
+
+# --------------------------------------------------------------------------------------------
 # position_brake summary.txt: its ranges, and the same ranges from the metrics
 
 SUMMARY_COLUMNS = {

@@ -24,6 +24,11 @@ recorded one was; every other position setpoint is replayed as recorded (the rep
 the recording's estimated position, so the frames agree).
 
     python -m sitl_shim.px4_replay [--data DIR] [--seed S] [--json]
+    python -m sitl_shim.px4_replay --estimate-errors [--model-seconds S] [--seed S] [--json]
+
+``--estimate-errors`` prints the distributions of estimate - truth over every recording
+(|b_p|, its increments over 0.1-16 s, |b_v| and its integral) beside the same from the
+estimator model's error processes alone (:func:`estimate_error_report`).
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ import numpy as np
 
 from sitl_shim import px4_recordings as rec
 from sitl_shim.autopilot import FRAME_LOCAL_NED, PositionTarget
-from sitl_shim.estimator import PlaybackEstimator
+from sitl_shim.estimator import PlaybackEstimator, simulate_errors
 from sitl_shim.pairings import pairing
 from sitl_shim.px4_modes import FlightMode
 from sitl_shim.sim import Simulation
@@ -415,8 +420,8 @@ def _median_or_none(values) -> float | None:
     return float(np.median(vals))
 
 
-def fit_report(data_dir: Path, seed: int = 0) -> list[Check]:
-    """Every check of the module docstring, for the recordings in ``data_dir``."""
+def load_recordings(data_dir: Path):
+    """(velocity_v2, velocity_accff_v2, [position_brake, _rep2, _rep3]) from ``data_dir``."""
     d = Path(data_dir)
     v2 = rec.load_velocity_recording(
         d / "px4_sih_v1.16_velocity_v2.csv", d / "px4_sih_v1.16_velocity_v2.diag.csv"
@@ -424,9 +429,6 @@ def fit_report(data_dir: Path, seed: int = 0) -> list[Check]:
     accff = rec.load_velocity_recording(
         d / "px4_sih_v1.16_velocity_accff_v2.csv", d / "px4_sih_v1.16_velocity_accff_v2.diag.csv"
     )
-    checks = velocity_checks(v2, replay(v2, seed=seed, estimator="playback"), "velocity")
-    checks += accff_checks(accff, replay(accff, seed=seed, estimator="playback"))
-    checks += estimator_checks(v2, [replay(v2, seed=seed + k) for k in range(ESTIMATOR_SEEDS)])
     runs = []
     for suffix in ("", "_rep2", "_rep3"):
         runs.append(
@@ -435,6 +437,15 @@ def fit_report(data_dir: Path, seed: int = 0) -> list[Check]:
                 d / f"px4_sih_v1.16_position_brake{suffix}.diag.csv.gz",
             )
         )
+    return v2, accff, runs
+
+
+def fit_report(data_dir: Path, seed: int = 0) -> list[Check]:
+    """Every check of the module docstring, for the recordings in ``data_dir``."""
+    v2, accff, runs = load_recordings(data_dir)
+    checks = velocity_checks(v2, replay(v2, seed=seed, estimator="playback"), "velocity")
+    checks += accff_checks(accff, replay(accff, seed=seed, estimator="playback"))
+    checks += estimator_checks(v2, [replay(v2, seed=seed + k) for k in range(ESTIMATOR_SEEDS)])
     checks += position_brake_checks(
         runs, [replay(f, seed=seed, estimator="playback") for f in runs]
     )
@@ -456,6 +467,97 @@ def format_checks(checks: list[Check]) -> str:
     return "\n".join(lines)
 
 
+MODEL_SECONDS = 2000.0
+"""Length of the simulated error processes that the recordings' distributions are set against."""
+
+
+@dataclass(frozen=True, eq=False)
+class EstimateErrorReport:
+    """Estimate - truth over every recording against the shim's estimator model: the
+    distributions (``px4_recordings.error_distribution``) and PX4's hover tilt error
+    (``px4_recordings.hover_tilt_errors_deg``; quantiles ``rec.ERROR_QUANTILES``, degrees;
+    the model has no attitude error)."""
+
+    recordings: rec.ErrorDistribution
+    model: rec.ErrorDistribution
+    model_name: str
+    model_seed: int
+    tilt_deg: tuple[float, ...]
+    tilt_seconds: float
+
+    def as_dict(self) -> dict:
+        return {
+            "recordings": self.recordings.as_dict(),
+            "model": {**self.model.as_dict(), "name": self.model_name, "seed": self.model_seed},
+            "tilt_error_deg": {
+                **dict(zip(rec.ERROR_QUANTILE_NAMES, self.tilt_deg, strict=True)),
+                "seconds": self.tilt_seconds,
+            },
+        }
+
+
+def estimate_error_report(
+    flights, *, model=None, model_seconds: float = MODEL_SECONDS, seed: int = 0
+) -> EstimateErrorReport:
+    """:class:`EstimateErrorReport` of ``flights`` against ``model`` (default: the px4-v1.16
+    pairing's estimator model, px4-sih) simulated for ``model_seconds`` from ``seed``."""
+    if model is None:
+        model = pairing("px4-v1.16").estimator
+    tilts = [rec.hover_tilt_errors_deg(f) for f in flights]
+    tilt = np.concatenate(tilts)
+    # hover time: the samples times each recording's median truth interval
+    tilt_seconds = sum(
+        x.size * float(np.median(np.diff(f.truth_t_s))) for x, f in zip(tilts, flights, strict=True)
+    )
+    return EstimateErrorReport(
+        recordings=rec.recorded_error_distribution(flights),
+        model=rec.error_distribution([simulate_errors(model, model_seconds, seed=seed)]),
+        model_name=model.name,
+        model_seed=seed,
+        tilt_deg=tuple(float(x) for x in np.percentile(tilt, rec.ERROR_QUANTILES)),
+        tilt_seconds=tilt_seconds,
+    )
+
+
+def format_estimate_errors(report: EstimateErrorReport) -> str:
+    """The tables of :class:`EstimateErrorReport`: horizontal, then vertical."""
+    r, m = report.recordings, report.model
+    rows = [("|b_p| (m)", "", r.position, m.position)]
+    rows += [
+        ("|b_p(t+tau) - b_p(t)| (m)", f"{w:g}", r.position_increments[w], m.position_increments[w])
+        for w in r.position_increments
+    ]
+    rows.append(("|b_v| (m/s)", "", r.velocity, m.velocity))
+    rows += [
+        ("|int b_v dt| over tau (m)", f"{w:g}", r.velocity_integrals[w], m.velocity_integrals[w])
+        for w in r.velocity_integrals
+    ]
+    lines = [
+        f"estimate - truth: {r.series} recordings ({r.seconds:.0f} s) against the shim's "
+        f"{report.model_name} model ({m.seconds:.0f} s simulated, seed {report.model_seed})",
+    ]
+    head = "p50    p99  p99.9    max"
+    for axis in ("horizontal", "vertical"):
+        lines.append("")
+        lines.append(
+            f"{axis:<27s} {'tau s':>5s}   recorded: {head}   model: {head}   model/rec p99"
+        )
+        for label, tau, qa, qb in rows:
+            a, b = getattr(qa, axis), getattr(qb, axis)
+            ratio = b[1] / a[1] if a[1] > 0 else math.nan
+            cells_a = " ".join(f"{x:6.3f}" for x in a)
+            cells_b = " ".join(f"{x:6.3f}" for x in b)
+            lines.append(f"{label:<27s} {tau:>5s}   {cells_a}   {cells_b}   {ratio:6.2f}")
+    t = report.tilt_deg
+    lines.append("")
+    lines.append(
+        f"PX4 tilt error in hover (indirect, from the true acceleration; "
+        f"{report.tilt_seconds:.0f} s): p50 {t[0]:.2f}  p99 {t[1]:.2f}  p99.9 {t[2]:.2f}  "
+        f"max {t[3]:.2f} deg (the model has no attitude error; the yaw error is not observable)"
+    )
+    return "\n".join(lines)
+
+
 def _default_data_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "tests" / "data"
 
@@ -469,7 +571,31 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the drawn estimator")
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--estimate-errors",
+        action="store_true",
+        help="instead of the fit table: estimate - truth distributions (position error, its "
+        "increments, velocity error and its integral) of every recording against the "
+        "estimator model",
+    )
+    p.add_argument(
+        "--model-seconds",
+        type=float,
+        default=MODEL_SECONDS,
+        help="with --estimate-errors: length of the simulated model errors (s)",
+    )
     args = p.parse_args(argv)
+    if args.estimate_errors:
+        try:
+            v2, accff, runs = load_recordings(args.data)
+            report = estimate_error_report(
+                [v2, accff, *runs], model_seconds=args.model_seconds, seed=args.seed
+            )
+        except (OSError, ValueError) as exc:
+            print(f"px4_replay: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(report.as_dict()) if args.json else format_estimate_errors(report))
+        return 0
     try:
         checks = fit_report(args.data, args.seed)
     except (OSError, ValueError) as exc:
@@ -486,4 +612,14 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["SAMPLE_DT_S", "Check", "fit_report", "format_checks", "replay"]
+__all__ = [
+    "SAMPLE_DT_S",
+    "Check",
+    "EstimateErrorReport",
+    "estimate_error_report",
+    "fit_report",
+    "format_checks",
+    "format_estimate_errors",
+    "load_recordings",
+    "replay",
+]

@@ -9,6 +9,7 @@ comment says why.
 from __future__ import annotations
 
 import gzip
+import json
 import math
 import shutil
 
@@ -16,6 +17,8 @@ import numpy as np
 import pytest
 
 from sitl_shim import px4_recordings as rec
+from sitl_shim import px4_replay
+from sitl_shim.estimator import PX4_SIH, simulate_errors
 from tests._data import (
     PX4_POSITION_BRAKE_RUNS,
     PX4_POSITION_BRAKE_SUMMARY,
@@ -298,6 +301,129 @@ def test_correlation_time_edge_cases():
         rec.correlation_time_s(t, np.ones(3))
     with pytest.raises(ValueError, match="non-decreasing"):
         rec.correlation_time_s(t[::-1], t)
+
+
+# --- estimator error distributions (the filter's estimator tube) ----------------------------
+
+
+@pytest.fixture(scope="module")
+def error_distribution(v2, accff, brake_runs):
+    return rec.recorded_error_distribution([v2, accff, *brake_runs])
+
+
+# p99.9 of |b_p(t + tau) - b_p(t)| over all five recordings (1421 s), m: (horizontal, vertical).
+# The sources of the tube's position term rho (`python -m sitl_shim.px4_replay
+# --estimate-errors`).
+RECORDED_INCREMENT_P999 = {
+    0.1: (0.039, 0.035),
+    0.2: (0.068, 0.069),
+    0.5: (0.157, 0.166),
+    1.0: (0.277, 0.310),
+    2.0: (0.480, 0.528),
+    4.0: (0.734, 0.903),
+    8.0: (1.056, 1.238),
+    16.0: (1.038, 1.509),
+}
+
+
+def test_the_recorded_estimate_error_figures(error_distribution):
+    d = error_distribution
+    assert d.series == 5
+    assert d.seconds == pytest.approx(1421.0, abs=2.0)
+    for tau, (h, v) in RECORDED_INCREMENT_P999.items():
+        q = d.position_increments[tau]
+        assert q.horizontal[2] == pytest.approx(h, rel=0.02), tau
+        assert q.vertical[2] == pytest.approx(v, rel=0.02), tau
+    # the increment saturates: from 8 s on it is the difference of two nearly independent errors
+    assert d.position_increments[16.0].horizontal[3] < 1.5 * d.position.horizontal[3]
+    # |b_v|, p99.9: the source of the tube's velocity term beta (m/s)
+    assert d.velocity.horizontal[2] == pytest.approx(0.973, rel=0.02)
+    assert d.velocity.vertical[2] == pytest.approx(0.598, rel=0.02)
+    # beta = 1.0 m/s horizontally, 0.6 m/s vertically: beta tau bounds the p99.9 of the
+    # integral of b_v over every window (the correlated bias partly averages out over long ones)
+    for tau, q in d.velocity_integrals.items():
+        assert q.horizontal[2] <= 1.0 * tau, tau
+        assert q.vertical[2] <= 0.6 * tau, tau
+
+
+def test_the_px4_sih_model_matches_the_recorded_velocity_error(error_distribution):
+    """The shim's px4-sih velocity error (2000 s, seed 0) against the recordings, p99 within
+    +-30 %: |b_v| and its integral over 0.1-8 s (model/recording 0.87-1.17; 0.86-1.27 over
+    seeds 0-7).
+
+    Not compared, because they do not agree: the integral over 16 s, horizontal (model 1.54 x
+    the recording's: the recorded bias averages out faster over long windows), and the
+    position error. The model's position error is a first-order Gauss-Markov process, rough at
+    short lags (increments ~ sqrt(tau)); PX4's is smooth (~ tau). Its p99 increments are
+    4.2 / 3.4 / 2.3 / 1.75 / 1.34 x the recording's at 0.1 / 0.2 / 0.5 / 1 / 2 s horizontally
+    (3.8 / 2.7 / 1.8 / 1.33 vertically up to 1 s), and vertically 0.84 / 0.71 / 0.72 x at
+    4 / 8 / 16 s (the model's 0.24 m vertical sigma is the v2 recording's; the others' are
+    0.31-0.42 m). The same for seeds 0-7.
+    """
+    model = rec.error_distribution([simulate_errors(PX4_SIH, 2000.0, seed=0)])
+    pairs = [(error_distribution.velocity, model.velocity, "|b_v|")]
+    pairs += [
+        (error_distribution.velocity_integrals[tau], model.velocity_integrals[tau], tau)
+        for tau in rec.ERROR_WINDOWS_S
+        if tau <= 8.0
+    ]
+    for recorded, modelled, what in pairs:
+        for axis in ("horizontal", "vertical"):
+            a, b = getattr(recorded, axis)[1], getattr(modelled, axis)[1]
+            assert b == pytest.approx(a, rel=0.30), (what, axis, a, b)
+
+
+def test_the_estimate_error_report_prints_and_serialises(v2, accff, brake_runs):
+    report = px4_replay.estimate_error_report([v2, accff, *brake_runs], model_seconds=100.0)
+    text = px4_replay.format_estimate_errors(report)
+    assert "5 recordings (1421 s)" in text
+    assert "px4-sih model (100 s simulated, seed 0)" in text
+    assert text.count("|b_p(t+tau) - b_p(t)| (m)") == 2 * len(rec.ERROR_WINDOWS_S)
+    assert "PX4 tilt error in hover" in text
+    data = json.loads(json.dumps(report.as_dict()))
+    assert data["model"]["name"] == "px4-sih"
+    assert set(data["recordings"]["velocity_integrals"]) == {f"{w:g}" for w in rec.ERROR_WINDOWS_S}
+    assert data["tilt_error_deg"]["p99"] == pytest.approx(4.02, abs=0.05)
+
+
+def test_error_distribution_definitions():
+    t = np.arange(0.0, 20.001, 0.05)
+    zero = np.zeros_like(t)
+    # position error a ramp of 0.1 m/s north, 0.2 m/s down; velocity error 0.3 east, 0.4 up
+    dp = np.stack([0.1 * t, zero, 0.2 * t], axis=1)
+    dv = np.stack([zero, 0.3 + zero, -0.4 + zero], axis=1)
+    d = rec.error_distribution([(t, dv, dp), (t[:10], dv[:10], dp[:10])], windows_s=(1.0, 4.0))
+    assert d.series == 2
+    assert d.seconds == pytest.approx(20.0 + 0.44, abs=0.03)
+    for tau in (1.0, 4.0):
+        assert d.position_increments[tau].horizontal == pytest.approx((0.1 * tau,) * 4)
+        assert d.position_increments[tau].vertical == pytest.approx((0.2 * tau,) * 4)
+        assert d.velocity_integrals[tau].horizontal == pytest.approx((0.3 * tau,) * 4)
+        assert d.velocity_integrals[tau].vertical == pytest.approx((0.4 * tau,) * 4)
+    assert d.velocity.horizontal == pytest.approx((0.3,) * 4)
+    assert d.position.vertical[3] == pytest.approx(4.0)
+    # (a pair across the two series would not be 0.1 tau: pairs stay within a series)
+    assert d.as_dict()["position_increments"]["4"]["vertical"]["p99.9"] == pytest.approx(0.8)
+
+
+def test_the_model_error_series_has_the_model_statistics():
+    t, dv, dp = simulate_errors(PX4_SIH, 2000.0, seed=1)
+    assert t[1] - t[0] == pytest.approx(0.02)
+    assert t[-1] == pytest.approx(2000.0)
+    assert dv.std(axis=0) == pytest.approx(PX4_SIH.velocity_std_mps, rel=0.15)
+    assert dp.std(axis=0) == pytest.approx(PX4_SIH.position_std_m, rel=0.25)
+    again = simulate_errors(PX4_SIH, 2000.0, seed=1)
+    assert np.array_equal(again[2], dp)
+
+
+def test_the_hover_tilt_error_is_a_few_degrees(v2, accff, brake_runs):
+    # Indirect (no true attitude is recorded): PX4's estimated body z against the true thrust
+    # direction while the vehicle hovers. p50 1.49, p99 4.02, max 4.60 deg over all recordings.
+    tilt = np.concatenate([rec.hover_tilt_errors_deg(f) for f in (v2, accff, *brake_runs)])
+    assert tilt.size > 10000
+    assert 1.0 < np.median(tilt) < 2.0
+    assert 3.0 < np.percentile(tilt, 99) < 5.0
+    assert tilt.max() < 5.0
 
 
 # --- position brakes -------------------------------------------------------------------------

@@ -97,8 +97,9 @@ def test_playback_flies_on_the_recorded_estimate_error():
     assert np.isfinite(replayed.acc_sp_ned).all()
 
 
-def test_the_fit_tool_refuses_a_missing_folder_with_a_message(tmp_path, capsys):
-    assert px4_replay.main(["--data", str(tmp_path / "nowhere")]) == 2
+@pytest.mark.parametrize("extra", [[], ["--estimate-errors"]])
+def test_the_fit_tool_refuses_a_missing_folder_with_a_message(tmp_path, capsys, extra):
+    assert px4_replay.main(["--data", str(tmp_path / "nowhere"), *extra]) == 2
     assert "nowhere" in capsys.readouterr().err
 
 

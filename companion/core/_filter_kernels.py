@@ -115,6 +115,14 @@ O_LEAST_UNSAFE = 22  # 1.0 when no plan passed the commit check (least-unsafe fa
 O_RECOVERING = 23  # 1.0 when h(x0) < 0 and plans were judged by the recovery rule
 O_ANCHOR = 24  # (3,) the point the backup holds (position-hold backups; see rollout)
 OUT_DIM = 27
+# The estimator tube's packed parameters (see _tightening), one float64 array.
+TUBE_RHO0 = 0  # m, position-error change at a zero window
+TUBE_RHO_RATE = 1  # m/s, its growth with the window
+TUBE_RHO_MAX = 2  # m, its bound
+TUBE_BETA = 3  # m/s, velocity-bias bound
+TUBE_WINDOW = 4  # s, the longest stretch of a hold counted into the window
+TUBE_AGE = 5  # s, the cloud's age at this step
+TUBE_DIM = 6
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity.
 C_CANDIDATE = 0
 C_V_B = 1
@@ -553,14 +561,28 @@ def _speed(traj, k):
 @njit(cache=True)
 def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
     """ck[k] = radius + hard margin + dt/2 * vmax_k + the estimator tube (+ coast_s * |v_T| at
-    k = n). The tube is tube[0] (the position-error bound rho) + tube[1] (the velocity-bias
-    bound beta) x the velocity-controlled time up to sample k (k_vel steps at most; a position
-    hold regulates the estimate to its point, so the bias stops adding once it begins)."""
+    k = n).
+
+    The tube (see safety_filter, "Estimator error"): the cloud lives in the estimate frame, so
+    what separates the true clearance from the planned one is the change of the position
+    estimate's error since a point was scanned, rho(w) = min(TUBE_RHO0 + TUBE_RHO_RATE w,
+    TUBE_RHO_MAX) over the window w, plus the velocity bias integrated over the
+    velocity-controlled time, TUBE_BETA x min(t_k, k_vel dt). While velocity-controlled the
+    window ends at the state's time (w = the cloud's age); under a position hold the estimate
+    is regulated to the point, so the window runs on to the sample (w = age + t_k, counted up
+    to TUBE_WINDOW: later samples are checked again against newer clouds before they come).
+    """
+    age = tube[TUBE_AGE]
+    window = tube[TUBE_WINDOW]
     s_prev = _speed(traj, 0)
     s_here = s_prev
     for k in range(n + 1):
         s_next = _speed(traj, k + 1) if k < n else s_here
-        grow = tube[0] + tube[1] * dt_s * min(k, k_vel)
+        w = age
+        if k > k_vel:
+            w += min((k - k_vel) * dt_s, window)
+        rho = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE] * w, tube[TUBE_RHO_MAX])
+        grow = rho + tube[TUBE_BETA] * dt_s * min(k, k_vel)
         ck[k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
         s_prev = s_here
         s_here = s_next
@@ -1022,7 +1044,7 @@ def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> dict
         "push": np.zeros(max_dirs),
         "bvec": np.zeros(max_dirs),
         "anchor": np.zeros(4),
-        "tube": np.zeros(2),
+        "tube": np.zeros(TUBE_DIM),
         "traj": np.zeros((n_traj_rows, mk.MODEL_DIM)),
         "ck": np.zeros(n_traj_rows),
         "box": np.zeros(6),

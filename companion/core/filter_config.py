@@ -75,15 +75,29 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "estimate_position_error_m": FieldSpec(
         0.0,
         5.0,
-        "rho: bound on the change of the position estimate's error between a cloud point's "
-        "scan and a predicted sample (the cloud lives in the estimate frame); grows every "
-        "predicted position",
+        "estimator tube: the change of the position estimate's error over a zero window "
+        "(rho0); None = the model preset's",
+    ),
+    "estimate_position_drift_mps": FieldSpec(
+        0.0,
+        5.0,
+        "estimator tube: growth of that change with the window (cloud age + held time); "
+        "None = the preset's",
+    ),
+    "estimate_position_error_max_m": FieldSpec(
+        0.0, 10.0, "estimator tube: bound of the position-error change; None = the preset's"
     ),
     "estimate_velocity_bias_mps": FieldSpec(
         0.0,
         5.0,
-        "beta: bound on the velocity estimate's bias; grows the predicted positions by beta x "
-        "the velocity-controlled time (a position hold stops the growth)",
+        "estimator tube: velocity-bias bound beta, integrated over the velocity-controlled "
+        "time; None = the preset's",
+    ),
+    "estimate_window_s": FieldSpec(
+        0.0,
+        60.0,
+        "estimator tube: longest stretch of a hold counted into the window (later samples are "
+        "checked again against newer clouds); None = the preset's",
     ),
     "tail_box_m": FieldSpec(
         0.0, 0.05, "backup samples at the end that fit a box this big are bounded together"
@@ -160,8 +174,12 @@ class FilterConfig:
     # None: the preset's (params.ModelParams.stop_coast_time_s: 5 s for the creeping px4).
     stop_coast_time_s: float | None = None
     commit_hold_s: float = 0.2
-    estimate_position_error_m: float = 0.0
-    estimate_velocity_bias_mps: float = 0.0
+    # The estimator tube (safety_filter, "Estimator error"); None: the model preset's.
+    estimate_position_error_m: float | None = None
+    estimate_position_drift_mps: float | None = None
+    estimate_position_error_max_m: float | None = None
+    estimate_velocity_bias_mps: float | None = None
+    estimate_window_s: float | None = None
     tail_box_m: float = 0.0
     max_speed_mps: float = 5.0
     max_yaw_rate_radps: float = 2.0
@@ -275,6 +293,22 @@ class FilterConfig:
             model_params = _params.get_preset(name)
         return float(model_params.recommended_horizon_s)  # type: ignore[attr-defined]
 
+    def resolved_estimate_error(self, model_params: object):
+        """The estimator tube's bounds: these keys where set, else the model preset's
+        (``ModelParams.estimate_error``), as a ``params.EstimateErrorBounds``."""
+        import dataclasses as _dc
+
+        base = model_params.estimate_error  # type: ignore[attr-defined]
+        keys = {
+            "estimate_position_error_m": "position_error_m",
+            "estimate_position_drift_mps": "position_drift_mps",
+            "estimate_position_error_max_m": "position_error_max_m",
+            "estimate_velocity_bias_mps": "velocity_bias_mps",
+            "estimate_window_s": "window_s",
+        }
+        changes = {f: getattr(self, k) for k, f in keys.items() if getattr(self, k) is not None}
+        return _dc.replace(base, **changes)
+
     def resolved_coast_time_s(self, model_params: object) -> float:
         """``stop_coast_time_s``, or the model's (``ModelParams.stop_coast_time_s``)."""
         if self.stop_coast_time_s is not None:
@@ -283,7 +317,15 @@ class FilterConfig:
 
 
 # Keys whose None means "the model preset's value".
-_OPTIONAL = ("horizon_s", "stop_coast_time_s")
+_OPTIONAL = (
+    "horizon_s",
+    "stop_coast_time_s",
+    "estimate_position_error_m",
+    "estimate_position_drift_mps",
+    "estimate_position_error_max_m",
+    "estimate_velocity_bias_mps",
+    "estimate_window_s",
+)
 
 
 def _check_range(key: str, value: object, spec: FieldSpec) -> None:

@@ -134,10 +134,13 @@ class PredictionModel:
         return full
 
     @staticmethod
-    def _setpoint(cmd) -> np.ndarray:
+    def _setpoint(cmd, hold_position_m=None) -> np.ndarray:
         c = _vector("cmd", cmd, CMD_DIM)
         sp = np.zeros(mk.SETPOINT_DIM)
         sp[0:4] = c
+        if hold_position_m is not None:
+            sp[4:7] = _vector("hold_position_m", hold_position_m, 3)
+            sp[7] = 1.0
         return sp
 
     def derivative(self, x, cmd, force_w=None) -> np.ndarray:
@@ -157,14 +160,15 @@ class PredictionModel:
         mk.controller_voltages(xs, c, self._p, out)
         return out
 
-    def step(self, x, cmd, dt_s: float, force_w=None) -> np.ndarray:
+    def step(self, x, cmd, dt_s: float, force_w=None, hold_position_m=None) -> np.ndarray:
         """One RK4 step of dt_s seconds; returns the new state (input untouched), the same
-        length as x."""
+        length as x. ``hold_position_m``: a position setpoint (core frame) with cmd's velocity
+        as its feed-forward, as the filter's hold (``Decision.hold_position_m``) is sent."""
         n = np.asarray(x).reshape(-1).shape[0]
         xs = self._check_state(x).copy()
         dt = _scalar("dt_s", dt_s, 1e-6, self.MAX_DT_S)
         f = np.zeros(3) if force_w is None else _vector("force_w", force_w, 3)
-        mk.rk4_step(xs, self._setpoint(cmd), self._p, f, dt)
+        mk.rk4_step(xs, self._setpoint(cmd, hold_position_m), self._p, f, dt)
         return xs[:n].copy() if n == STATE_DIM else xs
 
     def _n_steps(self, name: str, duration_s: float, dt_s: float) -> int:

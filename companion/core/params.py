@@ -173,6 +173,37 @@ class Px4LoopGains:
     MPC_THR_MIN: float = _f("-", 0.0, 1.0, "PX4 default; min collective thrust", default=0.12)
 
 
+@dataclass(frozen=True)
+class EstimateErrorBounds:
+    """Bounds on the state estimate's error that the safety filter's estimator tube covers
+    (safety_filter, "Estimator error"): the change of the position error over a window w,
+    min(position_error_m + position_drift_mps w, position_error_max_m), and the velocity
+    bias velocity_bias_mps. Zero: the estimate is exact (the paper's assumption)."""
+
+    position_error_m: float = _f("m", 0.0, 5.0, "position-error change at w = 0", default=0.0)
+    position_drift_mps: float = _f("m/s", 0.0, 5.0, "its growth with w", default=0.0)
+    position_error_max_m: float = _f("m", 0.0, 10.0, "its bound", default=0.0)
+    velocity_bias_mps: float = _f("m/s", 0.0, 5.0, "velocity-bias bound", default=0.0)
+    window_s: float = _f("s", 0.0, 60.0, "longest stretch of a hold counted in w", default=0.0)
+
+
+# PX4 v1.16 SIH's EKF2 (GPS), from its recordings' truth - estimate (the p99.9 rows of
+# ``python -m sitl_shim.px4_replay --estimate-errors``, horizontal; 1421 s of flight): the
+# position error's change over a window w is at most 0.039 m at 0.1 s, 0.157 m at 0.5 s,
+# 0.277 m at 1 s, 0.48 m at 2 s, 1.06 m over 8-16 s, under min(0.05 + 0.25 w, 1.1); the
+# velocity bias is at most 0.973 m/s. The window counts a hold up to 0.3 s, the filter's
+# cloud_stale_soft_s: within it a newer cloud checks the later samples again (the lidar scans
+# at 10 Hz); past it the stale-cloud inflation (0.5 m/s, above the 0.25 m/s drift) grows the
+# margins until the cloud is stale and the fail-safe holds. Vertical errors are larger
+# (0.6 m/s, 1.6 m) and not covered: the tube is a sphere with the horizontal figures.
+PX4_SIH_ESTIMATE = EstimateErrorBounds(
+    position_error_m=0.05,
+    position_drift_mps=0.25,
+    position_error_max_m=1.1,
+    velocity_bias_mps=1.0,
+    window_s=0.3,
+)
+
 LOOPS = ("cascade", "px4")
 BACKUPS = ("zero_velocity", "position_hold")
 
@@ -195,6 +226,8 @@ class ModelParams:
     # What the safety filter sends to stop: "zero_velocity" (the paper's backup) or
     # "position_hold" (a position setpoint at the point where the backup begins).
     backup: str = "zero_velocity"
+    # What the estimate's error can do (the filter's estimator tube); zero: exact estimate.
+    estimate_error: EstimateErrorBounds = field(default_factory=EstimateErrorBounds)
     gravity_mps2: float = _f("m/s^2", 9.0, 10.5, "standard gravity 9.80665", default=9.81)
     recommended_horizon_s: float = _f(
         "s", 0.1, 30.0, "stopping time from 5 m/s plus margin", default=2.0
@@ -216,6 +249,7 @@ class ModelParams:
             (self.airframe, "airframe."),
             (self.gains, "gains."),
             (self.px4_loop, "px4_loop."),
+            (self.estimate_error, "estimate_error."),
         ):
             for f in dataclasses.fields(obj):
                 if "range" not in f.metadata:
@@ -380,6 +414,7 @@ PX4_V116 = ModelParams(
     gains=VelocityControllerGains(max_tilt_rad=round(math.radians(45.0), 4)),
     loop="px4",
     backup="position_hold",
+    estimate_error=PX4_SIH_ESTIMATE,
     recommended_horizon_s=6.0,
 )
 """PX4 v1.16's own loop (position P, velocity PID with its integral, tilt limit

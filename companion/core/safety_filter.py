@@ -159,8 +159,13 @@ class SafetyFilter:
         # The hold under way (position-hold backups): [x, y, z, 1] while the last sent
         # setpoint was a hold of that point, [.., 0] otherwise.
         self._anchor = self._ws["anchor"]
-        self._ws["tube"][0] = config.estimate_position_error_m
-        self._ws["tube"][1] = config.estimate_velocity_bias_mps
+        self.estimate_error = config.resolved_estimate_error(model_params)
+        tube = self._ws["tube"]
+        tube[fk.TUBE_RHO0] = self.estimate_error.position_error_m
+        tube[fk.TUBE_RHO_RATE] = self.estimate_error.position_drift_mps
+        tube[fk.TUBE_RHO_MAX] = self.estimate_error.position_error_max_m
+        tube[fk.TUBE_BETA] = self.estimate_error.velocity_bias_mps
+        tube[fk.TUBE_WINDOW] = self.estimate_error.window_s
         self._last_position = None  # the last valid state's position (fail-safe holds)
         self.last_queries = 0
 
@@ -259,6 +264,7 @@ class SafetyFilter:
 
         # The fused kernel.
         ws = self._ws
+        ws["tube"][fk.TUBE_AGE] = abs(c_age)
         out = ws["out"]
         x = self._x
         x[0:16] = state.x

@@ -40,7 +40,7 @@ class Flight:
     decisions: list
     hard_margin_m: float
     radius_m: float
-    x_final: np.ndarray  # (16,) the plant's full state at the end
+    x_final: np.ndarray  # the plant's full state at the end (with PX4's loop: its integral)
     config: FilterConfig
     preset: str
 
@@ -69,24 +69,27 @@ def fly(
     snap = CloudSnapshot.from_points(0.0, world.points(SPACING_M), perf_voxel_m=perf_voxel_m)
     cloud, perf = snap.index, snap.perf_index
     radius = params.airframe.vehicle_radius_m
-    x = plant.hover_state(np.asarray(start_m, dtype=float))
+    # The plant's full state: with PX4's loop, its integral (which the filter observes).
+    x = plant.model_state(plant.hover_state(np.asarray(start_m, dtype=float)))
     latency, period = filt.latency_steps, filt.period_steps
-    sent = np.zeros(4)
+    sent, sent_hold = np.zeros(4), None
     ts, ps, vs, cs, ds = [0.0], [x[0:3].copy()], [x[3:6].copy()], [], []
     cs.append(world.clearance(x[0:3], radius))
     n_cycles = int(round(duration_s / (period * cfg.dt_s)))
     t = 0.0
     for _ in range(n_cycles):
-        d = filt.step(VehicleState(t, x), CloudSnapshot(t, cloud, perf), Command(t, v_cmd), t)
+        state = VehicleState(t, x[0:16], velocity_integral_mps2=x[16:19], integral_bound_mps2=0)
+        d = filt.step(state, CloudSnapshot(t, cloud, perf), Command(t, v_cmd), t)
         ds.append(d)
-        new = d.command
+        new, new_hold = d.command, d.hold_position_m
         for j in range(period):
-            x = plant.step(x, sent if j < latency else new, cfg.dt_s)
+            cmd, hold = (sent, sent_hold) if j < latency else (new, new_hold)
+            x = plant.step(x, cmd, cfg.dt_s, hold_position_m=hold)
             ts.append(ts[-1] + cfg.dt_s)
             ps.append(x[0:3].copy())
             vs.append(x[3:6].copy())
             cs.append(world.clearance(x[0:3], radius))
-        sent = new
+        sent, sent_hold = new, new_hold
         t += period * cfg.dt_s
     return Flight(
         np.array(ts), np.array(ps), np.array(vs), np.array(cs), ds, cfg.hard_margin_m, radius,
@@ -95,10 +98,12 @@ def fly(
 
 
 def rest_position(f: Flight) -> np.ndarray:
-    """Where the vehicle comes to rest if the backup (zero velocity) is flown from the end of
-    the flight on (the plant is the prediction model, so this is exact up to RK4)."""
+    """Where the vehicle comes to rest if the backup (zero velocity, or the hold: the one
+    under way at the end, else where it begins) is flown from the end of the flight on (the
+    plant is the prediction model, so this is exact up to RK4)."""
     model = PredictionModel(get_preset(f.preset))
-    traj = model.rollout(f.x_final, np.zeros(4), 0.0, 60.0, 0.02)
+    hold = f.decisions[-1].hold_position_m
+    traj = model.rollout(f.x_final, np.zeros(4), 0.0, 60.0, 0.02, anchor_m=hold)
     assert np.linalg.norm(traj[-1, 3:6]) < 1e-3  # at rest
     return traj[-1, 0:3]
 
@@ -214,15 +219,16 @@ def test_through_a_row_of_pillars():
     assert_never_violates(f)
 
 
-def test_head_on_with_the_px4_preset():
-    # GIVEN the px4 preset (slow, acceleration-limited) and a wall 6 m ahead
-    params = get_preset("px4")
+def test_head_on_with_the_px4_v116_preset():
+    # GIVEN PX4 v1.16's loop (its integral, the position-hold backup, the estimator tube) and
+    # a wall 6 m ahead
+    params = get_preset("px4-v1.16")
     cfg = FilterConfig()
     horizon = cfg.resolved_horizon_s(params)
     wall_x = 6.0
     world = _worlds.wall(wall_x)
     # WHEN the pilot commands 5 m/s at it
-    f = fly(world, (5.0, 0.0, 0.0), min(8.0, 2.0 + 1.5 * horizon), preset="px4")
+    f = fly(world, (5.0, 0.0, 0.0), min(8.0, 2.0 + 1.5 * horizon), preset="px4-v1.16")
     # THEN no violation, and it stays short of the wall, ...
     assert_never_violates(f)
     boundary_x = wall_x - f.radius_m - f.hard_margin_m  # body centre at the hard margin
@@ -233,7 +239,7 @@ def test_head_on_with_the_px4_preset():
     rest_x = rest_position(f)[0]
     assert rest_x <= boundary_x + slack
     # ... AND it used the room it had instead of stopping early. The commit check refuses a
-    # plan only when holding the next command for hold_s (one period plus the link latency)
+    # plan only when holding the next command for hold_s (the commit hold plus the latency)
     # would violate; that adds at most a_max * hold_s of speed (a_max: the largest
     # acceleration of the flight, 3.8 m/s^2 <= g tan(max_tilt)), which moves the stop by at
     # most that times dSD/dv (the model's stopping distance per m/s up to the peak speed),
@@ -241,14 +247,14 @@ def test_head_on_with_the_px4_preset():
     model = PredictionModel(params)
     speed = np.linalg.norm(f.vel_mps, axis=1)
     a_max = float(np.abs(np.diff(f.vel_mps[:, 0])).max() / cfg.dt_s)
-    hold_s = cfg.command_period_s + cfg.link_latency_s
+    hold_s = max(cfg.command_period_s, cfg.commit_hold_s) + cfg.link_latency_s
     grid = 0.25 * np.arange(int(speed.max() / 0.25) + 2)
     sd = [model.stopping_distance_m(v, 0.02, 30.0) for v in grid]
     dsd_dv = float(np.max(np.diff(sd)) / 0.25)
     x_peak = model.hover_state(np.zeros(3))
     x_peak[3] = speed.max()
     v_t = np.linalg.norm(model.rollout(x_peak, np.zeros(4), 0.0, horizon, cfg.dt_s)[-1, 3:6])
-    room_left_m = a_max * hold_s * dsd_dv + cfg.stop_coast_time_s * v_t  # 0.64 m here
+    room_left_m = a_max * hold_s * dsd_dv + cfg.resolved_coast_time_s(params) * v_t
     assert rest_x >= boundary_x - room_left_m, (rest_x, boundary_x, room_left_m)
 
 

@@ -71,6 +71,7 @@ def test_derivative_matches_reference_with_external_force(name):
     ref = ReferenceModel(params)
     x = m.state_from_kinematics([0, 0, 0], [1.0, 2.0, -1.0], [0.2, 0.1, -1.0], [0.5, 0.4, -0.3])
     x[12:16] += [30.0, -20.0, 10.0, 0.0]
+    x = m.model_state(x, [0.4, -0.2, 0.1])  # with PX4's loop states (an integral)
     cmd = np.array([0.5, -0.5, 0.2, -0.3])
     force = np.array([1.0, -0.5, 0.25])
     # WHEN the kernel and the reference evaluate dx/dt

@@ -40,6 +40,16 @@ def make_filter(cfg: FilterConfig = CFG) -> SafetyFilter:
     return SafetyFilter(cfg, PAPER)
 
 
+# The estimator tube off: for tests of the barrier's and the commit rule's geometry, which the
+# tube would shift (test_the_estimator_tube_grows_the_hover_barrier covers the tube).
+EXACT_ESTIMATE = FilterConfig(
+    estimate_position_error_m=0.0,
+    estimate_position_drift_mps=0.0,
+    estimate_position_error_max_m=0.0,
+    estimate_velocity_bias_mps=0.0,
+)
+
+
 def preset_rig(name: str, cfg: FilterConfig | None = None):
     """(filter with cfg or the preset's recommended horizon, its model) for a preset."""
     params = get_preset(name)
@@ -56,11 +66,13 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
 
 
 def brute_barrier(
-    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, rho=0.0, beta=0.0, k_vel=0
+    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 6, k_vel=0
 ):
     """The definition of the tightened h_T^Ω, by querying every sample against every point;
-    the estimator tube rho + beta x (velocity-controlled time up to the sample, k_vel steps
-    at most) grows every sample."""
+    the estimator tube (rho0, rate, rho_max, beta, window, age): min(rho0 + rate w, rho_max)
+    with w = age (+ the held time after k_vel steps, at most window) plus beta x the
+    velocity-controlled time up to the sample grows every sample."""
+    rho0, rate, rho_max, beta, window, age = tube
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
     d = np.concatenate(
@@ -73,7 +85,9 @@ def brute_barrier(
         speeds, np.maximum(np.r_[speeds[0], speeds[:-1]], np.r_[speeds[1:], speeds[-1]])
     )
     c = clear_radius + 0.5 * dt_s * vmax
-    c += rho + beta * dt_s * np.minimum(np.arange(n + 1), k_vel)
+    k = np.arange(n + 1)
+    w = age + np.minimum(np.maximum(k - k_vel, 0) * dt_s, window)
+    c += np.minimum(rho0 + rate * w, rho_max) + beta * dt_s * np.minimum(k, k_vel)
     c[n] += coast_s * speeds[n]
     h_min = float((d - c).min())
     h_b = (stop_speed - speeds[n]) * hb_time
@@ -90,13 +104,17 @@ def brute_barrier(
     st.floats(0.0, 8.0),
     st.floats(0.0, 3.0),
     st.one_of(st.none(), st.integers(1, 60)),
-    st.floats(0.0, 0.5),
-    st.floats(0.0, 1.0),
+    st.tuples(
+        st.floats(0.0, 0.3),
+        st.floats(0.0, 1.0),
+        st.floats(0.0, 1.5),
+        st.floats(0.0, 1.0),
+        st.floats(0.0, 2.0),
+        st.floats(0.0, 1.0),
+    ),
     st.integers(0, 70),
 )
-def test_pruned_barrier_equals_brute_force(
-    seed, n_points, speed, coast_s, stop_at, rho, beta, k_vel
-):
+def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_at, tube, k_vel):
     # GIVEN a random cloud and a random smooth trajectory (positions and velocities)
     rng = np.random.default_rng(seed)
     pts = rng.uniform(-3.0, 3.0, size=(n_points, 3))
@@ -118,8 +136,8 @@ def test_pruned_barrier_equals_brute_force(
     ck = np.zeros(n + 1)
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
-    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, rho, beta, k_vel)
-    tube = np.array([rho, beta])
+    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, tube, k_vel)
+    tube = np.array(tube)
     for tail_box_m in (0.0, 0.01):
         h_t, h_min, h_b, _, queries = fk.trajectory_barrier(
             traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3, ck, box
@@ -140,8 +158,9 @@ def test_pruned_barrier_equals_brute_force(
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
 def test_hover_in_front_of_a_wall_h_equals_distance_minus_radius_and_margin(name):
-    # GIVEN the vehicle hovering 1.0 m from a wall (its closest point straight ahead)
-    filt, model = preset_rig(name)
+    # GIVEN the vehicle hovering 1.0 m from a wall (its closest point straight ahead), the
+    # estimate exact
+    filt, model = preset_rig(name, EXACT_ESTIMATE)
     radius = model.params.airframe.vehicle_radius_m
     x = model.hover_state(np.zeros(3))
     d = filt.step(VehicleState(0.0, x), wall_cloud(1.0), Command(0.0, (0.0, 0.0, 0.0)), 0.0)
@@ -156,6 +175,38 @@ def test_hover_in_front_of_a_wall_h_equals_distance_minus_radius_and_margin(name
     assert d.lambda_ == pytest.approx(1.0 - math.exp(-3.0 * d.h_T_m / filt.config.margin_gap_m))
     np.testing.assert_allclose(d.nearest_point, (1.0, 0.0, 0.0), atol=1e-12)
     assert d.nearest_distance_m == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_the_estimator_tube_grows_the_hover_barrier(name):
+    # GIVEN the vehicle hovering 1.0 m from a wall, a fresh cloud, and an estimator tube (the
+    # preset's, or the px4-sih figures where the preset assumes an exact estimate)
+    bounds = dict(
+        estimate_position_error_m=0.05,
+        estimate_position_drift_mps=0.25,
+        estimate_position_error_max_m=1.1,
+        estimate_velocity_bias_mps=0.5,
+        estimate_window_s=0.3,
+    )
+    exact = get_preset(name).estimate_error.position_error_max_m == 0.0
+    filt, model = preset_rig(name, FilterConfig(**bounds) if exact else None)
+    e = filt.estimate_error
+    radius = model.params.airframe.vehicle_radius_m
+    x = model.hover_state(np.zeros(3))
+    # WHEN the filter steps with no command (h_T^Ω is the backup's from now)
+    d = filt.step(VehicleState(0.0, x), wall_cloud(1.0), Command(0.0, (0.0, 0.0, 0.0)), 0.0)
+    # THEN h(x0) is the exact geometry, and h_T^Ω is it less the tube's largest growth along
+    # the backup: the position error's change over the cloud's age (0) plus, while velocity-
+    # controlled, beta x that time. A hold begins after the link latency and its window runs
+    # on for window_s; a zero-velocity backup is velocity-controlled for all of T.
+    h_exact = 1.0 - (radius + filt.config.hard_margin_m)
+    assert d.h_now_m == pytest.approx(h_exact, abs=1e-9)
+    if model.params.backup == "position_hold":
+        t_vel, window = filt.latency_steps * filt.dt_s, e.window_s
+    else:
+        t_vel, window = (filt.latency_steps + filt.n_backup) * filt.dt_s, 0.0
+    rho = min(e.position_error_m + e.position_drift_mps * window, e.position_error_max_m)
+    assert d.h_T_m == pytest.approx(h_exact - rho - e.velocity_bias_mps * t_vel, abs=1e-6)
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
@@ -229,13 +280,15 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
 @pytest.mark.parametrize("name", PRESET_NAMES)
 def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     # GIVEN a decision whose candidate was committed (the wall 1.2 m beyond the stop from
-    # the current 2 m/s)
+    # the current 2 m/s and beyond the estimator tube's largest growth)
     filt, model = preset_rig(name)
+    e = filt.estimate_error
     radius = model.params.airframe.vehicle_radius_m
     cfg = filt.config
     x = model.hover_state(np.zeros(3))
     x[3] = 2.0
-    cloud = wall_cloud(radius + cfg.hard_margin_m + stop_distance_m(name, 2.0) + 1.2)
+    tube_m = e.position_error_max_m + e.velocity_bias_mps * filt.n_backup * filt.dt_s
+    cloud = wall_cloud(radius + cfg.hard_margin_m + stop_distance_m(name, 2.0) + 1.2 + tube_m)
     d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (3.0, 0.5, 0.0)), 0.0)
     assert d.commit == "candidate"
     # WHEN the plan (previous command = zero for the latency, candidate for one period, then
@@ -263,9 +316,17 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
             sp = backup
         xs = ref.rk4(xs, sp, cfg.dt_s)
         traj.append(xs)
+    e = filt.estimate_error  # the tube: velocity-controlled until the backup, if it holds
+    k_vel = filt.latency_steps + filt.commit_steps
+    if model.params.backup != "position_hold":
+        k_vel = n_total
+    tube = (
+        e.position_error_m, e.position_drift_mps, e.position_error_max_m, e.velocity_bias_mps,
+        e.window_s, 0.0,
+    )  # fmt: skip
     ref_h = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
-        cfg.stop_speed_mps, cfg.stop_barrier_time_s, filt.coast_time_s,
+        cfg.stop_speed_mps, cfg.stop_barrier_time_s, filt.coast_time_s, tube, k_vel,
     )  # fmt: skip
     # THEN the filter's h_commit is that value (to the formulations' rounding)
     assert d.h_commit_m == pytest.approx(ref_h[0], abs=1e-7)
@@ -552,7 +613,7 @@ def _fly(filt: SafetyFilter, params, x, cloud, v_cmd, duration_s: float):
 def test_inside_the_hard_margin_a_command_away_is_sent_and_the_vehicle_leaves(preset):
     # GIVEN the vehicle hovering 0.15 m (clearance) from a wall, inside the 0.2 m hard margin
     params = get_preset(preset)
-    filt = SafetyFilter(FilterConfig(), params)
+    filt = SafetyFilter(EXACT_ESTIMATE, params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     cloud = wall_cloud(params.airframe.vehicle_radius_m + 0.15)
     # WHEN the command points away from the wall
@@ -585,7 +646,7 @@ def test_inside_the_hard_margin_a_command_into_the_wall_never_approaches(
 ):
     # GIVEN the vehicle hovering inside the hard margin of a wall
     params = get_preset(preset)
-    filt = SafetyFilter(FilterConfig(), params)
+    filt = SafetyFilter(EXACT_ESTIMATE, params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     cloud = wall_cloud(params.airframe.vehicle_radius_m + clearance_m)
     # WHEN the command points into the wall (up to 72 deg off its normal)
@@ -602,8 +663,9 @@ def test_inside_the_hard_margin_a_command_into_the_wall_never_approaches(
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
 def test_exactly_at_the_hard_margin_the_commit_rule_is_unchanged(name):
-    # GIVEN the vehicle at rest with h exactly 0 (one obstacle point at radius + hard margin)
-    filt, model = preset_rig(name)
+    # GIVEN the vehicle at rest with h exactly 0 (one obstacle point at radius + hard margin),
+    # the estimate exact
+    filt, model = preset_rig(name, EXACT_ESTIMATE)
     radius = model.params.airframe.vehicle_radius_m
     x = model.hover_state(np.zeros(3))
     px = radius + filt.config.hard_margin_m

@@ -376,17 +376,50 @@ the shim's from 1-2 m/s), which is the safe side.
 
 PX4_V116 = ModelParams(
     name="px4-v1.16",
-    airframe=Airframe(drag_coeff_kgps=1.5),
-    gains=VelocityControllerGains(max_tilt_rad=round(math.radians(45.0), 4)),
+    airframe=Airframe(drag_coeff_kgps=1.5741),
+    gains=VelocityControllerGains(
+        K_phi=1.5607,
+        k_phi=0.3137,
+        K_theta=1.5607,
+        k_theta=0.3137,
+        max_tilt_rad=round(math.radians(45.0), 4),
+    ),
     loop="px4",
     backup="position_hold",
     recommended_horizon_s=6.0,
 )
 """PX4 v1.16's own loop (position P, velocity PID with its integral, tilt limit
-MPC_TILTMAX_AIR 45 deg) with its parameter defaults, on the default airframe with SIH's linear
-drag (SIH_KDV 1 N/(m/s) on SIH's 1 kg: 1 s^-1, so 1.5 kg/s here). The backup holds the point
-where it begins (a position setpoint): PX4's integral and its biased velocity estimate do not
-let a zero-velocity setpoint stop the vehicle (data/px4_sih_v1.16_position_brake.summary.txt).
+MPC_TILTMAX_AIR 45 deg) with its parameter defaults, on the default airframe, fitted to PX4's
+estimate. The backup holds the point where it begins (a position setpoint): PX4's integral and
+its biased velocity estimate do not let a zero-velocity setpoint stop the vehicle
+(data/px4_sih_v1.16_position_brake.summary.txt).
+
+Fitted by ``python -m companion.core.px4_fit --preset px4-v1.16`` (px4_fit.fit_v116) to the
+estimate rows of data/px4_sih_v1.16_velocity_v2.csv: every phase replayed from PX4's estimated
+velocity, attitude and velocity integral (reconstructed from the .diag.csv acceleration
+setpoints) at its start; Nelder-Mead on the RMS of model - estimated velocity, 51 iterations
+from the unfitted values. Only what PX4's defaults leave open was fitted, the mass kept
+(1.5 kg):
+
+- linear drag per mass 1.0494 s^-1 (drag_coeff_kgps 1.5741): SIH's SIH_KDV / SIH_MASS = 1 s^-1
+  as the estimate sees it (the estimate reads the speed 1.5-15 % low at the end of the steps);
+- attitude PD K_phi = K_theta = 1.5607 V/rad, k_phi = k_theta = 0.3137 V/(rad/s) (the paper's
+  1.2 and 0.25 before): linearised roll/pitch loop poles -7.6 and -5.9 +- 11.6j rad/s.
+- The thrust-to-weight stays the airframe's 3.8: the recording never reaches a thrust limit,
+  and the RMS is the same to 1e-5 m/s with SIH's 2.04.
+
+RMS velocity error (m/s), all / steps / brakes / vertical: fitted 0.129 / 0.138 / 0.118 /
+0.124; unfitted (drag 1 s^-1, paper PD) 0.132 / 0.144 / 0.118 / 0.124; paper preset 0.629 /
+0.800 / 0.502 / 0.230. The floor is the estimate's own error (est - truth 0.13 / 0.38 m/s rms
+north / east), which acts on the vehicle as a drag force PX4 does not see. The model's
+integral follows the reconstructed one to 0.22 m/s^2 rms.
+
+Position brakes (variant a, hold at the estimated position; est rows, three runs) against the
+model from the recorded state: forward motion ends after 1.00-1.09 s at 5 m/s (model
+1.00-1.03 s with the recorded integral, 1.17-1.20 s with the steady one, drag per mass x v);
+excursion 2.07-2.60 m (model 2.13-2.26 m, steady 2.36-2.51 m). From steady 5 m/s the hold
+comes back towards its point at up to 0.64 m/s: |v| is 0.60 / 0.58 / 0.42 / 0.30 / 0.22 m/s
+at 2 / 3 / 4 / 5 / 6 s, excursion 2.85 m, and stays below 0.3 m/s from 5.0 s on.
 """
 
 PRESETS: dict[str, ModelParams] = {"paper": PAPER, "px4": PX4, "px4-v1.16": PX4_V116}

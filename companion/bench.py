@@ -19,21 +19,32 @@ def _machine() -> dict:
     }
 
 
-def run_bench(target: str, *, sizes: list[int], repeats: int, as_json: bool) -> int:
+def run_bench(
+    target: str, *, sizes: list[int], repeats: int, as_json: bool, presets: list[str] | None = None
+) -> int:
+    """Time the filter step per preset: by default the default preset (what users run) and
+    the paper's, each with its recommended horizon and FilterConfig's defaults."""
     if target != "filter":
         raise ValueError(f"unknown bench target {target!r} (known: filter)")
     from companion.core._bench import bench_filter
+    from companion.core.params import DEFAULT_PRESET, get_preset
 
-    result = bench_filter(sizes=tuple(sizes), repeats=repeats)
-    result["machine"] = _machine()
+    names = presets or [DEFAULT_PRESET, "paper"]
+    for name in names:
+        get_preset(name)  # a clear error before minutes of timing
+    runs = [bench_filter(sizes=tuple(sizes), repeats=repeats, preset=name) for name in names]
+    result = {"default_preset": DEFAULT_PRESET, "runs": runs, "machine": _machine()}
     if as_json:
         print(json.dumps(result))
         return 0
-    print(f"filter step, horizon {result['horizon_s']} s, dt {result['dt_s']} s")
-    print(f"{'points':>8} {'p50 us':>8} {'p99 us':>8} {'build ms':>9}")
-    for row in result["sizes"]:
+    for run in runs:
         print(
-            f"{row['points']:>8} {row['step_p50_us']:>8.1f} {row['step_p99_us']:>8.1f}"
-            f" {row['build_ms']:>9.2f}"
+            f"filter step, preset {run['preset']}, horizon {run['horizon_s']} s, dt {run['dt_s']} s"
         )
+        print(f"{'points':>8} {'p50 us':>8} {'p99 us':>8} {'build ms':>9}")
+        for row in run["sizes"]:
+            print(
+                f"{row['points']:>8} {row['step_p50_us']:>8.1f} {row['step_p99_us']:>8.1f}"
+                f" {row['build_ms']:>9.2f}"
+            )
     return 0

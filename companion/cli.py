@@ -38,6 +38,11 @@ def _build_parser() -> argparse.ArgumentParser:
         help="comma-separated cloud sizes",
     )
     bench.add_argument("--repeats", type=int, default=400, help="filter steps per size")
+    bench.add_argument(
+        "--presets",
+        default=None,
+        help="comma-separated model presets (default: the default preset, then paper)",
+    )
     return parser
 
 
@@ -58,7 +63,10 @@ def main(argv: list[str] | None = None) -> int:
         from companion.bench import run_bench
 
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
-        return run_bench(args.target, sizes=sizes, repeats=args.repeats, as_json=args.json)
+        presets = [p.strip() for p in (args.presets or "").split(",") if p.strip()] or None
+        return run_bench(
+            args.target, sizes=sizes, repeats=args.repeats, as_json=args.json, presets=presets
+        )
     return 2
 
 

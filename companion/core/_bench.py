@@ -77,9 +77,9 @@ def bench_filter(
     sizes: tuple[int, ...] = (1000, 10000, 30000, 100000, 300000),
     repeats: int = 2000,
     *,
-    horizon_s: float | None = 2.0,
-    dt_s: float = 0.01,
-    preset: str = "paper",
+    horizon_s: float | None = None,
+    dt_s: float | None = None,
+    preset: str | None = None,
     perf_voxel_m: float = 0.1,
     seed: int = 0,
 ) -> dict:
@@ -87,19 +87,23 @@ def bench_filter(
 
     Returns ``{"horizon_s", "dt_s", "preset", "repeats", "sizes": [{"points", "step_p50_us",
     "step_p99_us", "step_max_us", "build_ms", "queries_mean", "intervening_share"}, ...]}``.
-    ``horizon_s=None`` uses the preset's recommended horizon (20 s for px4: about 5x the cost).
+    The defaults are what users run: the default preset (``params.DEFAULT_PRESET``), its
+    recommended horizon and FilterConfig's dt (``horizon_s`` / ``dt_s`` override them).
     ``build_ms`` is the full-resolution index (the barrier's); the performance filter's
     voxel index (``perf_voxel_m``) is built beside it, reported as ``perf_index_build_ms``.
     """
     from companion.core.decision import CloudSnapshot, Command, VehicleState
     from companion.core.filter_config import FilterConfig
     from companion.core.model import PredictionModel
-    from companion.core.params import get_preset
+    from companion.core.params import DEFAULT_PRESET, get_preset
     from companion.core.safety_filter import SafetyFilter
     from companion.core.spatial_index import PointIndex
 
+    preset = DEFAULT_PRESET if preset is None else preset
     params = get_preset(preset)
-    cfg = FilterConfig(horizon_s=horizon_s, dt_s=dt_s)
+    cfg = FilterConfig(horizon_s=horizon_s)
+    if dt_s is not None:
+        cfg = cfg.replace(dt_s=dt_s)
     filt = SafetyFilter(cfg, params)
     filt.warm_up()
     model = PredictionModel(params)
@@ -153,7 +157,7 @@ def bench_filter(
         )
     return {
         "horizon_s": filt.horizon_s,
-        "dt_s": dt_s,
+        "dt_s": filt.dt_s,
         "preset": preset,
         "perf_voxel_m": perf_voxel_m,
         "repeats": repeats,

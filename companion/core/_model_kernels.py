@@ -44,10 +44,8 @@ derived from (13)-(15) so the loop is stable and moves the right way):
 8. An optional linear aerodynamic drag -c v (c = drag_coeff_kgps, 0 for the paper preset) and
    the external force force_w act on the centre of mass in (13a).
 9. The motor drag in (16) uses k_t Omega |Omega| so the sign stays physical if Omega < 0.
-10. Optional two-slope velocity gain: the desired tilt magnitude is K_v_near |e| for
-    |e| <= v_knee and continues with slope K_v above (continuous). v_knee = 0 (the paper
-    preset) gives the paper's single gain K_v. It lets the px4 preset reproduce PX4's fast
-    initial answer and slow final creep without extra (integrator) states.
+10. (Removed: the two-slope velocity gain of the old px4 preset; PX4's own loop, deviation
+    12, replaced it.)
 11. The yaw-rate command is limited to max_yaw_rate_radps (PX4's MC_YAWRATE_MAX, 200 deg/s):
     the roll/pitch PD acts on Euler angles, which stops working when the body spins fast
     about z (at ~6 rad/s a 0.5 rad tilt diverges).
@@ -115,38 +113,36 @@ P_K_THETA = 18  # V per rad
 P_KD_THETA = 19  # V per rad/s
 P_KD_PSI = 20  # V per rad/s
 P_MAX_TILT = 21  # rad
-P_K_V_NEAR = 22  # rad per m/s, velocity gain below the knee
-P_V_KNEE = 23  # m/s, error magnitude where the gain changes from K_v_near to K_v
-P_MAX_YAW_RATE = 24  # rad/s, limit of the commanded yaw rate
+P_MAX_YAW_RATE = 22  # rad/s, limit of the commanded yaw rate
 # Derived entries (reciprocals: divisions cost more than the rest of the arithmetic), filled
 # by fill_derived() from the entries above; ModelParams.as_array() calls it. Whoever edits a
 # parameter vector in place must call fill_derived() again.
-P_INV_MASS = 25  # 1/kg
-P_INV_IXX = 26  # 1/(kg m^2)
-P_INV_IYY = 27
-P_INV_IZZ = 28
-P_INV_KV = 29  # V s/rad, back-EMF constant 1/K_v
-P_INV_KVR = 30  # 1/(K_v R)
-P_INV_JROT = 31  # 1/(kg m^2)
-P_HOVER_OMEGA2 = 32  # (rad/s)^2, m g / (4 k_f)
-P_V_DRAG = 33  # V/(rad/s)^2, K_v R k_t: steady-state voltage per Omega^2
+P_INV_MASS = 23  # 1/kg
+P_INV_IXX = 24  # 1/(kg m^2)
+P_INV_IYY = 25
+P_INV_IZZ = 26
+P_INV_KV = 27  # V s/rad, back-EMF constant 1/K_v
+P_INV_KVR = 28  # 1/(K_v R)
+P_INV_JROT = 29  # 1/(kg m^2)
+P_HOVER_OMEGA2 = 30  # (rad/s)^2, m g / (4 k_f)
+P_V_DRAG = 31  # V/(rad/s)^2, K_v R k_t: steady-state voltage per Omega^2
 # PX4's loop (deviation 12) and the backup (deviation 13): primary entries.
-P_LOOP = 34  # 0: the paper's cascade (17)-(21); 1: PX4 v1.16's velocity PID
-P_XY_P = 35  # 1/s, MPC_XY_P
-P_Z_P = 36  # 1/s, MPC_Z_P
-P_XY_VP = 37  # 1/s, MPC_XY_VEL_P_ACC
-P_XY_VI = 38  # 1/s^2, MPC_XY_VEL_I_ACC
-P_XY_VD = 39  # -, MPC_XY_VEL_D_ACC
-P_Z_VP = 40  # 1/s, MPC_Z_VEL_P_ACC
-P_Z_VI = 41  # 1/s^2, MPC_Z_VEL_I_ACC
-P_Z_VD = 42  # -, MPC_Z_VEL_D_ACC
-P_VELD_WC = 43  # rad/s, 2 pi MPC_VELD_LP
-P_THR_MIN = 44  # -, MPC_THR_MIN as a fraction of the maximum thrust
-P_BACKUP_HOLD = 45  # 1: the backup holds a position; 0: zero velocity (the paper's)
+P_LOOP = 32  # 0: the paper's cascade (17)-(21); 1: PX4 v1.16's velocity PID
+P_XY_P = 33  # 1/s, MPC_XY_P
+P_Z_P = 34  # 1/s, MPC_Z_P
+P_XY_VP = 35  # 1/s, MPC_XY_VEL_P_ACC
+P_XY_VI = 36  # 1/s^2, MPC_XY_VEL_I_ACC
+P_XY_VD = 37  # -, MPC_XY_VEL_D_ACC
+P_Z_VP = 38  # 1/s, MPC_Z_VEL_P_ACC
+P_Z_VI = 39  # 1/s^2, MPC_Z_VEL_I_ACC
+P_Z_VD = 40  # -, MPC_Z_VEL_D_ACC
+P_VELD_WC = 41  # rad/s, 2 pi MPC_VELD_LP
+P_THR_MIN = 42  # -, MPC_THR_MIN as a fraction of the maximum thrust
+P_BACKUP_HOLD = 43  # 1: the backup holds a position; 0: zero velocity (the paper's)
 # Derived.
-P_T_MAX = 46  # N, four motors' thrust at voltage_max_v (steady state of (16))
-P_TAN_TILT = 47  # tan(max_tilt_rad)
-PARAM_DIM = 48
+P_T_MAX = 44  # N, four motors' thrust at voltage_max_v (steady state of (16))
+P_TAN_TILT = 45  # tan(max_tilt_rad)
+PARAM_DIM = 46
 
 # Floor of cos(phi) cos(theta) in the hover compensation (about 72.5 deg of combined tilt).
 MIN_TILT_COS = 0.3
@@ -224,19 +220,10 @@ def _cascade_t(x, vx, vy, vz, r_cmd, p, cphi, cth, cpsi, spsi):
     ey = vy - x[4]
     ehx = cpsi * ex + spsi * ey
     ehy = -spsi * ex + cpsi * ey
-    # Gain K_v; optionally K_v_near for errors below v_knee (deviation 10).
-    # tilt(|e|) = K_v_near |e| below the knee, K_v |e| - (K_v - K_v_near) v_knee above, then
-    # limited to max_tilt; scale = tilt / |e|. Written so the common cases need no sqrt or
-    # division (they sit on the latency chain of every RK4 stage).
+    # Gain K_v, limited to max_tilt: scale = tilt / |e|, written so the common case needs no
+    # sqrt or division (it sits on the latency chain of every RK4 stage).
     e2 = ehx * ehx + ehy * ehy
-    knee = p[P_V_KNEE]
-    k_v = p[P_K_V]
-    if e2 <= knee * knee:
-        scale = p[P_K_V_NEAR]
-    elif knee == 0.0:
-        scale = k_v
-    else:
-        scale = k_v - (k_v - p[P_K_V_NEAR]) * knee / math.sqrt(e2)
+    scale = p[P_K_V]
     max_tilt = p[P_MAX_TILT]
     if scale * scale * e2 > max_tilt * max_tilt:
         scale = max_tilt / math.sqrt(e2)

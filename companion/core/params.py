@@ -5,8 +5,8 @@ Every field carries its unit, accepted range and source in its dataclass field m
 checks every field against its range and raises ``ValueError`` naming the field, the value
 and the accepted range.
 
-The default airframe ("paper" and "px4" presets share it)
-----------------------------------------------------------
+The default airframe (the "paper" and "px4-v1.16" presets share it)
+------------------------------------------------------------------
 A 500 mm-wheelbase quadrotor of the 450/500 class (the paper's "0.5 m in diameter"), 4S
 LiPo, 920 KV 2212-size motors, 10 x 4.5 in propellers, 1.5 kg all-up. Numbers and where they
 come from:
@@ -128,8 +128,8 @@ class VelocityControllerGains:
     Upper-case K are proportional gains, lower-case k derivative gains, as in the paper.
     """
 
-    K_vz: float = _f("V/(m/s)", 0.0, 100.0, "eq. (18); paper tuned, px4 fitted", default=1.5)
-    K_v: float = _f("rad/(m/s)", 0.0, 10.0, "eqs. (19)-(20); paper tuned, px4 fitted", default=0.25)
+    K_vz: float = _f("V/(m/s)", 0.0, 100.0, "eq. (18), tuned (PAPER doc)", default=1.5)
+    K_v: float = _f("rad/(m/s)", 0.0, 10.0, "eqs. (19)-(20), tuned (PAPER doc)", default=0.25)
     K_phi: float = _f("V/rad", 0.0, 1000.0, "eq. (19), tuned (PAPER doc)", default=1.2)
     k_phi: float = _f("V/(rad/s)", 0.0, 100.0, "eq. (19), tuned (PAPER doc)", default=0.25)
     K_theta: float = _f("V/rad", 0.0, 1000.0, "eq. (20), tuned (PAPER doc)", default=1.2)
@@ -138,18 +138,12 @@ class VelocityControllerGains:
     max_tilt_rad: float = _f(
         "rad", 0.01, 1.4, "limit of the desired tilt norm (PX4 MPC_TILTMAX_AIR)", default=0.61
     )
-    K_v_near: float = _f(
-        "rad/(m/s)", 0.0, 10.0, "gain for |v error| <= v_knee_mps (px4 fit)", default=0.25
-    )
     max_yaw_rate_radps: float = _f(
         "rad/s",
         0.01,
         10.0,
         "yaw-rate command limit, PX4 MC_YAWRATE_MAX 200 deg/s",
         default=round(math.radians(200.0), 4),
-    )
-    v_knee_mps: float = _f(
-        "m/s", 0.0, 50.0, "knee of the two-slope gain; 0 = paper's single K_v", default=0.0
     )
 
 
@@ -298,8 +292,6 @@ class ModelParams:
         p[mk.P_KD_THETA] = g.k_theta
         p[mk.P_KD_PSI] = g.k_psi
         p[mk.P_MAX_TILT] = g.max_tilt_rad
-        p[mk.P_K_V_NEAR] = g.K_v_near
-        p[mk.P_V_KNEE] = g.v_knee_mps
         p[mk.P_MAX_YAW_RATE] = g.max_yaw_rate_radps
         lp = self.px4_loop
         p[mk.P_LOOP] = 1.0 if self.loop == "px4" else 0.0
@@ -365,49 +357,6 @@ reaches 63 % in 0.7 s with 4 % overshoot; the backup stops from 5 m/s (< 0.1 m/s
 1.0 s over about 3 m, so T = 2 s suffices.
 """
 
-PX4 = ModelParams(
-    name="px4",
-    airframe=Airframe(drag_coeff_kgps=0.0),
-    gains=VelocityControllerGains(
-        K_vz=1.105,
-        K_v=0.296,
-        K_v_near=0.0210,
-        v_knee_mps=1.745,
-        max_tilt_rad=0.4632,
-    ),
-    recommended_horizon_s=20.0,
-    # >= the creep time constant 1 / (g K_v_near) ~ 4.9 s (see below).
-    stop_coast_time_s=5.0,
-)
-"""The default airframe answering like PX4 v1.16 (SIH), fitted by companion.core.px4_fit.
-
-Fitted to the truth rows of data/px4_sih_v1.16_response.csv (K_v, K_vz, K_v_near,
-v_knee_mps, drag_coeff_kgps by Nelder-Mead on the RMS velocity error of every phase replayed
-from its initial velocity; tilt limit atan(4.9 / g) from the recorded peak braking), subject
-to a braking envelope: from every speed its total braking travel is >= 1.05 x that of the
-recording (residual drift extrapolated) and of the shim's PX4-like autopilot braking from
-steady flight (px4_fit.SHIM_BRAKE_TARGETS_M). Overall RMS velocity error 0.376 m/s against
-0.66 m/s for the paper preset.
-
-Why the envelope: the RMS-only fit (RMS 0.318 m/s: K_v 0.30, K_v_near 0.0395, knee 1.83 m/s,
-drag 0.0375 kg/s) stopped in ~6.3 m from 5 m/s, while the shim's PX4-like loop travels 9.6 m
-from steady 5 m/s and PX4 itself 5.7-7 m in 5 s and still drifts 0.4-0.5 m/s (8.3-8.9 m with
-the drift extrapolated, 7.4 m from 2.7 m/s): a filter trusting it let the vehicle hit a wall.
-Now braking from 5 m/s peaks near 5 m/s^2, drops fast to the knee (1.75 m/s) and then creeps
-with the weak near gain (time constant 1 / (g K_v_near) ~ 4.9 s): 10.1 m in total and below
-0.1 m/s after ~13.3 s. FilterConfig.stop_coast_time_s = 5 s (>= that time constant) covers
-the creep after T by lowering the last sample's h by 5 s x |v_T|; the recommended horizon is
-20 s so that this costs little (from 5 m/s |v_T| = 0.024 m/s, 0.12 m; at T = 15 s it was
-0.35 m, more than a 1.5 m corridor's 0.3 m of h, and the harness's corridor run stalled).
-RK4 at dt = 0.05 s stays within 1 cm of dt = 0.01 s over it.
-
-Two slopes give PX4's fast first answer (63 % of a 5 m/s step in ~1 s) and its slow creep.
-Caveat: below the knee the loop is weak (g K_v_near = 0.21 1/s, PX4's integrator is not
-modelled), so a steady external force gives a standing velocity error in this model that PX4
-would integrate away; the model over-predicts the braking travel from low speeds (about 2 x
-the shim's from 1-2 m/s), which is the safe side.
-"""
-
 PX4_V116 = ModelParams(
     name="px4-v1.16",
     airframe=Airframe(drag_coeff_kgps=1.5741),
@@ -457,12 +406,13 @@ comes back towards its point at up to 0.64 m/s: |v| is 0.60 / 0.58 / 0.42 / 0.30
 at 2 / 3 / 4 / 5 / 6 s, excursion 2.85 m, and stays below 0.3 m/s from 5.0 s on.
 """
 
-PRESETS: dict[str, ModelParams] = {"paper": PAPER, "px4": PX4, "px4-v1.16": PX4_V116}
+PRESETS: dict[str, ModelParams] = {"paper": PAPER, "px4-v1.16": PX4_V116}
 
-DEFAULT_PRESET = "px4"
-"""px4 is the default: Backstop sits beside a PX4 autopilot, and PX4 needs about three times
-the paper cascade's distance to stop (about 10 m against 3 m from 5 m/s). A filter predicting with
-the paper preset would trust stops the real vehicle cannot make."""
+DEFAULT_PRESET = "px4-v1.16"
+"""px4-v1.16 is the default: Backstop sits beside a PX4 autopilot, and PX4's own loop (its
+velocity integral, its tilt limit, its position hold) stops differently from the paper's
+cascade. A filter predicting with the paper preset would trust stops the real vehicle cannot
+make; one sending zero velocity would not stop it at all (its integral carries it on)."""
 
 
 def get_preset(name: str) -> ModelParams:

@@ -21,7 +21,7 @@ voltage_min_v / voltage_max_v  airframe.voltage_min_v / _max_v
 drag_linear_xy = drag_linear_z airframe.drag_coeff_kgps            companion drag is isotropic
 gravity_mps2                   gravity_mps2
 kp_vz_v_per_mps                gains.K_vz
-kp_vxy_rad_per_mps             gains.K_v = gains.K_v_near          v_knee_mps = 0 (one slope)
+kp_vxy_rad_per_mps             gains.K_v
 kp/kd_roll, kp/kd_pitch        gains.K_phi/k_phi, K_theta/k_theta
 kd_yaw_v_per_radps             gains.k_psi
 tilt_limit_rad(g)              gains.max_tilt_rad                  min(max_tilt, atan(a/g))
@@ -31,12 +31,11 @@ max_yaw_rate_radps             gains.max_yaw_rate_radps
 Terms only one side has (switched off on the shim side for the tight comparison by
 :func:`comparable_shim_params`): the shim's quadratic body drag, anisotropic linear drag,
 angular damping, horizontal velocity integral (``ki_vxy``), setpoint smoothing and creep
-shaping, the ground plane (flights start 50 m up); the companion's two-slope gain (off:
-``v_knee_mps = 0``). Remaining structural differences, outside the compared envelope: the
-hover-compensation floor of cos(phi) cos(theta) (companion 0.3, shim 0.5; tilts < 60 deg
-never reach either), the motor model's sign handling at Omega < 0 (companion
-``Omega |Omega|``, shim clamps at 0; motors never stop here), yaw wrapping (the shim wraps
-to (-pi, pi]; compared modulo 2 pi).
+shaping, the ground plane (flights start 50 m up). Remaining structural differences, outside
+the compared envelope: the hover-compensation floor of cos(phi) cos(theta) (companion 0.3,
+shim 0.5; tilts < 60 deg never reach either), the motor model's sign handling at Omega < 0
+(companion ``Omega |Omega|``, shim clamps at 0; motors never stop here), yaw wrapping (the
+shim wraps to (-pi, pi]; compared modulo 2 pi).
 
 Integration. The companion integrates the closed loop with RK4, the controller evaluated
 at every stage; the shim's runtime holds the voltages over each physics step (zero-order
@@ -156,9 +155,7 @@ def companion_params_from_shim(
             k_theta=g.kd_pitch_v_per_radps,
             k_psi=g.kd_yaw_v_per_radps,
             max_tilt_rad=g.tilt_limit_rad(af.gravity_mps2),
-            K_v_near=g.kp_vxy_rad_per_mps,
             max_yaw_rate_radps=g.max_yaw_rate_radps,
-            v_knee_mps=0.0,
         ),
         gravity_mps2=af.gravity_mps2,
     )
@@ -166,14 +163,14 @@ def companion_params_from_shim(
 
 
 def shim_params_from_companion(mp: ModelParams) -> tuple[AirframeParams, ControllerGains]:
-    """The reverse mapping: shim parameters flying the companion's model (one-slope gains).
+    """The reverse mapping: shim parameters flying the companion's model (the cascade).
 
-    Raises ValueError for a two-slope companion gain (``v_knee_mps > 0``), which the shim's
-    controller does not have.
+    Raises ValueError for a companion model on PX4's loop (``loop = "px4"``), which the
+    shim's cascade does not have (the shim flies it as ``sitl_shim.px4_position_control``).
     """
     a, g = mp.airframe, mp.gains
-    if g.v_knee_mps > 0.0 and g.K_v_near != g.K_v:
-        raise ValueError("the shim's controller has one velocity gain: v_knee_mps must be 0")
+    if mp.loop != "cascade":
+        raise ValueError(f"the shim's cascade cannot fly loop = {mp.loop!r}: only 'cascade'")
     af = AirframeParams(
         mass_kg=a.mass_kg,
         ixx_kgm2=a.inertia_kgm2[0],

@@ -147,11 +147,7 @@ class ReferenceModel:
         # Velocity error in the heading frame: Rz(-psi) e.
         e = _matvec(rot_z(-psi), [cmd[0] - x[3], cmd[1] - x[4], 0.0])
         e_norm = math.hypot(e[0], e[1])
-        if e_norm > g.v_knee_mps:
-            tilt = g.K_v_near * g.v_knee_mps + g.K_v * (e_norm - g.v_knee_mps)
-        else:
-            tilt = g.K_v_near * e_norm
-        tilt = min(tilt, g.max_tilt_rad)
+        tilt = min(g.K_v * e_norm, g.max_tilt_rad)
         gain = tilt / e_norm if e_norm > 1e-12 else g.K_v
         theta_des = gain * e[0]
         phi_des = -gain * e[1]

@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.core import _model_kernels as mk
+from companion.core.filter_config import FilterConfig
 from companion.core.model import PredictionModel
 from companion.core.params import (
     DEFAULT_PRESET,
@@ -262,12 +263,19 @@ def test_stopping_from_5mps_fits_each_presets_horizon(model):
 
 
 def test_recommended_horizons():
-    # GIVEN the presets THEN paper needs at most 2 s; px4, which must not brake shorter than
-    # PX4 (tests/core/test_px4_braking_envelope.py), needs many seconds, inside its horizon
+    # GIVEN the presets THEN paper stops from 5 m/s within its 2 s horizon
     assert PredictionModel(get_preset("paper")).stopping_time_s(5.0) <= 2.0
     assert get_preset("paper").recommended_horizon_s == 2.0
-    px4 = get_preset("px4")
-    assert 5.0 < PredictionModel(px4).stopping_time_s(5.0) < 0.9 * px4.recommended_horizon_s
+    # AND px4-v1.16's hold, from steady 5 m/s with PX4's integral charged with the drag it
+    # carries (drag / mass x v), is slower than the stop-speed barrier's threshold by T
+    # (h_b >= 0 needs |v_T| <= stop_speed_mps), so the filter can certify it
+    v116 = get_preset("px4-v1.16")
+    m = PredictionModel(v116)
+    carried = v116.airframe.drag_coeff_kgps / v116.airframe.mass_kg * 5.0
+    x = m.model_state(m.hover_state([0, 0, 0]), [carried, 0.0, 0.0])
+    x[3] = 5.0
+    traj = m.rollout(x, np.zeros(4), 0.0, v116.recommended_horizon_s, DT_S)
+    assert np.linalg.norm(traj[-1, 3:6]) < FilterConfig().stop_speed_mps
 
 
 def test_rollout_holds_then_backs_up(model):
@@ -449,7 +457,7 @@ def test_validate_names_field_value_and_range(change, field):
 
 
 def test_presets_and_lookup():
-    assert set(PRESETS) >= {"paper", "px4"}
+    assert set(PRESETS) >= {"paper", "px4-v1.16"}
     assert DEFAULT_PRESET in PRESETS
     for name, params in PRESETS.items():
         assert params.name == name
@@ -457,7 +465,9 @@ def test_presets_and_lookup():
         assert "airframe.k_f" in describe(params)
     with pytest.raises(ValueError, match="paper"):
         get_preset("nope")
-    assert isinstance(get_preset("px4"), ModelParams)
+    assert isinstance(get_preset("px4-v1.16"), ModelParams)
+    with pytest.raises(ValueError, match="px4-v1.16"):
+        get_preset("px4")  # the old cascade-with-a-knee preset is gone
 
 
 def test_default_airframe_is_a_realistic_500mm_quad():

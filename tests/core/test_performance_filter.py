@@ -71,8 +71,11 @@ def test_never_a_larger_approach_towards_any_close_obstacle(scene):
 
 @st.composite
 def away_scenes(draw, min_clearance_m=0.01):
-    """A command and 1-4 obstacle points, each at least ~0.6 deg behind the plane normal to
-    the command (so the command points away from every one of them), within reach."""
+    """A command and 1-4 obstacle points, each at least cover_tilt_deg + ~0.6 deg behind the
+    plane normal to the command (so the command points away from every one of them, and from
+    every direction that covers them: a direction stands for surfaces leaning up to
+    cover_tilt_deg from its plane, found by hypothesis with points 2 deg behind), within
+    reach."""
     w = draw(unit_vectors())
     t = np.cross(w, (1.0, 0.0, 0.0) if abs(w[0]) < 0.9 else (0.0, 1.0, 0.0))
     t /= np.linalg.norm(t)
@@ -80,7 +83,7 @@ def away_scenes(draw, min_clearance_m=0.01):
     reach = CFG.soft_margin_m + CFG.band_m
     pts = []
     for _ in range(draw(st.integers(1, 4))):
-        polar = draw(st.floats(0.0, 0.5 * math.pi - 0.01))  # angle from -w
+        polar = draw(st.floats(0.0, 0.5 * math.pi - math.radians(CFG.cover_tilt_deg) - 0.01))
         az = draw(st.floats(0.0, 2.0 * math.pi))
         u = -math.cos(polar) * w + math.sin(polar) * (math.cos(az) * t + math.sin(az) * b)
         pts.append(u * (RADIUS_M + draw(st.floats(min_clearance_m, reach - 1e-3))))
@@ -300,20 +303,6 @@ DV = BAND_TABLE_DV_MPS
 # The band table's own sampling of the stopping distance (performance_filter.band_table).
 TABLE_DT_S, TABLE_HORIZON_S = 0.02, 30.0
 
-# Presets whose stopping distance (level flight, the backup) is known not to grow with speed.
-NON_MONOTONIC_STOPPING = {
-    "px4": (
-        "found by test_stopping_distance_grows_with_speed: the px4 preset stops over 8.17 m "
-        "from 2.0 m/s but 7.80 m from 3.25 m/s (8.17, 8.15, 8.09, 8.01, 7.90, 7.80 m at "
-        "2.0-3.25 m/s in 0.25 m/s steps). Braking from higher up builds more tilt, which "
-        "carries the speed further below the knee (1.75 m/s) before the weak near gain takes "
-        "over (1.20 against 1.34 m/s one second after the knee), so the ~4.9 s creep starts "
-        "slower. PX4 itself brakes further from higher speeds (7.4 m from 2.7 m/s, 8.3-8.9 m "
-        "from 5 m/s). The filter stays conservative: band_table takes the running maximum "
-        "(test_band_table_is_the_least_non_decreasing_cover_of_the_stopping_distance)"
-    ),
-}
-
 
 @pytest.fixture(scope="module", params=BRAKE_PRESETS)
 def brake(request):
@@ -418,11 +407,9 @@ def test_braking_curve_ignores_the_ground_ring_below(brake):
     np.testing.assert_allclose(r.v_perf, (5.0, 0.0, 0.0), atol=1e-9)
 
 
-def test_stopping_distance_grows_with_speed(request, brake):
+def test_stopping_distance_grows_with_speed(brake):
     # GIVEN the preset's stopping distance from level flight at each table speed
-    name, _, _, raw = brake
-    if name in NON_MONOTONIC_STOPPING:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=NON_MONOTONIC_STOPPING[name]))
+    _, _, _, raw = brake
     # THEN a faster start never stops shorter (what PX4 and the paper cascade do)
     drops = [(i * DV, raw[i], raw[i + 1]) for i in range(len(raw) - 1) if raw[i + 1] < raw[i]]
     assert drops == []

@@ -22,7 +22,7 @@ from companion.core import _filter_kernels as fk
 from companion.core.decision import Decision, Reason
 from companion.core.filter_config import FIELD_SPECS, FilterConfig
 from companion.core.model import PredictionModel
-from companion.core.params import PRESETS, get_preset
+from companion.core.params import DEFAULT_PRESET, PRESETS, get_preset
 from companion.core.safety_filter import CloudSnapshot, Command, SafetyFilter, VehicleState
 from companion.core.spatial_index import PointIndex
 from tests.core import _worlds
@@ -32,7 +32,7 @@ PAPER = get_preset("paper")
 MODEL = PredictionModel(PAPER)
 RADIUS = PAPER.airframe.vehicle_radius_m
 CFG = FilterConfig(horizon_s=2.0)
-CFG_PX4 = FilterConfig()  # the px4 preset's recommended horizon
+CFG_PX4 = FilterConfig()  # the px4-v1.16 preset's recommended horizon
 PRESET_NAMES = sorted(PRESETS)
 
 
@@ -451,8 +451,10 @@ def test_bench_filter_runs_and_reports_every_size():
     assert pts.shape == (2000, 3)
     assert np.all(np.isfinite(pts))
     r = bench_filter(sizes=(500, 2000), repeats=4)
-    assert r["horizon_s"] == 2.0
-    assert r["dt_s"] == 0.01
+    # the configuration users run: the default preset, its horizon, the default dt
+    assert r["preset"] == DEFAULT_PRESET
+    assert r["horizon_s"] == get_preset(DEFAULT_PRESET).recommended_horizon_s
+    assert r["dt_s"] == FilterConfig().dt_s
     assert [row["points"] for row in r["sizes"]] == [500, 2000]
     for row in r["sizes"]:
         assert {"step_p50_us", "step_p99_us", "build_ms"} <= set(row)
@@ -486,8 +488,7 @@ def _plan_h(filt: SafetyFilter, x: np.ndarray, cloud: CloudSnapshot, cmd4) -> fl
 
 @pytest.mark.parametrize(
     ("preset", "wall_m", "speed"),
-    [("paper", 0.5, 0.2), ("paper", 0.55, 0.5), ("paper", 0.6, 1.0), ("px4", 0.55, 0.3),
-     ("px4", 0.6, 0.1), ("paper", 0.55, 3.0)],
+    [("paper", 0.5, 0.2), ("paper", 0.55, 0.5), ("paper", 0.6, 1.0), ("paper", 0.55, 3.0)],
 )  # fmt: skip
 def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed):
     # GIVEN the vehicle too fast too close to a wall (inside the soft margin, so v_b pushes
@@ -535,9 +536,9 @@ def test_least_unsafe_prefers_the_push_out_when_it_keeps_the_body_off():
 
 
 def test_least_unsafe_sends_zero_when_every_plan_hits():
-    # GIVEN the px4 preset creeping at 0.5 m/s with the wall 0.6 m ahead: every plan's
+    # GIVEN the px4-v1.16 preset creeping at 0.5 m/s with the wall 0.6 m ahead: every plan's
     # rollout reaches the wall, where h saturates and ranking plans means nothing
-    params = get_preset("px4")
+    params = get_preset("px4-v1.16")
     filt = SafetyFilter(CFG_PX4, params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     x[3] = 0.5

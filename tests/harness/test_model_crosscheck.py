@@ -166,8 +166,8 @@ def test_terms_the_companion_lacks_are_refused():
         )
     with pytest.raises(ValueError, match="drag"):
         cc.companion_params_from_shim(DEFAULT_AIRFRAME, GAINS)
-    with pytest.raises(ValueError, match="v_knee"):
-        cc.shim_params_from_companion(get_preset("px4"))
+    with pytest.raises(ValueError, match="loop"):
+        cc.shim_params_from_companion(get_preset("px4-v1.16"))
 
 
 def test_state_conversion_is_an_involution():
@@ -175,38 +175,3 @@ def test_state_conversion_is_an_involution():
     np.testing.assert_array_equal(cc.core_to_shim_state(cc.shim_to_core_state(x)), x)
     with pytest.raises(ValueError, match="finite"):
         cc.shim_to_core_state(np.full(16, np.nan))
-
-
-def _shim_px4_brake_distance_m(v0_mps: float, cruise_s: float, dt_s: float = 0.002) -> float:
-    """The shim's PX4-like autopilot (all its terms: drag, integral, creep) on its airframe:
-    cruise at v0 for cruise_s from hover, then a zero setpoint; distance until < 0.1 m/s."""
-    from dataclasses import replace
-
-    from sitl_shim.control import VelocityController
-    from sitl_shim.physics import QuadrotorPhysics
-
-    af = replace(DEFAULT_AIRFRAME, ground_z_ned_m=1.0e3)
-    phys = QuadrotorPhysics(af, state=cc.hover_state_ned(af))
-    ctrl = VelocityController(af, PX4_LIKE_GAINS)
-    ctrl.reset(np.zeros(3))
-    cruise, zero = np.array([v0_mps, 0.0, 0.0]), np.zeros(3)
-    for _ in range(int(round(cruise_s / dt_s))):
-        phys.step(dt_s, ctrl.voltages(phys.state_view, cruise, 0.0, dt_s), zero)
-    x0 = float(phys.state_view[0])
-    for _ in range(int(round(30.0 / dt_s))):
-        phys.step(dt_s, ctrl.voltages(phys.state_view, zero, 0.0, dt_s), zero)
-        if float(np.linalg.norm(phys.state_view[3:6])) < 0.1:
-            break
-    return float(phys.state_view[0]) - x0
-
-
-def test_px4_preset_does_not_stop_shorter_than_the_shim_px4_autopilot():
-    # GIVEN the shim's PX4-like vehicle braking after 5 s at a 5 m/s command
-    shim_m = _shim_px4_brake_distance_m(5.0, 5.0)
-    # WHEN the companion's px4 preset predicts the stop from 5 m/s (its worst case)
-    from companion.core.model import PredictionModel
-
-    model_m = PredictionModel(get_preset("px4")).stopping_distance_m(5.0)
-    # THEN the prediction is not shorter than the truth (a filter trusting it stays safe).
-    # Found by the closed loop: the preset before a7ace00 predicted 6.3 m against 7.2 m.
-    assert model_m >= shim_m, (model_m, shim_m)

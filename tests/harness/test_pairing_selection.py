@@ -47,8 +47,8 @@ def test_the_shim_and_daemon_command_lines_change_only_what_they_say():
     assert keys == ["autopilot.url", "planner.endpoints", "zenoh.connect", "zenoh.listen"]
     assert str(ports.planner) in _sets(daemon)[1]
     # AND extra sets come after the ports
-    assert _sets(daemon_args(ports, EXAMPLE_CONFIG, ['filter.model_preset="px4"']))[-1] == (
-        'filter.model_preset="px4"'
+    assert _sets(daemon_args(ports, EXAMPLE_CONFIG, ['filter.model_preset="paper"']))[-1] == (
+        'filter.model_preset="paper"'
     )
 
 

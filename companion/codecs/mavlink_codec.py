@@ -49,6 +49,7 @@ __all__ = [
     "SIGNING_EPOCH_UNIX_S",
     "STATS_KEYS",
     "POSITION_TYPE_MASK_YAW_RATE",
+    "POSITION_VELOCITY_TYPE_MASK_YAW_RATE",
     "VELOCITY_TYPE_MASK_YAW_RATE",
     "MavlinkCodec",
     "heartbeat",
@@ -75,6 +76,8 @@ MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 VELOCITY_TYPE_MASK_YAW_RATE = 0x05C7
 # Position used, velocity, acceleration and yaw ignored, yaw rate used: a hold of a point.
 POSITION_TYPE_MASK_YAW_RATE = 0x05F8
+# Position and velocity (the feed-forward) used, acceleration and yaw ignored, yaw rate used.
+POSITION_VELOCITY_TYPE_MASK_YAW_RATE = 0x05C0
 
 #: MAVLink signing epoch, 2015-01-01T00:00:00Z, in Unix seconds.
 SIGNING_EPOCH_UNIX_S = 1_420_070_400
@@ -448,18 +451,23 @@ def position_setpoint(
     target_component: int,
     position_ned_m: Sequence[float],
     yaw_rate_radps: float = 0.0,
+    velocity_ff_ned_mps: Sequence[float] | None = None,
 ) -> mavlink.MAVLink_message:
     """SET_POSITION_TARGET_LOCAL_NED position + yaw-rate setpoint in MAV_FRAME_LOCAL_NED.
 
     Type mask 0x05F8 (velocity, acceleration and yaw ignored): PX4 v1.16 flies it as
-    v_sp = MPC_XY_P (p_sp - p) with no feed-forward, i.e. it holds the point. Position
-    (north, east, down) in m, yaw rate in rad/s (NED).
+    v_sp = MPC_XY_P (p_sp - p) with no feed-forward, i.e. it holds the point. With
+    ``velocity_ff_ned_mps``, mask 0x05C0: v_sp = MPC_XY_P (p_sp - p) + v_ff, a point moving
+    at v_ff. Position (north, east, down) in m, velocities in m/s, yaw rate in rad/s (NED).
     """
     p = _vec3("position_ned_m", position_ned_m)
+    mask, v = POSITION_TYPE_MASK_YAW_RATE, (0.0, 0.0, 0.0)
+    if velocity_ff_ned_mps is not None:
+        mask = POSITION_VELOCITY_TYPE_MASK_YAW_RATE
+        v = _vec3("velocity_ff_ned_mps", velocity_ff_ned_mps)
     return _local_ned_target(
-        time_boot_ms, target_system, target_component, POSITION_TYPE_MASK_YAW_RATE,
-        p, (0.0, 0.0, 0.0), yaw_rate_radps,
-    )  # fmt: skip
+        time_boot_ms, target_system, target_component, mask, p, v, yaw_rate_radps
+    )
 
 
 def set_message_interval(

@@ -122,7 +122,8 @@ TUBE_RHO_MAX = 2  # m, its bound
 TUBE_BETA = 3  # m/s, velocity-bias bound
 TUBE_WINDOW = 4  # s, the longest stretch of a hold counted into the window
 TUBE_AGE = 5  # s, the cloud's age at this step
-TUBE_DIM = 6
+TUBE_POINT = 6  # m, how far an indexed point may be from the surface it stands for (voxels)
+TUBE_DIM = 7
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity.
 C_CANDIDATE = 0
 C_V_B = 1
@@ -571,6 +572,7 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
     window ends at the state's time (w = the cloud's age); under a position hold the estimate
     is regulated to the point, so the window runs on to the sample (w = age + t_k, counted up
     to TUBE_WINDOW: later samples are checked again against newer clouds before they come).
+    TUBE_POINT adds the cloud's own quantisation (CloudSnapshot.point_error_m).
     """
     age = tube[TUBE_AGE]
     window = tube[TUBE_WINDOW]
@@ -582,7 +584,7 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
         if k > k_vel:
             w += min((k - k_vel) * dt_s, window)
         rho = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE] * w, tube[TUBE_RHO_MAX])
-        grow = rho + tube[TUBE_BETA] * dt_s * min(k, k_vel)
+        grow = rho + tube[TUBE_POINT] + tube[TUBE_BETA] * dt_s * min(k, k_vel)
         ck[k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
         s_prev = s_here
         s_here = s_next

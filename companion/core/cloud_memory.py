@@ -19,7 +19,8 @@ one voxel diagonal (``voxel_m * sqrt(3)``).
 
 Limits:
 - Positions are quantised: a representative can be up to ``voxel_m * sqrt(3)`` from the raw
-  point it stands for. Add that to the hard margin, or use a small voxel.
+  point it stands for (``point_error_m``; snapshots carry it and the safety filter's barrier
+  grows every sample by it).
 - Nothing is ever cleared by free-space evidence: a moving obstacle (or a person walking past)
   leaves ghost points along its path until they age out. That is conservative -- the filter
   sees more obstacles, never fewer -- but it can block a passage for up to ``max_age_s``.
@@ -52,6 +53,13 @@ def _finite_time(value: object, name: str) -> float:
     if not math.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return v
+
+
+def voxel_point_error_m(voxel_m: float) -> float:
+    """How far a voxel's representative (a centroid of points inside it) may lie from a raw
+    point it stands for: the voxel diagonal, m (the safety filter covers it,
+    ``CloudSnapshot.point_error_m``)."""
+    return float(voxel_m) * math.sqrt(3.0)
 
 
 @dataclass(frozen=True)
@@ -193,6 +201,12 @@ class CloudMemory:
         self._stamps = np.empty(0, dtype=np.float64)  # ageing stamps (see class doc)
         self._seen = np.empty(0, dtype=np.float64)  # when each voxel was last observed
         self._newest_s = -math.inf
+
+    @property
+    def point_error_m(self) -> float:
+        """How far a representative may lie from a raw point it stands for (m, see
+        :func:`voxel_point_error_m`)."""
+        return voxel_point_error_m(self.voxel_m)
 
     @property
     def size(self) -> int:

@@ -158,14 +158,23 @@ class CloudSnapshot:
     near the vehicle instead of the cloud's density (build it with :meth:`from_points` when
     the cloud arrives, not in the filter step). The safety barrier always uses ``index``.
     An empty index is a valid cloud in which nothing was seen; "no cloud yet" is ``None``.
+
+    ``point_error_m``: how far an indexed point may lie from the surface point it stands for
+    (m), e.g. a voxel memory's diagonal (``CloudMemory.point_error_m``); the barrier grows
+    every predicted sample by it. 0: the points are the surface samples themselves.
     """
 
     stamp_s: float
     index: object
     perf_index: object | None = None
+    point_error_m: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stamp_s", float(self.stamp_s))
+        e = float(self.point_error_m)
+        if not (math.isfinite(e) and 0.0 <= e <= 10.0):
+            raise ValueError(f"point_error_m = {self.point_error_m!r}: accepted 0 .. 10 m")
+        object.__setattr__(self, "point_error_m", e)
 
     @classmethod
     def from_points(

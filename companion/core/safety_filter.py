@@ -265,6 +265,7 @@ class SafetyFilter:
         # The fused kernel.
         ws = self._ws
         ws["tube"][fk.TUBE_AGE] = abs(c_age)
+        ws["tube"][fk.TUBE_POINT] = cloud.point_error_m
         out = ws["out"]
         x = self._x
         x[0:16] = state.x
@@ -308,14 +309,30 @@ class SafetyFilter:
         reason = self._reason(commit, least_unsafe, lam, v_safe, v_perf, v_des, cmd_reason)
         self._prev_cmd[0:3] = v_safe
         self._prev_cmd[3] = yaw_safe
+        i_now = int(out[fk.O_I_NOW])
         hold = None
-        if commit == fk.C_ZERO and self.holds_position:
+        if self.holds_position and commit == fk.C_ZERO:
             hold = out[fk.O_ANCHOR : fk.O_ANCHOR + 3].copy()
+        elif self.holds_position and self._anchor[3] > 0.5 and reason is not Reason.PASS:
+            # While a hold is under way, an intervening command that does not approach the
+            # nearest point (v_b's push-out, a slide, a retreat) moves the held point at its
+            # velocity (sent as position + that feed-forward) instead of ending the hold: a
+            # bare velocity setpoint lets PX4's velocity-estimate bias (up to 1 m/s) carry the
+            # vehicle on, and the next hold would begin where that left it, while the
+            # position loop on PX4's GPS-anchored estimate removes the bias (measured through
+            # processes: 0.16-0.2 m/s of creep into a wall's hard margin while holds and
+            # push-outs alternated). The model flies the command as a velocity: the moving
+            # hold's tracking lag then keeps the vehicle behind the plan, i.e. farther from
+            # the point. An approaching command ends the hold (its plan is checked with the
+            # bias in the tube).
+            towards = 0.0 if i_now < 0 else float(v_safe @ (tree[0][i_now] - x[0:3]))
+            if towards <= 0.0:
+                hold = self._anchor[0:3] + v_safe * cfg.command_period_s
+        if hold is not None:
             self._anchor[0:3] = hold
             self._anchor[3] = 1.0
         else:
             self._anchor[3] = 0.0
-        i_now = int(out[fk.O_I_NOW])
         nearest = None if i_now < 0 else tree[0][i_now].copy()
         d_now = float(out[fk.O_D_NOW]) if i_now >= 0 else math.inf
         return Decision(

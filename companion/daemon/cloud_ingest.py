@@ -210,5 +210,9 @@ class CloudIngest:
         points, _, _ = self.memory.snapshot(now, center_core_m, self.cfg.crop_radius_m)
         points = round_to_float32(points)
         self.snapshot_points = points
-        self.snapshot = CloudSnapshot(self.last_observation_s, PointIndex.build(points))
+        self.snapshot = CloudSnapshot(
+            self.last_observation_s,
+            PointIndex.build(points),
+            point_error_m=self.memory.point_error_m,
+        )
         return self.snapshot

@@ -535,12 +535,15 @@ class Runtime:
         ap = self.cfg.autopilot
         if decision.hold_position_m is not None:
             hp = decision.hold_position_m  # core frame (z-up, y west) -> NED
+            v = decision.v_safe  # the hold's feed-forward (a moving hold) where non-zero
+            ff = (float(v[0]), -float(v[1]), -float(v[2])) if np.any(v != 0.0) else None
             sp = mc.position_setpoint(
                 self._boot_ms(local),
                 ap.target_system,
                 ap.target_component,
                 (float(hp[0]), -float(hp[1]), -float(hp[2])),
                 0.0,
+                ff,
             )
             self.counters["holds_sent"] += 1
         else:
@@ -970,6 +973,7 @@ class _CloudProcess:
         self._start()
 
     def ingest(self, data: bytes, poses, vehicle_now_s, wall_minus_vehicle_s):
+        from companion.core.cloud_memory import voxel_point_error_m
         from companion.core.decision import CloudSnapshot
         from companion.core.spatial_index import PointIndex
         from companion.daemon.cloud_ingest import IngestResult
@@ -991,7 +995,8 @@ class _CloudProcess:
         self.last_error = last_error
         if tree:
             index = PointIndex(tuple(tree))
-            self.snapshot = CloudSnapshot(last_obs, index)
+            error_m = voxel_point_error_m(self.cfg.voxel_m)
+            self.snapshot = CloudSnapshot(last_obs, index, point_error_m=error_m)
             self.snapshot_points = index.points
             self.obstacle_msg = obstacle
         return res

@@ -322,6 +322,20 @@ def test_velocity_setpoint_fields():
         mc.velocity_setpoint(0, 1, 1, [math.nan, 0.0, 0.0])
 
 
+def test_position_setpoint_is_a_hold_or_a_moving_hold():
+    # A hold: position and yaw rate used, velocity ignored (PX4: MPC_XY_P (p_sp - p))
+    hold = _round_trip(mc.position_setpoint(7, 1, 1, [1.0, -2.0, -3.0], 0.25))
+    assert hold.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+    assert hold.type_mask == 0x05F8
+    assert (hold.x, hold.y, hold.z, hold.yaw_rate) == pytest.approx((1.0, -2.0, -3.0, 0.25))
+    # A moving hold: the velocity is used too, as the feed-forward
+    moving = _round_trip(mc.position_setpoint(7, 1, 1, [1.0, -2.0, -3.0], 0.0, [-0.2, 0.1, 0.0]))
+    assert moving.type_mask == 0x05C0
+    assert (moving.vx, moving.vy, moving.vz) == pytest.approx((-0.2, 0.1, 0.0))
+    with pytest.raises(ValueError, match="finite"):
+        mc.position_setpoint(0, 1, 1, [0.0, 0.0, 0.0], 0.0, [math.inf, 0.0, 0.0])
+
+
 def test_set_message_interval_asks_for_the_rate_in_microseconds():
     cmd = _round_trip(mc.set_message_interval(1, 1, mavlink.MAVLINK_MSG_ID_ODOMETRY, 100.0))
     assert cmd.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL == 511

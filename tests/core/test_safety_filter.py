@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.core import _filter_kernels as fk
+from companion.core.cloud_memory import voxel_point_error_m
 from companion.core.decision import Decision, Reason
 from companion.core.filter_config import FIELD_SPECS, FilterConfig
 from companion.core.model import PredictionModel
@@ -66,13 +67,14 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
 
 
 def brute_barrier(
-    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 6, k_vel=0
+    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 7, k_vel=0
 ):
     """The definition of the tightened h_T^Ω, by querying every sample against every point;
-    the estimator tube (rho0, rate, rho_max, beta, window, age): min(rho0 + rate w, rho_max)
-    with w = age (+ the held time after k_vel steps, at most window) plus beta x the
-    velocity-controlled time up to the sample grows every sample."""
-    rho0, rate, rho_max, beta, window, age = tube
+    the estimator tube (rho0, rate, rho_max, beta, window, age, point): min(rho0 + rate w,
+    rho_max) with w = age (+ the held time after k_vel steps, at most window) plus beta x the
+    velocity-controlled time up to the sample plus the cloud's point error grows every
+    sample."""
+    rho0, rate, rho_max, beta, window, age, point = tube
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
     d = np.concatenate(
@@ -87,7 +89,7 @@ def brute_barrier(
     c = clear_radius + 0.5 * dt_s * vmax
     k = np.arange(n + 1)
     w = age + np.minimum(np.maximum(k - k_vel, 0) * dt_s, window)
-    c += np.minimum(rho0 + rate * w, rho_max) + beta * dt_s * np.minimum(k, k_vel)
+    c += np.minimum(rho0 + rate * w, rho_max) + point + beta * dt_s * np.minimum(k, k_vel)
     c[n] += coast_s * speeds[n]
     h_min = float((d - c).min())
     h_b = (stop_speed - speeds[n]) * hb_time
@@ -111,6 +113,7 @@ def brute_barrier(
         st.floats(0.0, 1.0),
         st.floats(0.0, 2.0),
         st.floats(0.0, 1.0),
+        st.floats(0.0, 0.2),
     ),
     st.integers(0, 70),
 )
@@ -207,6 +210,56 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
         t_vel, window = (filt.latency_steps + filt.n_backup) * filt.dt_s, 0.0
     rho = min(e.position_error_m + e.position_drift_mps * window, e.position_error_max_m)
     assert d.h_T_m == pytest.approx(h_exact - rho - e.velocity_bias_mps * t_vel, abs=1e-6)
+
+
+def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_hold():
+    # GIVEN px4-v1.16 holding its point 0.3 m (clearance) from a wall, the estimate exact
+    filt, model = preset_rig("px4-v1.16", EXACT_ESTIMATE)
+    period = filt.config.command_period_s
+    x = model.hover_state(np.zeros(3))
+    cloud = wall_cloud(model.params.airframe.vehicle_radius_m + 0.3)
+    filt.note_sent(np.zeros(4), hold_position_m=x[0:3])
+    # WHEN the planner pushes into the wall and the performance filter turns it into a
+    # push-out (inside the soft margin)
+    d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (1.0, 0.0, 0.0)), 0.0)
+    # THEN the push-out is sent as the held point moving at it (position + feed-forward), not
+    # as a bare velocity that PX4's velocity bias could undo
+    assert d.reason is Reason.PERF_LIMITED and d.v_safe[0] < 0.0
+    np.testing.assert_allclose(d.hold_position_m, x[0:3] + d.v_safe * period, atol=1e-12)
+    # AND the next one moves on from there
+    d2 = filt.step(VehicleState(period, x), cloud, Command(period, (1.0, 0.0, 0.0)), period)
+    np.testing.assert_allclose(d2.hold_position_m, d.hold_position_m + d2.v_safe * period)
+    # AND with the wall far, the planner's command passes unchanged and ends the hold
+    far = wall_cloud(30.0)
+    d3 = filt.step(VehicleState(2 * period, x), far, Command(2 * period, (1.0, 0.0, 0.0)), 0.04)
+    assert d3.reason is Reason.PASS and d3.hold_position_m is None
+    # AND a limited command towards the wall ends a hold too (its plan carries the bias)
+    filt.note_sent(np.zeros(4), hold_position_m=x[0:3])
+    mid = wall_cloud(model.params.airframe.vehicle_radius_m + 1.0)
+    d4 = filt.step(VehicleState(0.06, x), mid, Command(0.06, (3.0, 0.0, 0.0)), 0.06)
+    assert d4.reason is Reason.PERF_LIMITED and 0.0 < d4.v_safe[0] < 3.0
+    assert d4.hold_position_m is None
+
+
+def test_a_voxel_clouds_point_error_grows_every_sample():
+    # GIVEN the vehicle hovering 1.0 m from a wall, the estimate exact, and the same cloud
+    # as its points and as a 0.1 m voxel memory's snapshot (each point within the voxel
+    # diagonal of the surface point it stands for)
+    filt, model = preset_rig(DEFAULT_PRESET, EXACT_ESTIMATE)
+    x = model.hover_state(np.zeros(3))
+    exact = wall_cloud(1.0)
+    voxels = CloudSnapshot(0.0, exact.index, point_error_m=voxel_point_error_m(0.1))
+    cmd = Command(0.0, (0.0, 0.0, 0.0))
+    # WHEN the filter steps on each
+    d_exact = filt.step(VehicleState(0.0, x), exact, cmd, 0.0)
+    filt.reset()
+    d_voxels = filt.step(VehicleState(0.0, x), voxels, cmd, 0.0)
+    # THEN h(x0) is the geometry either way and h_T^Ω is lower by the diagonal, 0.1 sqrt 3
+    assert d_voxels.h_now_m == d_exact.h_now_m
+    assert d_voxels.h_T_m == pytest.approx(d_exact.h_T_m - 0.1 * math.sqrt(3.0), abs=1e-9)
+    # AND a cloud saying its points may be anywhere is refused, not trusted
+    with pytest.raises(ValueError, match="point_error_m"):
+        CloudSnapshot(0.0, exact.index, point_error_m=math.nan)
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
@@ -322,7 +375,7 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
         k_vel = n_total
     tube = (
         e.position_error_m, e.position_drift_mps, e.position_error_max_m, e.velocity_bias_mps,
-        e.window_s, 0.0,
+        e.window_s, 0.0, 0.0,
     )  # fmt: skip
     ref_h = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,

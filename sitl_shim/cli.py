@@ -8,14 +8,14 @@
               [--zenoh-listen ENDPOINT] [--zenoh-connect ENDPOINT] [--no-zenoh]
               [--api-port 14540] [--api-bind-port 14580] [--gcs-port 14550]
               [--gcs-bind-port 18570] [--no-gcs] [--param NAME=VALUE ...]
-              [--summary FILE] [--duration S] [--pairing px4|paper|px4-v1.16]
+              [--summary FILE] [--duration S] [--pairing px4-v1.16|paper]
     sitl-shim world-info NAME [--seed N]
     sitl-shim bench [--json]
 
-``--pairing`` chooses the vehicle (``sitl_shim.pairings``): ``px4`` (default), ``paper``, or
-``px4-v1.16`` (PX4 v1.16's position control, SIH drag and the px4-sih estimator); ``--gains``
-is its older name. ``--estimator`` overrides the pairing's estimator; ``--estimator-noise
-POS,VEL`` is ``--estimator POS,VEL,1``.
+``--pairing`` chooses the vehicle (``sitl_shim.pairings``): ``px4-v1.16`` (default: PX4 v1.16's
+position control, SIH drag and the px4-sih estimator) or ``paper`` (the paper's cascade, exact
+estimate); ``--gains`` is its older name. ``--estimator`` overrides the pairing's estimator;
+``--estimator-noise POS,VEL`` is ``--estimator POS,VEL,1``.
 
 Ports as PX4 SITL (``px4-rc.mavlink``): the API/offboard link binds 14580 and sends to 14540
 (MAVSDK ``udpin://0.0.0.0:14540``, MAVROS), the GCS link binds 18570 and sends to 14550
@@ -66,7 +66,7 @@ def _param(text: str) -> tuple[str, float]:
 
 
 def _run_parser() -> argparse.ArgumentParser:
-    from sitl_shim.pairings import PAIRINGS
+    from sitl_shim.pairings import DEFAULT_PAIRING, PAIRINGS
 
     p = argparse.ArgumentParser(
         prog="sitl-shim",
@@ -101,7 +101,9 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE")
     p.add_argument("--summary", default=None, metavar="FILE")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds")
-    p.add_argument("--pairing", "--gains", dest="pairing", choices=tuple(PAIRINGS), default="px4")
+    p.add_argument(
+        "--pairing", "--gains", dest="pairing", choices=tuple(PAIRINGS), default=DEFAULT_PAIRING
+    )
     p.add_argument("--physics-rate-hz", type=float, default=1000.0)
     return p
 
@@ -327,8 +329,8 @@ def bench(sim_seconds: float = 10.0) -> dict:
     wall = load_world("wall")
     result["no_lidar"] = _time_sim(Simulation(wall, mavlink=False), sim_seconds)
     result["no_lidar_with_mavlink"] = _time_sim(Simulation(wall, mavlink=True), sim_seconds)
-    # The px4-v1.16 pairing (PX4's position control and the px4-sih estimator), which becomes
-    # the default once Backstop is safe against it.
+    # The default pairing, px4-v1.16 (PX4's position control and the px4-sih estimator); the
+    # runs above fly Simulation's own defaults (the cascade on an exact estimate).
     result["no_lidar_px4_v1_16"] = _time_sim(
         Simulation(wall, mavlink=False, **pairing("px4-v1.16").simulation_kwargs()), sim_seconds
     )

@@ -26,18 +26,15 @@ Also beyond the paper: the velocity error is rotated into the heading frame (the
 holds at yaw = 0 only); u_hover(phi, theta) of eq. (18) is the steady voltage of eq. (16) for
 thrust m g / (cos phi cos theta); the vertical law is u_z = K_vz (v_d - v_d,des) + u_hover (more
 thrust when the vehicle sinks faster than asked); the tilt demand is limited to
-min(max_tilt, atan(max_accel_xy / g)) - PX4's horizontal acceleration limit at hover thrust;
-an optional integral of the horizontal velocity error (PX4's MPC_XY_VEL_I_ACC; 0 in the paper),
-an optional lag-lead "creep" shaping and first-order smoothing of the setpoint (fitted to PX4's
-recorded answer, see sitl_shim.params.PX4_LIKE_GAINS). The output is clipped to the battery
-range like an ESC command.
+min(max_tilt, atan(max_accel_xy / g)) - PX4's horizontal acceleration limit at hover thrust.
+The output is clipped to the battery range like an ESC command. The law is memoryless: the
+voltages depend on the state and the setpoint only.
 
 Constant disturbances: the paper's law is integral-free, so under a constant force F it does
 not reject it. Fed a zero velocity it drifts at the speed where the tilt K_v e balances F (and
 drag); under PositionHold it settles displaced downwind by atan(F_h / (m g + F_d)) / (K_v kp_pos)
-horizontally and by F_d / (dF/dV K_vz kp_pos) vertically. The PX4-like gains integrate the
-horizontal velocity error and so remove the horizontal offset; the vertical one remains (PX4
-integrates that too; the shim's vertical law stays the paper's).
+horizontally and by F_d / (dF/dV K_vz kp_pos) vertically. PX4's velocity PID, which integrates
+the error on all three axes, is ``sitl_shim.px4_position_control`` (the px4-v1.16 pairing).
 """
 
 from __future__ import annotations
@@ -74,24 +71,13 @@ from sitl_shim.physics import (
     _G_KD_YAW,
     _G_MAX_TILT,
     _G_MAX_ACC,
-    _G_KI_VXY,
-    _G_SP_TAU,
-    _G_CREEP_FRAC,
-    _G_CREEP_TAU,
     _G_MAX_YAW_RATE,
     _G_KP_YAW,
     _G_KP_POS,
     _G_MAX_XY,
     _G_MAX_UP,
     _G_MAX_DOWN,
-) = range(19)
-
-# Controller memory layout: smoothed setpoint (n, e, d), horizontal integral (n, e) in m/s^2,
-# slow (creep) part of the horizontal setpoint (n, e).
-_M_SP = 0
-_M_INT = 3
-_M_CREEP = 5
-_MEMORY_SIZE = 7
+) = range(15)
 
 # u_hover is evaluated with cos(phi) cos(theta) no smaller than this (tilts beyond ~60 deg).
 _COS_TILT_MIN = 0.5
@@ -128,37 +114,17 @@ def _attitude_mix(x, phi_des, theta_des, r_des, u_z, G, P, out):
 
 
 @njit(cache=True)
-def _velocity_control(x, v_des, yaw_rate_des, dt, G, P, mem, out, att_out):
-    """Eqs. (17)-(21) for a NED velocity setpoint and a yaw rate; updates mem (smoothing and
-    integral state); att_out receives (phi_des, theta_des, u_z)."""
+def _velocity_control(x, v_des, yaw_rate_des, G, P, out, att_out):
+    """Eqs. (17)-(21) for a NED velocity setpoint and a yaw rate; att_out receives
+    (phi_des, theta_des, u_z)."""
     g = P[_P_G]
-    # Lag-lead creep on the horizontal setpoint, then first-order smoothing.
-    c = G[_G_CREEP_FRAC]
-    b = 1.0 - math.exp(-dt / G[_G_CREEP_TAU])
-    sp_n = v_des[0]
-    sp_e = v_des[1]
-    if c > 0.0:
-        mem[_M_CREEP + 0] += b * (v_des[0] - mem[_M_CREEP + 0])
-        mem[_M_CREEP + 1] += b * (v_des[1] - mem[_M_CREEP + 1])
-        sp_n = (1.0 - c) * v_des[0] + c * mem[_M_CREEP + 0]
-        sp_e = (1.0 - c) * v_des[1] + c * mem[_M_CREEP + 1]
-    tau = G[_G_SP_TAU]
-    if tau > 0.0:
-        a = 1.0 - math.exp(-dt / tau)
-        mem[_M_SP + 0] += a * (sp_n - mem[_M_SP + 0])
-        mem[_M_SP + 1] += a * (sp_e - mem[_M_SP + 1])
-        mem[_M_SP + 2] += a * (v_des[2] - mem[_M_SP + 2])
-    else:
-        mem[_M_SP + 0] = sp_n
-        mem[_M_SP + 1] = sp_e
-        mem[_M_SP + 2] = v_des[2]
-    e_n = mem[_M_SP + 0] - x[3]
-    e_e = mem[_M_SP + 1] - x[4]
-    e_d = mem[_M_SP + 2] - x[5]
-    # Horizontal demand as a tilt vector (rad) in the world frame: K_v e + integral / g.
+    e_n = v_des[0] - x[3]
+    e_e = v_des[1] - x[4]
+    e_d = v_des[2] - x[5]
+    # Horizontal demand as a tilt vector (rad) in the world frame: K_v e, limited.
     kv = G[_G_KVXY]
-    d_n = kv * e_n + mem[_M_INT + 0] / g
-    d_e = kv * e_e + mem[_M_INT + 1] / g
+    d_n = kv * e_n
+    d_e = kv * e_e
     tilt_lim = math.atan2(G[_G_MAX_ACC], g)
     if G[_G_MAX_TILT] < tilt_lim:
         tilt_lim = G[_G_MAX_TILT]
@@ -166,15 +132,6 @@ def _velocity_control(x, v_des, yaw_rate_des, dt, G, P, mem, out, att_out):
     if d_norm > tilt_lim:
         d_n *= tilt_lim / d_norm
         d_e *= tilt_lim / d_norm
-    elif G[_G_KI_VXY] > 0.0:
-        # Integrate only while unsaturated (anti-windup), and bound the stored acceleration.
-        mem[_M_INT + 0] += G[_G_KI_VXY] * e_n * dt
-        mem[_M_INT + 1] += G[_G_KI_VXY] * e_e * dt
-        i_max = 0.5 * G[_G_MAX_ACC]
-        i_norm = math.sqrt(mem[_M_INT] ** 2 + mem[_M_INT + 1] ** 2)
-        if i_norm > i_max:
-            mem[_M_INT + 0] *= i_max / i_norm
-            mem[_M_INT + 1] *= i_max / i_norm
     # Into the heading frame: forward error needs nose down, rightward error needs roll right.
     cps = math.cos(x[8])
     sps = math.sin(x[8])
@@ -196,14 +153,14 @@ def _velocity_control(x, v_des, yaw_rate_des, dt, G, P, mem, out, att_out):
 
 
 @njit(cache=True)
-def _checked_velocity_control(x, v_des, yaw_rate_des, dt, G, P, mem, out, att_out):
+def _checked_velocity_control(x, v_des, yaw_rate_des, G, P, out, att_out):
     """_velocity_control after checking inputs: -1 = non-finite state, -2 = non-finite
-    setpoint (memory untouched), else 0."""
+    setpoint, else 0."""
     if not _all_finite(x):
         return -1
     if not _all_finite(v_des):
         return -2
-    _velocity_control(x, v_des, yaw_rate_des, dt, G, P, mem, out, att_out)
+    _velocity_control(x, v_des, yaw_rate_des, G, P, out, att_out)
     return 0
 
 
@@ -222,8 +179,7 @@ def wrap_angle_rad(angle_rad: float) -> float:
 class VelocityController:
     """Velocity setpoint (NED) + yaw rate or yaw -> four motor voltages, eqs. (17)-(21).
 
-    Holds a little state (setpoint smoothing, velocity integral) when the gains ask for it;
-    ``reset()`` clears it (call it on arming or on a mode switch).
+    Memoryless: each call depends on the state and the setpoint only.
     """
 
     def __init__(
@@ -233,21 +189,8 @@ class VelocityController:
         self.gains = gains.validate()
         self._p = airframe.as_array()
         self._g = gains.as_array()
-        self._mem = np.zeros(_MEMORY_SIZE)
         self._out = np.zeros(4)
         self._att = np.zeros(3)
-        self._initialised = False
-
-    def reset(self, velocity_ned=None) -> None:
-        """Clear the integral; start the setpoint filter at velocity_ned (default: zero)."""
-        self._mem[:] = 0.0
-        if velocity_ned is not None:
-            v = _as_vector("velocity_ned", velocity_ned, 3)
-            self._mem[_M_SP : _M_SP + 3] = v
-            self._mem[_M_CREEP : _M_CREEP + 2] = v[0:2]
-            self._initialised = True
-        else:
-            self._initialised = False
 
     def yaw_rate_for(self, yaw_rad: float, yaw_des_rad: float, yaw_rate_ff_radps=0.0) -> float:
         """Yaw-rate demand that turns an absolute yaw target into a rate (P law, limited)."""
@@ -260,7 +203,6 @@ class VelocityController:
         state,
         v_des_ned,
         yaw_rate_des_radps: float = 0.0,
-        dt_s: float = 0.001,
         *,
         yaw_des_rad: float | None = None,
     ) -> np.ndarray:
@@ -271,8 +213,6 @@ class VelocityController:
         """
         x = _as_array("state", state, STATE_SIZE)
         v_des = _as_array("v_des_ned", v_des_ned, 3)
-        if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and 0.0 < dt_s <= 1.0):
-            raise ValueError(f"dt_s = {dt_s!r} must be in (0, 1] s")
         if not math.isfinite(yaw_rate_des_radps):
             raise ValueError(f"yaw_rate_des_radps must be finite, got {yaw_rate_des_radps!r}")
         rate = float(yaw_rate_des_radps)
@@ -280,15 +220,7 @@ class VelocityController:
             if not math.isfinite(yaw_des_rad):
                 raise ValueError(f"yaw_des_rad must be finite, got {yaw_des_rad!r}")
             rate = self.yaw_rate_for(float(x[8]), float(yaw_des_rad), rate)
-        if not self._initialised:
-            if not _all_finite(x):
-                raise ValueError(f"state must be finite, got {x.tolist()}")
-            self._mem[_M_SP : _M_SP + 3] = x[3:6]
-            self._mem[_M_CREEP : _M_CREEP + 2] = x[3:5]
-            self._initialised = True
-        code = _checked_velocity_control(
-            x, v_des, rate, float(dt_s), self._g, self._p, self._mem, self._out, self._att
-        )
+        code = _checked_velocity_control(x, v_des, rate, self._g, self._p, self._out, self._att)
         if code < 0:
             name, bad = ("state", x) if code == -1 else ("v_des_ned", v_des)
             raise ValueError(f"{name} must be finite, got {bad.tolist()}")

@@ -2,14 +2,15 @@
 
 A pairing is everything that decides how the simulated vehicle answers a setpoint:
 
-- ``px4`` (today's default): the paper's cascade with gains fitted to the first PX4 SIH
-  recording (a velocity integral and a memoryless lag-lead "creep"), the 450-class airframe
-  with its mild drag, an exact estimate. Kept until Backstop is safe against ``px4-v1.16``.
-- ``paper``: the paper's aggressive cascade (eqs. 17-21), the same airframe, exact estimate.
-- ``px4-v1.16``: PX4 v1.16's position and velocity PID (``sitl_shim.px4_position_control``)
-  with its parameter defaults, on the same airframe with SIH's linear drag (SIH_KDV / mass =
-  1 s^-1, no quadratic drag) and SIH's thrust-to-weight ratio, flying on an estimate with
-  PX4 EKF2's measured errors (``sitl_shim.estimator.PX4_SIH``). This is how a real PX4 fails.
+- ``px4-v1.16`` (the default): PX4 v1.16's position and velocity PID
+  (``sitl_shim.px4_position_control``) with its parameter defaults, on the 450-class airframe
+  with SIH's linear drag (SIH_KDV / mass = 1 s^-1, no quadratic drag) and SIH's
+  thrust-to-weight ratio, flying on an estimate with PX4 EKF2's measured errors
+  (``sitl_shim.estimator.PX4_SIH``); the cascade's attitude loop
+  (``sitl_shim.params.PX4_ATTITUDE_GAINS``) flies PX4's attitude and thrust setpoints. This is
+  how a real PX4 fails.
+- ``paper``: the paper's aggressive cascade (eqs. 17-21), the 450-class airframe with its mild
+  drag, exact estimate.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from sitl_shim.estimator import IDEAL, PX4_SIH, EstimatorModel
 from sitl_shim.params import (
     DEFAULT_AIRFRAME,
     PAPER_GAINS,
-    PX4_LIKE_GAINS,
+    PX4_ATTITUDE_GAINS,
     AirframeParams,
     ControllerGains,
 )
@@ -41,7 +42,7 @@ class Pairing:
 
     name: str
     airframe: AirframeParams
-    gains: ControllerGains  # the cascade's gains; with px4-v1.16 only its attitude loop is used
+    gains: ControllerGains  # the cascade's gains; with px4-v1.16 only its attitude loop flies
     position_control: str  # "cascade" | "px4-v1.16"
     estimator: EstimatorModel
     description: str
@@ -57,13 +58,13 @@ class Pairing:
 
 
 PAIRINGS: dict[str, Pairing] = {
-    "px4": Pairing(
-        "px4",
-        DEFAULT_AIRFRAME,
-        PX4_LIKE_GAINS,
-        "cascade",
-        IDEAL,
-        "paper cascade with PX4-like gains and creep, exact estimate (legacy default)",
+    "px4-v1.16": Pairing(
+        "px4-v1.16",
+        SIH_AIRFRAME,
+        PX4_ATTITUDE_GAINS,
+        "px4-v1.16",
+        PX4_SIH,
+        "PX4 v1.16 position/velocity PID, SIH drag, px4-sih estimator",
     ),
     "paper": Pairing(
         "paper",
@@ -73,16 +74,8 @@ PAIRINGS: dict[str, Pairing] = {
         IDEAL,
         "the paper's cascade (17)-(21), exact estimate",
     ),
-    "px4-v1.16": Pairing(
-        "px4-v1.16",
-        SIH_AIRFRAME,
-        PX4_LIKE_GAINS,
-        "px4-v1.16",
-        PX4_SIH,
-        "PX4 v1.16 position/velocity PID, SIH drag, px4-sih estimator",
-    ),
 }
-DEFAULT_PAIRING = "px4"
+DEFAULT_PAIRING = "px4-v1.16"
 
 
 def pairing(name: str) -> Pairing:

@@ -212,15 +212,6 @@ class ControllerGains:
     - ``max_tilt_rad``: tilt limit (PX4 MPC_TILTMAX_AIR, default 45 deg).
     - ``max_accel_xy_mps2``: horizontal acceleration limit (PX4 MPC_ACC_HOR, ~4.9 m/s^2 seen in
       data/px4_sih_v1.16_response.csv); the demanded tilt is limited to atan(a_max / g).
-    - ``ki_vxy_per_s2`` (1/s^2): integral of horizontal velocity error into acceleration (PX4
-      MPC_XY_VEL_I_ACC); 0 = the paper's integral-free law.
-    - ``setpoint_tau_s``: first-order smoothing of the velocity setpoint (0 = none); stands in
-      for PX4's setpoint shaping and the link/estimator lag.
-    - ``creep_fraction``, ``creep_tau_s``: a lag-lead shaping (1 + (1 - c) T s) / (1 + T s) of
-      the horizontal setpoint: a step is followed at once for its (1 - c) part and the last c
-      creeps in with time constant T. It reproduces the slow creep of PX4's answer (90 % of a
-      step in 4-6 s, a braking tail), which PX4 gets from its velocity integral fighting SIH's
-      large drag and from accelerometer bias in its estimate. 0 = none (the paper).
     - ``max_yaw_rate_radps``, ``kp_yaw_per_s``: yaw-rate limit (PX4 MPC_YAWRAUTO_MAX) and the P
       gain that turns an absolute yaw target into a yaw rate.
     - ``kp_pos_per_s``, ``max_speed_xy_mps``, ``max_speed_up_mps``, ``max_speed_down_mps``: the
@@ -237,10 +228,6 @@ class ControllerGains:
     kd_yaw_v_per_radps: float = 1.0
     max_tilt_rad: float = math.radians(35.0)
     max_accel_xy_mps2: float = 9.0
-    ki_vxy_per_s2: float = 0.0
-    setpoint_tau_s: float = 0.0
-    creep_fraction: float = 0.0
-    creep_tau_s: float = 2.0
     max_yaw_rate_radps: float = math.radians(90.0)
     kp_yaw_per_s: float = 2.0
     kp_pos_per_s: float = 1.0
@@ -258,10 +245,6 @@ class ControllerGains:
         "kd_yaw_v_per_radps": (0.0, 100.0),
         "max_tilt_rad": (0.01, math.radians(80.0)),
         "max_accel_xy_mps2": (0.1, 50.0),
-        "ki_vxy_per_s2": (0.0, 100.0),
-        "setpoint_tau_s": (0.0, 10.0),
-        "creep_fraction": (0.0, 0.9),
-        "creep_tau_s": (0.05, 30.0),
         "max_yaw_rate_radps": (0.01, 20.0),
         "kp_yaw_per_s": (0.0, 100.0),
         "kp_pos_per_s": (0.0, 100.0),
@@ -291,28 +274,13 @@ DEFAULT_AIRFRAME = AirframeParams().validate()
 # The paper's aggressive cascade (eqs. (17)-(21)), gains tuned on DEFAULT_AIRFRAME.
 PAPER_GAINS = ControllerGains().validate()
 
-# PX4-like answer to offboard velocity setpoints, fitted on DEFAULT_AIRFRAME to the truth rows of
-# data/px4_sih_v1.16_response.csv (PX4 v1.16 + SIH): random search over K_v, the velocity
-# integral, the setpoint smoothing, K_vz and the creep shaping, minimising the RMS velocity error
-# over the whole recorded sequence + 0.5 x the mean relative error of the 3 and 5 m/s braking
-# distances + 0.5 x the mean error (s) of the horizontal 63 % rise times (values rounded).
-# Result: RMS 0.28 m/s (the paper's gains: 0.58), horizontal 63 % rise 0.7-1.1 s (PX4:
-# 0.5-1.1 s), vertical 0.24-0.28 s (PX4: 0.28-0.32 s), braking from 4.6 m/s peaks at 5.1 m/s^2
-# and covers 6.6 m in 5 s (PX4: 5.7-7.1 m), 0.4 m/s still creeping after 5 s (PX4: 0.4-0.5).
-# The residual is mostly PX4's own estimator drift (0.2-0.5 m/s of true motion while its
-# estimate says stopped), which a controller fed the truth cannot reproduce. The fitted
-# setpoint_tau_s came out 0: the lag is the acceleration limit's.
-PX4_LIKE_GAINS = ControllerGains(
-    kp_vz_v_per_mps=2.0,
-    kp_vxy_rad_per_mps=0.40,
-    max_tilt_rad=math.radians(45.0),
-    max_accel_xy_mps2=4.9,
-    ki_vxy_per_s2=0.7,
-    setpoint_tau_s=0.0,
-    creep_fraction=0.49,
-    creep_tau_s=2.6,
-    max_speed_xy_mps=5.0,
-).validate()
+# The px4-v1.16 pairing's gains (sitl_shim.pairings). PX4's position and velocity control
+# (sitl_shim.px4_position_control) replaces the cascade's velocity loop there, so only the inner
+# attitude loop of these gains is flown: the paper's attitude PD (19)-(21), tilt clipped at
+# PX4's MPC_TILTMAX_AIR default of 45 deg, the yaw-rate limit, and the position-hold P law of
+# hold, takeoff and land. Their velocity-loop fields are the paper's; a cascade flown on them
+# is the paper's with the 45 deg tilt limit.
+PX4_ATTITUDE_GAINS = ControllerGains(max_tilt_rad=math.radians(45.0)).validate()
 
-# The shim's default autopilot behaves like PX4, because PX4 is what users fly.
-DEFAULT_GAINS = PX4_LIKE_GAINS
+# The gains of the default pairing (px4-v1.16, sitl_shim.pairings.DEFAULT_PAIRING).
+DEFAULT_GAINS = PX4_ATTITUDE_GAINS

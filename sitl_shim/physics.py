@@ -409,14 +409,14 @@ def bench_physics(seconds: float = 10.0, dt_s: float = 0.001) -> dict:
     v_des = np.array([3.0, -1.0, 0.0])
     # Warm-up compiles (or loads from cache) every kernel.
     for _ in range(10):
-        phys.step(dt_s, ctrl.voltages(phys.state, v_des, 0.0, dt_s), zero_force)
+        phys.step(dt_s, ctrl.voltages(phys.state, v_des, 0.0), zero_force)
     n_steps = int(round(seconds / dt_s))
     start = time.perf_counter()
     start_cpu = time.process_time()
     for k in range(n_steps):
         if k % 2000 == 0:
             v_des = -v_des
-        volts = ctrl.voltages(phys.state, v_des, 0.1, dt_s)
+        volts = ctrl.voltages(phys.state, v_des, 0.1)
         phys.step(dt_s, volts, zero_force)
     wall_s = time.perf_counter() - start
     cpu_s = time.process_time() - start_cpu

@@ -468,8 +468,6 @@ class Simulation:
         self._output_armed = out.armed
         self._output_v = out.velocity_ned
         self._output_yaw_rate = out.yaw_rate_radps
-        if out.armed and not was_armed:
-            self.controller.reset(x[3:6])
         if self.px4_control is not None:
             self._tick_px4_control(out, est, dt_ap, out.armed and not was_armed)
         texts = self.autopilot.drain_statustexts()
@@ -526,7 +524,7 @@ class Simulation:
             if not self.estimator.is_ideal:
                 state = phys.state
                 state[3:6] += self._vel_err_ned
-            volts = self.controller.voltages(state, self._output_v, self._output_yaw_rate, dt)
+            volts = self.controller.voltages(state, self._output_v, self._output_yaw_rate)
         else:
             volts = self._zero4
         self._last_volts = volts

@@ -30,8 +30,7 @@ max_yaw_rate_radps             gains.max_yaw_rate_radps
 
 Terms only one side has (switched off on the shim side for the tight comparison by
 :func:`comparable_shim_params`): the shim's quadratic body drag, anisotropic linear drag,
-angular damping, horizontal velocity integral (``ki_vxy``), setpoint smoothing and creep
-shaping, the ground plane (flights start 50 m up); the companion's two-slope gain (off:
+angular damping, the ground plane (flights start 50 m up); the companion's two-slope gain (off:
 ``v_knee_mps = 0``). Remaining structural differences, outside the compared envelope: the
 hover-compensation floor of cos(phi) cos(theta) (companion 0.3, shim 0.5; tilts < 60 deg
 never reach either), the motor model's sign handling at Omega < 0 (companion
@@ -105,9 +104,6 @@ def comparable_shim_params(
     tilt = gains.tilt_limit_rad(af.gravity_mps2)
     g = replace(
         gains,
-        ki_vxy_per_s2=0.0,
-        setpoint_tau_s=0.0,
-        creep_fraction=0.0,
         max_tilt_rad=tilt,
         max_accel_xy_mps2=50.0,  # atan(50 / g) = 79 deg: inactive, the tilt limit rules
     ).validate()
@@ -120,16 +116,13 @@ def companion_params_from_shim(
     """A companion ``ModelParams`` with the shim's numbers (mapping in the module doc).
 
     Raises ValueError when the shim uses a term the companion cannot represent
-    (anisotropic or quadratic drag, angular damping, integral, smoothing, creep).
+    (anisotropic or quadratic drag, angular damping).
     """
     af, g = airframe, gains
     if af.drag_linear_xy_n_per_mps != af.drag_linear_z_n_per_mps:
         raise ValueError("companion drag is isotropic: drag_linear_xy must equal drag_linear_z")
     for key in ("drag_quadratic_n_per_mps2", "drag_angular_nm_per_radps"):
         if getattr(af, key) != 0.0:
-            raise ValueError(f"the companion model has no {key}: use comparable_shim_params")
-    for key in ("ki_vxy_per_s2", "setpoint_tau_s", "creep_fraction"):
-        if getattr(g, key) != 0.0:
             raise ValueError(f"the companion model has no {key}: use comparable_shim_params")
     cp = ModelParams(
         name=name,
@@ -260,8 +253,8 @@ def companion_rollout(mp: ModelParams, x0_core: object, schedule: Schedule, dt_s
     return traj
 
 
-def _shim_closed_derivative(x, v_ned, yaw_rate, P, G, mem, volts, att, dx, f0):
-    _shim_control._velocity_control(x, v_ned, yaw_rate, 1e-3, G, P, mem, volts, att)
+def _shim_closed_derivative(x, v_ned, yaw_rate, P, G, volts, att, dx, f0):
+    _shim_control._velocity_control(x, v_ned, yaw_rate, G, P, volts, att)
     _shim_physics._derivative(x, volts, f0, P, False, dx)
 
 
@@ -277,9 +270,8 @@ def shim_rollout(
     """Shim trajectory (n + 1, 16), NED, for a core-frame schedule (converted to NED).
 
     ``mode="stagewise"``: RK4 with the shim's controller (eqs. (17)-(21), NED) evaluated at
-    every stage on the shim's derivative (eqs. (13)-(16), NED); stateless gains only (no
-    integral, smoothing or creep). ``mode="zoh"``: the shim's runtime classes, voltages held
-    over each step.
+    every stage on the shim's derivative (eqs. (13)-(16), NED). ``mode="zoh"``: the shim's
+    runtime classes, voltages held over each step.
     """
     cmds = _expand(schedule, dt_s)
     x = np.array(x0_ned, dtype=np.float64).reshape(16)
@@ -288,32 +280,28 @@ def shim_rollout(
     if mode == "zoh":
         phys = QuadrotorPhysics(airframe, state=x)
         ctrl = VelocityController(airframe, gains)
-        ctrl.reset(x[3:6])
         zero = np.zeros(3)
         for k, c in enumerate(cmds):
             v, r = _core_cmd_to_ned(c)
-            phys.step(dt_s, ctrl.voltages(phys.state_view, v, r, dt_s), zero)
+            phys.step(dt_s, ctrl.voltages(phys.state_view, v, r), zero)
             traj[k + 1] = phys.state_view
         return traj
     if mode != "stagewise":
         raise ValueError(f"mode must be 'stagewise' or 'zoh', got {mode!r}")
     g = gains.validate()
-    if g.ki_vxy_per_s2 or g.setpoint_tau_s or g.creep_fraction:
-        raise ValueError("stagewise needs stateless gains: use comparable_shim_params")
     P = airframe.validate().as_array()
     G = g.as_array()
-    mem = np.zeros(7)
     volts, att, f0 = np.zeros(4), np.zeros(3), np.zeros(3)
     k1, k2, k3, k4, xt = (np.zeros(16) for _ in range(5))
     for k, c in enumerate(cmds):
         v, r = _core_cmd_to_ned(c)
-        _shim_closed_derivative(x, v, r, P, G, mem, volts, att, k1, f0)
+        _shim_closed_derivative(x, v, r, P, G, volts, att, k1, f0)
         xt[:] = x + 0.5 * dt_s * k1
-        _shim_closed_derivative(xt, v, r, P, G, mem, volts, att, k2, f0)
+        _shim_closed_derivative(xt, v, r, P, G, volts, att, k2, f0)
         xt[:] = x + 0.5 * dt_s * k2
-        _shim_closed_derivative(xt, v, r, P, G, mem, volts, att, k3, f0)
+        _shim_closed_derivative(xt, v, r, P, G, volts, att, k3, f0)
         xt[:] = x + dt_s * k3
-        _shim_closed_derivative(xt, v, r, P, G, mem, volts, att, k4, f0)
+        _shim_closed_derivative(xt, v, r, P, G, volts, att, k4, f0)
         x = x + dt_s * (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
         traj[k + 1] = x
     return traj
@@ -383,7 +371,7 @@ def compare_derivatives(
     v, r = _core_cmd_to_ned(c)
     P, G = airframe.as_array(), gains.as_array()
     volts, att, dx = np.zeros(4), np.zeros(3), np.zeros(16)
-    _shim_closed_derivative(x, v, r, P, G, np.zeros(7), volts, att, dx, np.zeros(3))
+    _shim_closed_derivative(x, v, r, P, G, volts, att, dx, np.zeros(3))
     xc = shim_to_core_state(x)
     return {
         "volts_companion": model.voltages(xc, c),

@@ -1,8 +1,8 @@
 """The px4 preset never brakes shorter than a PX4 vehicle (safety, not fit quality).
 
 Two references, both braking to a zero velocity setpoint:
-- the shim's PX4-like autopilot (sitl_shim: PX4_LIKE_GAINS on its default airframe, physics
-  1 kHz, controller 250 Hz), measured here in process from 30 s of steady flight;
+- the shim's former PX4-like autopilot (its legacy ``px4`` pairing, removed), braking from
+  30 s of steady flight, as measured for the fit (companion.core.px4_fit.SHIM_BRAKE_TARGETS_M);
 - the PX4 v1.16 SIH recording's brake phases (truth rows), whose residual drift after 5 s is
   extrapolated with its observed decay (companion.core.px4_fit.truth_brake_targets).
 A test may import both sides (DESIGN §2: only the packages never import each other).
@@ -16,39 +16,17 @@ import pytest
 from companion.core import px4_fit
 from companion.core.model import PredictionModel
 from companion.core.params import get_preset
-from sitl_shim.control import VelocityController
-from sitl_shim.params import DEFAULT_AIRFRAME, PX4_LIKE_GAINS
-from sitl_shim.physics import QuadrotorPhysics
 from tests._data import PX4_RESPONSE_CSV
 
-PHYSICS_DT_S = 0.001
-CONTROL_EVERY = 4  # 250 Hz, as the shim's Simulation runs its autopilot
 SPEEDS_MPS = (1.0, 2.0, 3.0, 4.0, 5.0)
-
-
-def shim_brake_travel_m(speed_mps: float, steady_s: float = 30.0, brake_s: float = 40.0):
-    """Total travel (m) of the shim's PX4-like vehicle braking from steady speed_mps north."""
-    phys = QuadrotorPhysics(DEFAULT_AIRFRAME)
-    phys.reset([0.0, 0.0, -50.0], on_ground=False)
-    ctl = VelocityController(DEFAULT_AIRFRAME, PX4_LIKE_GAINS)
-    ctl.reset(np.zeros(3))
-    n_steady = int(round(steady_s / PHYSICS_DT_S))
-    n_brake = int(round(brake_s / PHYSICS_DT_S))
-    volts = np.zeros(4)
-    start = None
-    for k in range(n_steady + n_brake):
-        setpoint = (speed_mps, 0.0, 0.0) if k < n_steady else (0.0, 0.0, 0.0)
-        if k == n_steady:
-            start = phys.position_ned
-        if k % CONTROL_EVERY == 0:
-            volts = ctl.voltages(phys.state_view, setpoint, 0.0, PHYSICS_DT_S * CONTROL_EVERY)
-        phys.step(PHYSICS_DT_S, volts)
-    return float(np.linalg.norm(phys.position_ned[0:2] - start[0:2])), phys.velocity_ned
 
 
 @pytest.fixture(scope="module")
 def shim_travel():
-    return {v: shim_brake_travel_m(v) for v in SPEEDS_MPS}
+    """The travel (m) of the shim's former PX4-like autopilot (its legacy ``px4`` pairing, now
+    removed) braking from steady speed, as measured when the preset was fitted and kept as the
+    fit's targets (px4_fit.SHIM_BRAKE_TARGETS_M)."""
+    return dict(px4_fit.SHIM_BRAKE_TARGETS_M)
 
 
 @pytest.fixture(scope="module")
@@ -56,20 +34,11 @@ def truth_targets():
     return px4_fit.truth_brake_targets(px4_fit.load_phases(PX4_RESPONSE_CSV))
 
 
-def test_shim_targets_in_the_fit_cover_the_shim(shim_travel):
-    # GIVEN the shim's PX4-like autopilot braking from steady 1..5 m/s (measured here)
-    for speed, target in px4_fit.SHIM_BRAKE_TARGETS_M:
-        travel, v_end = shim_travel[speed]
-        # THEN it has stopped after 40 s and the fit's stated target is what it travels
-        assert np.linalg.norm(v_end) < 0.01
-        assert target == pytest.approx(travel, abs=0.02), (speed, travel)
-
-
 @pytest.mark.parametrize("speed", SPEEDS_MPS)
 def test_px4_preset_brakes_at_least_as_far_as_the_shim(shim_travel, speed):
     # GIVEN the px4 preset and the shim's PX4-like vehicle at the same speed
     travel_model, _ = px4_fit.brake_travel(get_preset("px4"), speed)
-    travel_shim, _ = shim_travel[speed]
+    travel_shim = shim_travel[speed]
     # THEN the prediction model travels at least as far before it stops
     assert travel_model >= travel_shim, (speed, travel_model, travel_shim)
 
@@ -91,7 +60,7 @@ def test_envelope_holds_at_every_speed_between(shim_travel, truth_targets):
     # the recording at its phases' speeds)
     model = get_preset("px4")
     for speed in np.linspace(1.0, 5.0, 17):
-        lower = [d for v, (d, _) in shim_travel.items() if v <= speed + 1e-9]
+        lower = [d for v, d in shim_travel.items() if v <= speed + 1e-9]
         lower += [d for _, v, d in truth_targets if v <= speed + 1e-9]
         travel_model, _ = px4_fit.brake_travel(model, float(speed))
         # THEN the model's travel exceeds every one of them

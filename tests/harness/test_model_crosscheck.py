@@ -15,6 +15,7 @@ the companion re-evaluates the controller at every RK4 stage; the difference is 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from hypothesis import strategies as st
 
 from companion.core.params import get_preset
 from sitl_shim.harness import crosscheck as cc
-from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS, PX4_LIKE_GAINS
+from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS
 
 TIGHT_M = 1e-8
 AF, GAINS = cc.comparable_shim_params(DEFAULT_AIRFRAME, PAPER_GAINS)
@@ -158,16 +159,14 @@ def test_equations_agree_at_random_states(vel, eul, rates, dmot, cmd):
 
 
 def test_terms_the_companion_lacks_are_refused():
-    # GIVEN the shim's PX4-like gains (integral, creep) and its default (quadratic) drag
-    # THEN the mapping refuses them rather than silently comparing different models
-    with pytest.raises(ValueError, match="ki_vxy|creep"):
-        cc.companion_params_from_shim(
-            cc.comparable_shim_params(DEFAULT_AIRFRAME, PAPER_GAINS)[0], PX4_LIKE_GAINS
-        )
+    # GIVEN the shim's default (quadratic) drag and a two-slope companion gain
+    # THEN the mappings refuse them rather than silently comparing different models
     with pytest.raises(ValueError, match="drag"):
         cc.companion_params_from_shim(DEFAULT_AIRFRAME, GAINS)
+    paper = get_preset("paper")
+    two_slope = replace(paper, gains=replace(paper.gains, v_knee_mps=1.0, K_v_near=0.1))
     with pytest.raises(ValueError, match="v_knee"):
-        cc.shim_params_from_companion(get_preset("px4"))
+        cc.shim_params_from_companion(two_slope)
 
 
 def test_state_conversion_is_an_involution():
@@ -175,38 +174,3 @@ def test_state_conversion_is_an_involution():
     np.testing.assert_array_equal(cc.core_to_shim_state(cc.shim_to_core_state(x)), x)
     with pytest.raises(ValueError, match="finite"):
         cc.shim_to_core_state(np.full(16, np.nan))
-
-
-def _shim_px4_brake_distance_m(v0_mps: float, cruise_s: float, dt_s: float = 0.002) -> float:
-    """The shim's PX4-like autopilot (all its terms: drag, integral, creep) on its airframe:
-    cruise at v0 for cruise_s from hover, then a zero setpoint; distance until < 0.1 m/s."""
-    from dataclasses import replace
-
-    from sitl_shim.control import VelocityController
-    from sitl_shim.physics import QuadrotorPhysics
-
-    af = replace(DEFAULT_AIRFRAME, ground_z_ned_m=1.0e3)
-    phys = QuadrotorPhysics(af, state=cc.hover_state_ned(af))
-    ctrl = VelocityController(af, PX4_LIKE_GAINS)
-    ctrl.reset(np.zeros(3))
-    cruise, zero = np.array([v0_mps, 0.0, 0.0]), np.zeros(3)
-    for _ in range(int(round(cruise_s / dt_s))):
-        phys.step(dt_s, ctrl.voltages(phys.state_view, cruise, 0.0, dt_s), zero)
-    x0 = float(phys.state_view[0])
-    for _ in range(int(round(30.0 / dt_s))):
-        phys.step(dt_s, ctrl.voltages(phys.state_view, zero, 0.0, dt_s), zero)
-        if float(np.linalg.norm(phys.state_view[3:6])) < 0.1:
-            break
-    return float(phys.state_view[0]) - x0
-
-
-def test_px4_preset_does_not_stop_shorter_than_the_shim_px4_autopilot():
-    # GIVEN the shim's PX4-like vehicle braking after 5 s at a 5 m/s command
-    shim_m = _shim_px4_brake_distance_m(5.0, 5.0)
-    # WHEN the companion's px4 preset predicts the stop from 5 m/s (its worst case)
-    from companion.core.model import PredictionModel
-
-    model_m = PredictionModel(get_preset("px4")).stopping_distance_m(5.0)
-    # THEN the prediction is not shorter than the truth (a filter trusting it stays safe).
-    # Found by the closed loop: the preset before a7ace00 predicted 6.3 m against 7.2 m.
-    assert model_m >= shim_m, (model_m, shim_m)

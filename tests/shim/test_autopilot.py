@@ -1,9 +1,9 @@
 """The PX4-like autopilot state machine, driven with injected time and estimates (no physics).
 
 The mode logic and the type-mask rules are shared by every pairing, so the tests that take the
-``pairing`` fixture run for the default ``px4`` one and for ``px4-v1.16``, whose autopilot
-also emits PX4 v1.16's trajectory setpoint (what its position controller receives):
-:func:`_flown_velocity` reads the velocity each one flies.
+``pairing`` fixture run for the default ``px4-v1.16`` one, whose autopilot also emits PX4
+v1.16's trajectory setpoint (what its position controller receives), and for the ``paper``
+cascade: :func:`_flown_velocity` reads the velocity each one flies.
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ from sitl_shim.autopilot import (
     hold_point_distance_m,
 )
 from sitl_shim.control import PositionHold
+from sitl_shim.pairings import DEFAULT_PAIRING
 from sitl_shim.pairings import pairing as get_pairing
-from sitl_shim.params import DEFAULT_GAINS
 from sitl_shim.px4_modes import (
     FlightMode,
     MainMode,
@@ -53,7 +53,7 @@ def _velocity_target(v, mask=0x05C7, frame=FRAME_LOCAL_NED, yaw=0.0, yaw_rate=0.
     return PositionTarget(frame, mask, velocity_ned=tuple(v), yaw_rad=yaw, yaw_rate_radps=yaw_rate)
 
 
-PAIRINGS = ("px4", "px4-v1.16")
+PAIRINGS = ("px4-v1.16", "paper")
 
 
 @pytest.fixture(params=PAIRINGS)
@@ -61,7 +61,7 @@ def pairing(request) -> str:
     return request.param
 
 
-def _autopilot(pairing: str = "px4", params: dict | None = None) -> Autopilot:
+def _autopilot(pairing: str = DEFAULT_PAIRING, params: dict | None = None) -> Autopilot:
     """The autopilot as ``Simulation`` builds it for ``pairing``: its parameters (with PX4
     v1.16's position-control and airframe ones) and, for px4-v1.16, its trajectory output."""
     p = get_pairing(pairing)
@@ -78,7 +78,7 @@ def _flown_velocity(out) -> np.ndarray:
     return out.trajectory.velocity_ned
 
 
-def _flying_autopilot(t_s: float = 10.0, pairing: str = "px4") -> Autopilot:
+def _flying_autopilot(t_s: float = 10.0, pairing: str = DEFAULT_PAIRING) -> Autopilot:
     """An armed autopilot in Hold at 2.5 m, as after a takeoff."""
     ap = _autopilot(pairing)
     ap.update(0.0, _estimate())
@@ -285,9 +285,9 @@ def test_offboard_loss_action_follows_com_obl_rc_act(action, mode, pairing):
 
 
 def test_hold_brakes_to_the_pre_projected_stop_point():
-    # (the cascade pairings' Hold; PX4 v1.16's brakes along a jerk-limited profile, below)
+    # (the cascade's Hold; PX4 v1.16's brakes along a jerk-limited profile, below)
     # GIVEN a vehicle flying north at 3 m/s in offboard
-    ap = _flying_autopilot()
+    ap = _flying_autopilot(pairing="paper")
     last = _stream(ap, 10.0, 11.0, 20.0, v=(3.0, 0.0, 0.0))
     ap.set_mode(last, FlightMode.OFFBOARD)
     # WHEN it switches to Hold at x = 5 m THEN it holds 3^2 / (2 MPC_ACC_HOR) = 1.5 m further
@@ -331,7 +331,9 @@ def test_px4_v116_hold_brakes_along_a_jerk_limited_profile_to_its_stop_point():
 # ---------------------------------------------------------------- type masks and frames
 
 
-def _offboard_with(target: PositionTarget, yaw=0.0, position=(0.0, 0.0, -2.5), pairing="px4"):
+def _offboard_with(
+    target: PositionTarget, yaw=0.0, position=(0.0, 0.0, -2.5), pairing=DEFAULT_PAIRING
+):
     ap = _flying_autopilot(pairing=pairing)
     for k in range(5):
         assert ap.offboard_setpoint(10.0 + 0.05 * k, target).accepted
@@ -370,10 +372,10 @@ def test_body_ned_rotates_velocity_by_yaw_only(pairing):
 
 
 def test_position_target_goes_through_the_position_loop():
-    # (the cascade pairings' P law; PX4 v1.16 gets the fields themselves, next test)
+    # (the cascade's P law; PX4 v1.16 gets the fields themselves, next test)
     target = PositionTarget(FRAME_LOCAL_NED, 0x0DF8, position_ned=(3.0, 0.0, -2.5))
-    _, out = _offboard_with(target)
-    expected = PositionHold(DEFAULT_GAINS).velocity_command(
+    _, out = _offboard_with(target, pairing="paper")
+    expected = PositionHold(get_pairing("paper").gains).velocity_command(
         np.array([0.0, 0.0, -2.5]), np.array([3.0, 0.0, -2.5])
     )
     np.testing.assert_allclose(out.velocity_ned, expected)
@@ -462,7 +464,7 @@ def test_nan_in_an_ignored_field_is_fine(pairing):
 def test_offboard_velocity_demand_respects_px4_speed_limits(v, yaw, frame):
     # (the cascade's demand; PX4 v1.16's position controller limits its own velocity setpoint)
     # GIVEN any velocity setpoint in either frame
-    ap = _flying_autopilot()
+    ap = _flying_autopilot(pairing="paper")
     ap.update(10.0, _estimate(position=(0, 0, -2.5), yaw=yaw, landed=False))
     target = _velocity_target(v, frame=frame, mask=0x05C7)
     for k in range(5):
@@ -532,5 +534,5 @@ def test_px4_v116_parameters_are_validated_with_their_names_and_ranges():
     for spec in store.specs:
         assert spec.low <= spec.default <= spec.high, spec
         assert len(spec.name) <= 16
-    # AND the default pairing does not know them
-    assert "MPC_XY_VEL_I_ACC" not in _autopilot("px4").params
+    # AND the paper's cascade does not know them
+    assert "MPC_XY_VEL_I_ACC" not in _autopilot("paper").params

@@ -12,6 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_shim.cli import main
+from sitl_shim.pairings import DEFAULT_PAIRING
 from tests.shim._shim_helpers import (
     free_tcp_port,
     free_udp_port,
@@ -40,7 +41,7 @@ def test_world_info_prints_the_world_as_json(capsys):
         (["--param", "MPC_XY_VEL_MAX=999"], "MPC_XY_VEL_MAX"),
         (["--pairing", "px4-v1.16", "--param", "MPC_XY_VEL_I_ACC=99"], "[0.0, 60.0]"),
         (["--pairing", "px4-v1.16", "--param", "NO_SUCH_PARAM=1"], "NO_SUCH_PARAM"),
-        (["--param", "MPC_XY_VEL_P_ACC=1.8"], "MPC_XY_VEL_P_ACC"),  # not in the px4 pairing
+        (["--pairing", "paper", "--param", "MPC_XY_VEL_P_ACC=1.8"], "MPC_XY_VEL_P_ACC"),
         (["--estimator=-0.1,0.2,1"], ">= 0"),
         (["--estimator", "0.1,0.2,0"], "correlation time"),
         (["--estimator", "kalman"], "px4-sih"),
@@ -145,6 +146,7 @@ def test_realtime_run_speaks_mavlink_on_px4_ports_and_writes_a_summary(tmp_path)
     ):
         assert key in summary
     assert summary["sim_time_s"] == pytest.approx(4.0, abs=0.01)
+    assert summary["pairing"] == DEFAULT_PAIRING == "px4-v1.16"  # no --pairing given
     assert summary["links"][0]["dropped_out"] > 0
 
 

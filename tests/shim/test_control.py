@@ -2,22 +2,20 @@
 
 from __future__ import annotations
 
-import csv
 import math
-from pathlib import Path
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from sitl_shim.control import PositionHold, VelocityController
-from sitl_shim.params import DEFAULT_AIRFRAME, DEFAULT_GAINS, PAPER_GAINS, PX4_LIKE_GAINS
+from sitl_shim.pairings import DEFAULT_PAIRING, pairing
+from sitl_shim.params import DEFAULT_AIRFRAME, DEFAULT_GAINS, PAPER_GAINS, PX4_ATTITUDE_GAINS
 from sitl_shim.physics import QuadrotorPhysics
-from tests._data import PX4_RESPONSE_CSV
+from sitl_shim.px4_position_control import POSITION_CONTROL_SPECS
 
 DT_S = 0.001
 AIR = DEFAULT_AIRFRAME
-# Measured RMS of PX4_LIKE_GAINS against the CSV's truth rows, plus a margin (see the test).
-_PX4_RMS_BOUND_MPS = 0.30
 
 
 def _fly(gains, v_des_ned, seconds, *, yaw_rate=0.0, yaw_des=None, force=(0.0, 0.0, 0.0)):
@@ -29,7 +27,7 @@ def _fly(gains, v_des_ned, seconds, *, yaw_rate=0.0, yaw_des=None, force=(0.0, 0
     force = np.asarray(force, dtype=float)
     log = []
     for _ in range(int(round(seconds / DT_S))):
-        volts = ctrl.voltages(phys.state, v_des, yaw_rate, DT_S, yaw_des_rad=yaw_des)
+        volts = ctrl.voltages(phys.state, v_des, yaw_rate, yaw_des_rad=yaw_des)
         phys.step(DT_S, volts, force)
         log.append(phys.state)
     return phys, np.array(log)
@@ -51,8 +49,33 @@ def _steady_speed_paper(v_cmd_mps: float) -> float:
     return 0.5 * (lo + hi)
 
 
-def test_default_autopilot_is_px4_like():
-    assert DEFAULT_GAINS == PX4_LIKE_GAINS
+def test_default_gains_are_the_default_pairings_px4_attitude_loop():
+    # GIVEN the default pairing THEN its gains are the default and PX4's attitude gains
+    assert DEFAULT_PAIRING == "px4-v1.16"
+    assert pairing(DEFAULT_PAIRING).gains == DEFAULT_GAINS == PX4_ATTITUDE_GAINS
+    # AND their attitude clip is PX4's MPC_TILTMAX_AIR default, wider than the paper's
+    tiltmax = next(s.default for s in POSITION_CONTROL_SPECS if s.name == "MPC_TILTMAX_AIR")
+    assert PX4_ATTITUDE_GAINS.max_tilt_rad == pytest.approx(math.radians(tiltmax))
+    assert PX4_ATTITUDE_GAINS.max_tilt_rad > PAPER_GAINS.max_tilt_rad
+    # AND the attitude PD (19)-(21) is the paper's
+    for name in ("kp_roll_v_per_rad", "kd_roll_v_per_radps", "kp_pitch_v_per_rad"):
+        assert getattr(PX4_ATTITUDE_GAINS, name) == getattr(PAPER_GAINS, name)
+    assert PX4_ATTITUDE_GAINS.kd_yaw_v_per_radps == PAPER_GAINS.kd_yaw_v_per_radps
+
+
+def test_controller_is_memoryless():
+    # GIVEN a controller that has flown 2 s at 5 m/s north and a fresh one
+    phys = QuadrotorPhysics(AIR)
+    phys.reset(np.array([0.0, 0.0, -20.0]), on_ground=False)
+    flown = VelocityController(AIR, PAPER_GAINS)
+    for _ in range(2000):
+        phys.step(DT_S, flown.voltages(phys.state, np.array([5.0, 0.0, 0.0])))
+    fresh = VelocityController(AIR, PAPER_GAINS)
+    # WHEN both are asked to stop from the same state
+    # THEN they answer the same voltages, and the flown one brakes (it is not hovering)
+    v_flown = flown.voltages(phys.state, np.zeros(3))
+    np.testing.assert_array_equal(v_flown, fresh.voltages(phys.state, np.zeros(3)))
+    assert np.ptp(v_flown) > 0.1
 
 
 @pytest.mark.parametrize("axis", [0, 1])
@@ -112,7 +135,7 @@ def test_velocity_in_heading_frame_after_yaw():
     phys.reset(np.array([0.0, 0.0, -20.0]), yaw_rad=math.pi / 2, on_ground=False)
     ctrl = VelocityController(AIR, PAPER_GAINS)
     for _ in range(4000):
-        phys.step(DT_S, ctrl.voltages(phys.state, np.array([3.0, 0.0, 0.0]), 0.0, DT_S))
+        phys.step(DT_S, ctrl.voltages(phys.state, np.array([3.0, 0.0, 0.0])))
     # THEN it still goes north (by rolling left), not east
     assert phys.velocity_ned[0] > 2.5
     assert abs(phys.velocity_ned[1]) < 0.05
@@ -120,43 +143,19 @@ def test_velocity_in_heading_frame_after_yaw():
 
 
 def test_tilt_and_acceleration_limits_hold():
-    # GIVEN the PX4-like gains; WHEN a 5 m/s step is commanded
-    _, log = _fly(PX4_LIKE_GAINS, [5.0, 0.0, 0.0], 3.0)
+    # GIVEN the paper's cascade with PX4's tilt limit and MPC_ACC_HOR-like 4.9 m/s^2
+    gains = replace(PAPER_GAINS, max_tilt_rad=math.radians(45.0), max_accel_xy_mps2=4.9)
+    assert gains.tilt_limit_rad() < gains.max_tilt_rad  # the acceleration limit rules
+    # WHEN a 5 m/s step is commanded
+    _, log = _fly(gains, [5.0, 0.0, 0.0], 3.0)
     # THEN the tilt never exceeds atan(a_max / g) (+ a little inner-loop overshoot)
     tilt = np.arccos(np.cos(log[:, 6]) * np.cos(log[:, 7]))
-    assert tilt.max() < PX4_LIKE_GAINS.tilt_limit_rad() + math.radians(3.0)
+    assert tilt.max() < gains.tilt_limit_rad() + math.radians(3.0)
+    assert tilt.max() > gains.tilt_limit_rad() - math.radians(3.0)
     # AND the horizontal acceleration stays near the limit, not above it
     accel = np.abs(np.diff(log[:, 3])) / DT_S
-    assert accel.max() < 1.1 * PX4_LIKE_GAINS.max_accel_xy_mps2
-
-
-def test_px4_like_braking_from_5_mps_matches_the_recorded_px4_stop():
-    # GIVEN the PX4-like gains after 6 s of a 5 m/s command (as in the recorded sequence)
-    phys = QuadrotorPhysics(AIR)
-    phys.reset(np.array([0.0, 0.0, -20.0]), on_ground=False)
-    ctrl = VelocityController(AIR, PX4_LIKE_GAINS)
-    for _ in range(6000):
-        phys.step(DT_S, ctrl.voltages(phys.state, np.array([5.0, 0.0, 0.0]), 0.0, DT_S))
-    v0 = phys.velocity_ned[0]
-    x0 = phys.position_ned[0]
-    assert 4.4 < v0 < 4.8  # PX4 reached 4.49-4.75 m/s
-    # WHEN zero velocity is commanded for 5 s
-    speeds = []
-    for _ in range(5000):
-        phys.step(DT_S, ctrl.voltages(phys.state, np.zeros(3), 0.0, DT_S))
-        speeds.append(phys.velocity_ned[0])
-    speeds = np.array(speeds)
-    # THEN it decelerates at the tilt's acceleration limit plus drag, not more
-    dec = -np.diff(speeds) / DT_S
-    drag_mps2 = (
-        (AIR.drag_linear_xy_n_per_mps + AIR.drag_quadratic_n_per_mps2 * v0) * v0 / AIR.mass_kg
-    )
-    a_max = PX4_LIKE_GAINS.max_accel_xy_mps2
-    assert 0.9 * a_max < dec.max() < a_max + drag_mps2
-    # AND travels the 5.7-7 m PX4 travels in those 5 s, keeping PX4's slow creep at the end
-    assert 5.7 < phys.position_ned[0] - x0 < 7.0
-    assert 0.1 < speeds[-1] < 0.5
-    assert abs(phys.position_ned[2] + 20.0) < 0.2
+    assert accel.max() < 1.1 * gains.max_accel_xy_mps2
+    assert accel.max() > 0.8 * gains.max_accel_xy_mps2
 
 
 def test_attitude_voltages_hold_a_commanded_roll():
@@ -180,7 +179,7 @@ def test_voltages_stay_in_the_battery_range():
     phys.reset(np.array([0.0, 0.0, -20.0]), on_ground=False)
     ctrl = VelocityController(AIR, PAPER_GAINS)
     for _ in range(500):
-        volts = ctrl.voltages(phys.state, np.array([50.0, -50.0, -50.0]), 10.0, DT_S)
+        volts = ctrl.voltages(phys.state, np.array([50.0, -50.0, -50.0]), 10.0)
         assert volts.min() >= AIR.voltage_min_v
         assert volts.max() <= AIR.voltage_max_v
         phys.step(DT_S, volts)
@@ -198,7 +197,7 @@ def test_constant_disturbance_shifts_position_hold_by_the_integral_free_offset()
     # WHEN it holds for 20 s
     for _ in range(20_000):
         v_des = hold.velocity_command(phys.position_ned, target, phys.velocity_ned)
-        phys.step(DT_S, ctrl.voltages(phys.state, v_des, 0.0, DT_S), force)
+        phys.step(DT_S, ctrl.voltages(phys.state, v_des, 0.0), force)
     # THEN it is not rejected but shifted downwind to where the tilt demand K_v kp (offset)
     # balances the force: (m g + F_d) tan(K_v kp dx) = F_n
     m, g = AIR.mass_kg, AIR.gravity_mps2
@@ -222,23 +221,9 @@ def test_constant_disturbance_shifts_position_hold_by_the_integral_free_offset()
     assert np.abs(phys.velocity_ned).max() < 1e-3
 
 
-def test_px4_like_integral_rejects_a_constant_horizontal_force():
-    # GIVEN position hold on the PX4-like gains (with a velocity integral) and 1 N north
-    hold = PositionHold(PX4_LIKE_GAINS)
-    phys = QuadrotorPhysics(AIR)
-    target = np.array([0.0, 0.0, -20.0])
-    phys.reset(target, on_ground=False)
-    ctrl = VelocityController(AIR, PX4_LIKE_GAINS)
-    for _ in range(40_000):
-        v_des = hold.velocity_command(phys.position_ned, target, phys.velocity_ned)
-        phys.step(DT_S, ctrl.voltages(phys.state, v_des, 0.0, DT_S), np.array([1.0, 0.0, 0.0]))
-    # THEN the horizontal offset decays towards zero
-    assert abs(phys.position_ned[0] - target[0]) < 0.05
-
-
 def test_position_hold_is_a_speed_limited_p_law():
-    hold = PositionHold(PX4_LIKE_GAINS)
-    g = PX4_LIKE_GAINS
+    hold = PositionHold(DEFAULT_GAINS)
+    g = DEFAULT_GAINS
     # GIVEN a small error: P law
     v = hold.velocity_command(np.zeros(3), np.array([0.5, -0.2, 0.1]), np.zeros(3))
     assert np.allclose(v, g.kp_pos_per_s * np.array([0.5, -0.2, 0.1]))
@@ -257,139 +242,12 @@ def test_controller_rejects_bad_input():
     ctrl = VelocityController(AIR, PAPER_GAINS)
     state = np.zeros(16)
     with pytest.raises(ValueError, match="v_des_ned"):
-        ctrl.voltages(state, np.array([math.inf, 0.0, 0.0]), 0.0, DT_S)
+        ctrl.voltages(state, np.array([math.inf, 0.0, 0.0]), 0.0)
     with pytest.raises(ValueError, match="state"):
-        ctrl.voltages(np.full(16, math.nan), np.zeros(3), 0.0, DT_S)
+        ctrl.voltages(np.full(16, math.nan), np.zeros(3), 0.0)
     with pytest.raises(ValueError, match="yaw_rate_des_radps"):
-        ctrl.voltages(state, np.zeros(3), math.nan, DT_S)
-    with pytest.raises(ValueError, match="dt_s"):
-        ctrl.voltages(state, np.zeros(3), 0.0, -1.0)
+        ctrl.voltages(state, np.zeros(3), math.nan)
     with pytest.raises(ValueError, match="yaw_des_rad"):
-        ctrl.voltages(state, np.zeros(3), 0.0, DT_S, yaw_des_rad=math.nan)
+        ctrl.voltages(state, np.zeros(3), 0.0, yaw_des_rad=math.nan)
     with pytest.raises(ValueError, match="shape"):
-        ctrl.voltages(state[:12], np.zeros(3), 0.0, DT_S)
-
-
-# --- PX4-like gains against how PX4 v1.16 + SIH really answers (data/px4_sih_v1.16_response.csv)
-
-_CSV_NAME = "px4_sih_v1.16_response.csv"
-
-
-def _find_px4_csv() -> Path | None:
-    """The recorded PX4 answer, shipped with the tests."""
-    return PX4_RESPONSE_CSV if PX4_RESPONSE_CSV.is_file() else None
-
-
-def _load_px4_csv(path: Path):
-    """Setpoint timeline from every row; truth rows (t, v NED, phase)."""
-    sp_t, sp_v, t_truth, v_truth, phase = [], [], [], [], []
-    with path.open(newline="") as fh:
-        for row in csv.reader(fh):
-            if not row or row[0] not in ("truth", "est"):
-                continue
-            sp_t.append(float(row[1]))
-            sp_v.append([float(x) for x in row[8:11]])
-            if row[0] == "truth":
-                t_truth.append(float(row[1]))
-                v_truth.append([float(x) for x in row[5:8]])
-                phase.append(row[11])
-    order = np.argsort(sp_t, kind="stable")
-    return (
-        np.asarray(sp_t)[order],
-        np.asarray(sp_v)[order],
-        np.asarray(t_truth),
-        np.asarray(v_truth),
-        np.asarray(phase),
-    )
-
-
-def _replay(gains, sp_t, sp_v, t_truth):
-    """Fly the recorded setpoint sequence from a hover; velocity at each truth timestamp."""
-    phys = QuadrotorPhysics(AIR)
-    phys.reset(np.array([0.0, 0.0, -30.0]), on_ground=False)
-    ctrl = VelocityController(AIR, gains)
-    out = np.zeros((t_truth.size, 3))
-    j = k = 0
-    t = t_truth[0]
-    for _ in range(int((t_truth[-1] - t_truth[0]) / DT_S) + 2):
-        while j + 1 < sp_t.size and sp_t[j + 1] <= t:
-            j += 1
-        while k < t_truth.size and t_truth[k] <= t:
-            out[k] = phys.velocity_ned
-            k += 1
-        phys.step(DT_S, ctrl.voltages(phys.state, sp_v[j], 0.0, DT_S))
-        t += DT_S
-    return out
-
-
-@pytest.fixture(scope="module")
-def px4_replay():
-    path = _find_px4_csv()
-    if path is None:
-        pytest.skip(f"{_CSV_NAME} not found (set BACKSTOP_DATA_DIR)")
-    sp_t, sp_v, t_truth, v_truth, phase = _load_px4_csv(path)
-    sims = {
-        "px4": _replay(PX4_LIKE_GAINS, sp_t, sp_v, t_truth),
-        "paper": _replay(PAPER_GAINS, sp_t, sp_v, t_truth),
-    }
-    return t_truth, v_truth, phase, sims
-
-
-def _rms_mps(a, b):
-    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
-
-
-def test_px4_like_gains_track_the_recorded_px4_answer(px4_replay):
-    # GIVEN the recorded PX4 setpoint sequence (1, 3, 5 m/s steps, braking, climb/descent)
-    t_truth, v_truth, phase, sims = px4_replay
-    # WHEN the shim flies it with the PX4-like and with the paper's gains
-    rms_px4 = _rms_mps(sims["px4"], v_truth)
-    rms_paper = _rms_mps(sims["paper"], v_truth)
-    print(f"RMS velocity error vs PX4 SIH truth: px4-like {rms_px4:.3f} m/s, paper {rms_paper:.3f}")
-    # THEN the PX4-like gains follow PX4's truth within the measured error (about 0.29 m/s, of
-    # which ~0.2 m/s is PX4's own estimator drift that no controller fed the truth reproduces),
-    # and clearly better than the paper's aggressive cascade
-    assert rms_px4 < _PX4_RMS_BOUND_MPS
-    assert rms_px4 < 0.8 * rms_paper
-
-
-def _phase(t_truth, v, phase, name, axis):
-    sel = phase == name
-    return t_truth[sel] - t_truth[sel][0], v[sel, axis]
-
-
-@pytest.mark.parametrize(("name", "axis"), [("step_x_5", 0), ("step_y_5", 1), ("step_x_3", 0)])
-def test_px4_like_step_rise_time_matches_px4(px4_replay, name, axis):
-    # GIVEN a recorded step; WHEN the shim flies it
-    t_truth, v_truth, phase, sims = px4_replay
-    t, v = _phase(t_truth, sims["px4"], phase, name, axis)
-    target = 5.0 if name.endswith("5") else -3.0
-    # THEN 63 % of the step is reached in 0.5-1.2 s, as PX4 does
-    t63 = t[np.argmax((v - v[0]) / (target - v[0]) >= 0.63)]
-    assert 0.5 <= t63 <= 1.2
-
-
-@pytest.mark.parametrize(("name", "axis"), [("brake_x_5", 0), ("brake_y_5", 1)])
-def test_px4_like_braking_peaks_near_the_limit_and_stops_where_px4_does(px4_replay, name, axis):
-    # GIVEN braking from the recorded ~4.5-4.75 m/s; WHEN the shim flies it
-    t_truth, v_truth, phase, sims = px4_replay
-    t, v = _phase(t_truth, sims["px4"], phase, name, axis)
-    t_ref, v_ref = _phase(t_truth, v_truth, phase, name, axis)
-    # THEN the deceleration (0.2 s differences, as a 25 Hz log allows) peaks at the tilt's
-    # acceleration limit plus what drag adds at that speed, and near PX4's own peak
-    dec = -np.diff(v[::5]) / np.diff(t[::5])
-    dec_ref = -np.diff(v_ref[::5]) / np.diff(t_ref[::5])
-    v0 = abs(v[0])
-    drag_mps2 = (
-        (AIR.drag_linear_xy_n_per_mps + AIR.drag_quadratic_n_per_mps2 * v0) * v0 / AIR.mass_kg
-    )
-    a_max = PX4_LIKE_GAINS.max_accel_xy_mps2
-    assert 0.8 * a_max < dec.max() < a_max + drag_mps2
-    assert dec.max() == pytest.approx(dec_ref.max(), abs=1.5)
-    # AND the distance travelled in 5 s is PX4's 5.7-7 m within 15 %
-    dist = float(np.trapezoid(v, t))
-    dist_ref = float(np.trapezoid(v_ref, t_ref))
-    assert 5.5 < dist_ref < 7.5
-    assert dist == pytest.approx(dist_ref, rel=0.15)
-    # AND it comes (nearly) to rest
-    assert abs(v[-1]) < 0.6
+        ctrl.voltages(state[:12], np.zeros(3), 0.0)

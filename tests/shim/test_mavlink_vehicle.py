@@ -1,12 +1,12 @@
 """MAVLink round trips with pymavlink, in process on the simulated clock (no sockets).
 
-The ``sim`` and ``shared_sim`` fixtures run every test for the default ``px4`` pairing and for
-``px4-v1.16`` (PX4 v1.16's position control on the px4-sih estimate): a client must see the
-same PX4 over MAVLink from both. Where a test checks where the autopilot holds the vehicle
-(take-off altitude, home), it reads the position the vehicle reports (its estimate, as a GCS
-sees it): PX4 regulates its estimate, and with px4-v1.16 the truth is off it by the
-estimator's position error (0.15 m rms per axis; 0.56 m in one take-off with seed 0). With the
-default pairing's exact estimate the two are the same.
+The ``sim`` and ``shared_sim`` fixtures run every test for the default ``px4-v1.16`` pairing
+(PX4 v1.16's position control on the px4-sih estimate) and for ``paper`` (the paper's cascade):
+a client must see the same PX4 over MAVLink from both. Where a test checks where the autopilot
+holds the vehicle (take-off altitude, home), it reads the position the vehicle reports (its
+estimate, as a GCS sees it): PX4 regulates its estimate, and with px4-v1.16 the truth is off it
+by the estimator's position error (0.15 m rms per axis; 0.56 m in one take-off with seed 0).
+With the paper pairing's exact estimate the two are the same.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from tests.shim._shim_helpers import GCS_COMPONENT_ID, GCS_SYSTEM_ID, MavClient
 m = mavlink
 
 
-PAIRINGS = ("px4", "px4-v1.16")
+PAIRINGS = ("px4-v1.16", "paper")
 
 
 @pytest.fixture(scope="module", params=PAIRINGS)

@@ -1,7 +1,8 @@
 """End to end: MAVSDK-Python 4.x flies the ``sitl-shim`` process over UDP, as it flies PX4 SITL.
 
-Every flight runs against the default ``px4`` pairing and the ``px4-v1.16`` one (PX4 v1.16's
-position control on a biased estimate): MAVSDK must fly both. What MAVSDK reads is the
+Every flight runs against the default ``px4-v1.16`` pairing (PX4 v1.16's position control on a
+biased estimate) and the ``paper`` one (the paper's cascade, exact estimate): MAVSDK must fly
+both. What MAVSDK reads is the
 autopilot's estimate, as on PX4; the shim's ``--summary`` is the truth.
 
 Across the commanded course the checks read the velocity the autopilot regulates (its
@@ -31,7 +32,7 @@ mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 
 STEP_TIMEOUT_S = 15.0
 TOTAL_TIMEOUT_S = 90.0
-PAIRINGS = ["px4", "px4-v1.16"]
+PAIRINGS = ["px4-v1.16", "paper"]
 
 
 async def _first(agen, predicate, timeout_s: float = STEP_TIMEOUT_S):

@@ -10,10 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sitl_shim.control import VelocityController
+from sitl_shim.pairings import PAIRINGS
 from sitl_shim.params import (
     DEFAULT_AIRFRAME,
     PAPER_GAINS,
-    PX4_LIKE_GAINS,
     AirframeParams,
     ControllerGains,
 )
@@ -46,7 +46,7 @@ def test_default_airframe_is_a_plausible_450_class_quad():
     assert AIR.body_radius_m == 0.25
 
 
-@pytest.mark.parametrize("gains", [PAPER_GAINS, PX4_LIKE_GAINS], ids=["paper", "px4"])
+@pytest.mark.parametrize("gains", [p.gains for p in PAIRINGS.values()], ids=list(PAIRINGS))
 def test_hover_equilibrium_holds_altitude_and_position_within_mm(gains):
     # GIVEN a hovering vehicle under its velocity controller, commanded to stay still
     phys = _hovering()
@@ -55,7 +55,7 @@ def test_hover_equilibrium_holds_altitude_and_position_within_mm(gains):
     # WHEN 10 s of simulated time pass
     worst_m = 0.0
     for _ in range(10_000):
-        phys.step(DT_S, ctrl.voltages(phys.state, np.zeros(3), 0.0, DT_S))
+        phys.step(DT_S, ctrl.voltages(phys.state, np.zeros(3), 0.0))
         worst_m = max(worst_m, float(np.linalg.norm(phys.position_ned - start)))
     # THEN it has not moved by a millimetre, and it is level
     assert worst_m < 1e-3
@@ -144,13 +144,13 @@ def test_ground_contact_lifts_off_when_thrust_exceeds_weight_and_lands_again():
     ctrl = VelocityController(AIR, PAPER_GAINS)
     # WHEN it is commanded to climb at 1 m/s for 3 s
     for _ in range(3000):
-        phys.step(DT_S, ctrl.voltages(phys.state, np.array([0.0, 0.0, -1.0]), 0.0, DT_S))
+        phys.step(DT_S, ctrl.voltages(phys.state, np.array([0.0, 0.0, -1.0]), 0.0))
     # THEN it has left the ground (NED: up is negative z)
     assert not phys.on_ground
     assert phys.position_ned[2] < -1.5
     # WHEN it is commanded down at 1 m/s until well past the ground
     for _ in range(6000):
-        phys.step(DT_S, ctrl.voltages(phys.state, np.array([0.0, 0.0, 1.0]), 0.0, DT_S))
+        phys.step(DT_S, ctrl.voltages(phys.state, np.array([0.0, 0.0, 1.0]), 0.0))
         assert phys.position_ned[2] <= AIR.ground_z_ned_m
     # THEN it sits on the ground, still
     assert phys.position_ned[2] == AIR.ground_z_ned_m

@@ -15,12 +15,10 @@ Everything is talked to over its public interface: processes, MAVLink (the plann
 stops the children in order (planner, daemon, shim: SIGINT, a wait, SIGKILL on timeout); the
 shim still writes its summary, and the table is printed if it is there.
 
-Model pairing: the shim flies its PX4-like gains and the daemon predicts with its default
-``px4`` preset (fitted to PX4's response), i.e. the example configuration as shipped.
-``--pairing paper`` flies the shim with the paper's gains and the daemon with the ``paper``
-preset instead (the pairing the daemon's end-to-end tests use); ``--pairing px4-v1.16`` flies
-the shim's PX4 v1.16 position control with its biased estimator against the shipped ``px4``
-preset (on which today's Backstop comes inside the hard margin, as on a real PX4).
+Model pairing: by default (``--pairing px4-v1.16``) the shim flies its PX4 v1.16 position
+control with its biased estimator and the daemon predicts with its ``px4-v1.16`` preset (PX4's
+loop with its integral). ``--pairing paper`` flies the shim with the paper's cascade and the
+daemon with the ``paper`` preset instead (the pairing the daemon's end-to-end tests use).
 
 Harness code: it imports neither ``companion`` nor the shim's internals.
 """
@@ -62,13 +60,15 @@ READY_TIMEOUT_S = 180.0
 """Daemon start (kernels compile on the first start, then come from numba's cache)."""
 STOP_TIMEOUT_S = 10.0
 PAIRINGS = {
-    "px4": ("px4", "px4"),
-    "paper": ("paper", "paper"),
     "px4-v1.16": ("px4-v1.16", "px4-v1.16"),
+    "paper": ("paper", "paper"),
 }
 """name -> (shim --pairing, daemon filter.model_preset). ``px4-v1.16`` flies the shim's PX4
 v1.16 position control and biased estimator against the daemon's ``px4-v1.16`` preset (PX4's
 loop with its integral, a position-hold backup)."""
+DEFAULT_PAIRING = "px4-v1.16"
+"""The shim's default pairing (``sitl_shim.pairings.DEFAULT_PAIRING``) and the daemon's
+default preset."""
 
 
 class Children:
@@ -534,7 +534,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="demo_out", help="folder for the plot, summaries and logs")
     p.add_argument("--world", default="demo", help="shim world (built-in name or mesh file)")
     p.add_argument("--heading-deg", type=float, default=0.0, help="flight heading, 0 = north")
-    p.add_argument("--pairing", choices=sorted(PAIRINGS), default="px4", help="model pairing")
+    p.add_argument(
+        "--pairing", choices=sorted(PAIRINGS), default=DEFAULT_PAIRING, help="model pairing"
+    )
     p.add_argument("--config", default=str(EXAMPLE_CONFIG), help="daemon configuration")
     p.add_argument(
         "--set",

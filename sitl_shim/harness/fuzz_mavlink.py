@@ -741,7 +741,9 @@ def run(frames: int, seed: int, tmp: Path, flight: bool = True, daemon_set=()) -
     report: dict = {"frames_per_endpoint": frames, "seed": seed}
     try:
         shim = start_process(
-            shim_args(shim_ports, "wall", "px4", tmp / "summary.json", ["--duration", "3600"]),
+            shim_args(
+                shim_ports, "wall", "px4-v1.16", tmp / "summary.json", ["--duration", "3600"]
+            ),
             tmp / "shim.log",
         )
         daemon = start_process(

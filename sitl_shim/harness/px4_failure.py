@@ -15,7 +15,7 @@ seed, with real processes over loopback exactly as a user runs them:
   which slides east along it at up to ~2.5 m/s, has 18 m of wall before the edge: from 8 m
   west of the centre it went round the edge within the 20 s, measuring a corner, not a wall);
 - ``backstop run --config deploy/backstop.toml`` with only the ports changed (``--set``): the
-  shipped configuration, the daemon's default ``px4`` model preset, the filter untouched;
+  shipped configuration, the daemon's default model preset, the filter untouched;
 - the stock MAVSDK planner ``python -m sitl_shim.harness.planner``: take off, 5 m/s at the
   wall (``--heading-deg`` 0, "square", or 45) for ``--toward-s``, then ``--away-speed``
   the opposite way for ``--away-s``. It does not land (``--no-land``): PX4's own landing is
@@ -337,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="SECTION.KEY=VALUE",
-        help='extra backstop run --set (repeatable), e.g. filter.model_preset="px4-v1.16"',
+        help='extra backstop run --set (repeatable), e.g. filter.model_preset="paper"',
     )
     args = p.parse_args(argv)
     try:

@@ -13,7 +13,7 @@ from sitl_shim.harness import demo
 from sitl_shim.harness.campaign import run_campaign
 from sitl_shim.harness.closed_loop import shim_vehicle
 from sitl_shim.harness.processes import EXAMPLE_CONFIG, Ports, daemon_args, shim_args
-from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS, PX4_LIKE_GAINS
+from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS
 from sitl_shim.sim import Simulation
 
 
@@ -22,15 +22,18 @@ def _sets(argv: list[str]) -> list[str]:
 
 
 def test_demo_pairings_fly_a_shim_pairing_against_a_daemon_preset():
-    # GIVEN the demo's pairings THEN each names a pairing the shim knows, px4 stays the default
-    # AND px4-v1.16 flies the shim's PX4 v1.16 against the daemon's shipped px4 preset
-    assert demo.PAIRINGS["px4-v1.16"] == ("px4-v1.16", "px4")
+    # GIVEN the demo's pairings THEN each names a pairing the shim knows and the daemon's
+    # preset of the same name: px4-v1.16 against px4-v1.16, paper against paper
+    assert demo.PAIRINGS == {"px4-v1.16": ("px4-v1.16", "px4-v1.16"), "paper": ("paper", "paper")}
     for shim_pairing, _preset in demo.PAIRINGS.values():
         assert shim_pairing in pairings.PAIRINGS
-    assert demo._parser().parse_args([]).pairing == "px4"
-    assert demo._parser().parse_args(["--pairing", "px4-v1.16"]).pairing == "px4-v1.16"
-    with pytest.raises(SystemExit):
-        demo._parser().parse_args(["--pairing", "px4-v9"])
+    # AND the default is the shim's default pairing
+    assert demo._parser().parse_args([]).pairing == pairings.DEFAULT_PAIRING == "px4-v1.16"
+    assert demo._parser().parse_args(["--pairing", "paper"]).pairing == "paper"
+    # AND the legacy px4 pairing is gone
+    for name in ("px4", "px4-v9"):
+        with pytest.raises(SystemExit):
+            demo._parser().parse_args(["--pairing", name])
 
 
 def test_the_shim_and_daemon_command_lines_change_only_what_they_say():
@@ -47,8 +50,8 @@ def test_the_shim_and_daemon_command_lines_change_only_what_they_say():
     assert keys == ["autopilot.url", "planner.endpoints", "zenoh.connect", "zenoh.listen"]
     assert str(ports.planner) in _sets(daemon)[1]
     # AND extra sets come after the ports
-    assert _sets(daemon_args(ports, EXAMPLE_CONFIG, ['filter.model_preset="px4"']))[-1] == (
-        'filter.model_preset="px4"'
+    assert _sets(daemon_args(ports, EXAMPLE_CONFIG, ['filter.model_preset="paper"']))[-1] == (
+        'filter.model_preset="paper"'
     )
 
 
@@ -59,14 +62,14 @@ def test_closed_loop_shim_gains_take_a_pairing_name():
     assert v116["position_control"] == "px4-v1.16"
     assert v116["estimator"] == PX4_SIH
     assert v116["airframe"] == pairings.SIH_AIRFRAME
-    # AND the old names keep their vehicles (the default px4 included)
-    px4 = shim_vehicle("px4")
-    assert (px4["gains"], px4["airframe"], px4["estimator"]) == (
-        PX4_LIKE_GAINS,
+    # AND paper keeps its vehicle: the paper's cascade on the default airframe, exact estimate
+    paper = shim_vehicle("paper")
+    assert (paper["gains"], paper["airframe"], paper["estimator"]) == (
+        PAPER_GAINS,
         DEFAULT_AIRFRAME,
         IDEAL,
     )
-    assert px4["position_control"] == "cascade"
+    assert paper["position_control"] == "cascade"
     assert shim_vehicle(PAPER_GAINS) == {"airframe": DEFAULT_AIRFRAME, "gains": PAPER_GAINS}
     # AND estimator_noise replaces the pairing's estimator; shim_airframe its airframe
     noisy = shim_vehicle("px4-v1.16", estimator_noise=(0.2, 0.3))
@@ -76,8 +79,9 @@ def test_closed_loop_shim_gains_take_a_pairing_name():
         DEFAULT_AIRFRAME
     )
     # AND an unknown name is refused, naming the known ones
-    with pytest.raises(ValueError, match="px4-v1.16"):
-        shim_vehicle("px4-v9")
+    for name in ("px4-v9", "px4"):  # px4: the legacy pairing, removed
+        with pytest.raises(ValueError, match="px4-v1.16"):
+            shim_vehicle(name)
     # AND the Simulation it builds flies PX4 v1.16's position control on the px4-sih estimate
     sim = Simulation(**v116, lidar=None, truth=False, mavlink=False)
     assert sim.px4_control is not None
@@ -85,11 +89,11 @@ def test_closed_loop_shim_gains_take_a_pairing_name():
 
 
 @pytest.mark.slow
-def test_campaign_runs_the_px4_v116_pairing_against_the_px4_preset():
+def test_campaign_runs_the_px4_v116_pairing_against_the_px4_v116_preset():
     # GIVEN a one-seed campaign of the px4-v1.16 pairing, a moment long, in the wall world
     out = run_campaign(seeds=(0,), presets=("px4-v1.16",), duration_s=0.5, world="wall")
-    # THEN its run is the px4 preset guarding the shim's px4-v1.16, reported under its name
+    # THEN its run is the px4-v1.16 preset guarding the shim's px4-v1.16, under its name
     (run,) = out["runs"]
-    assert (run["pairing"], run["preset"]) == ("px4-v1.16", "px4")
+    assert (run["pairing"], run["preset"]) == ("px4-v1.16", "px4-v1.16")
     assert list(out["summary"]) == ["px4-v1.16"]
     assert out["summary"]["px4-v1.16"]["runs"] == 1

@@ -224,7 +224,8 @@ def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_h
     d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (1.0, 0.0, 0.0)), 0.0)
     # THEN the push-out is sent as the held point moving at it (position + feed-forward), not
     # as a bare velocity that PX4's velocity bias could undo
-    assert d.reason is Reason.PERF_LIMITED and d.v_safe[0] < 0.0
+    assert d.reason is Reason.PERF_LIMITED
+    assert d.v_safe[0] < 0.0
     np.testing.assert_allclose(d.hold_position_m, x[0:3] + d.v_safe * period, atol=1e-12)
     # AND the next one moves on from there
     d2 = filt.step(VehicleState(period, x), cloud, Command(period, (1.0, 0.0, 0.0)), period)
@@ -232,12 +233,14 @@ def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_h
     # AND with the wall far, the planner's command passes unchanged and ends the hold
     far = wall_cloud(30.0)
     d3 = filt.step(VehicleState(2 * period, x), far, Command(2 * period, (1.0, 0.0, 0.0)), 0.04)
-    assert d3.reason is Reason.PASS and d3.hold_position_m is None
+    assert d3.reason is Reason.PASS
+    assert d3.hold_position_m is None
     # AND a limited command towards the wall ends a hold too (its plan carries the bias)
     filt.note_sent(np.zeros(4), hold_position_m=x[0:3])
     mid = wall_cloud(model.params.airframe.vehicle_radius_m + 1.0)
     d4 = filt.step(VehicleState(0.06, x), mid, Command(0.06, (3.0, 0.0, 0.0)), 0.06)
-    assert d4.reason is Reason.PERF_LIMITED and 0.0 < d4.v_safe[0] < 3.0
+    assert d4.reason is Reason.PERF_LIMITED
+    assert 0.0 < d4.v_safe[0] < 3.0
     assert d4.hold_position_m is None
 
 

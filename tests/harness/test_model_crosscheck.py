@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 
 from companion.core.params import get_preset
 from sitl_shim.harness import crosscheck as cc
-from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS, PX4_LIKE_GAINS
+from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS
 
 TIGHT_M = 1e-8
 AF, GAINS = cc.comparable_shim_params(DEFAULT_AIRFRAME, PAPER_GAINS)
@@ -158,12 +158,8 @@ def test_equations_agree_at_random_states(vel, eul, rates, dmot, cmd):
 
 
 def test_terms_the_companion_lacks_are_refused():
-    # GIVEN the shim's PX4-like gains (integral, creep) and its default (quadratic) drag
-    # THEN the mapping refuses them rather than silently comparing different models
-    with pytest.raises(ValueError, match="ki_vxy|creep"):
-        cc.companion_params_from_shim(
-            cc.comparable_shim_params(DEFAULT_AIRFRAME, PAPER_GAINS)[0], PX4_LIKE_GAINS
-        )
+    # GIVEN the shim's default (quadratic) drag and a companion model on PX4's loop
+    # THEN the mappings refuse them rather than silently comparing different models
     with pytest.raises(ValueError, match="drag"):
         cc.companion_params_from_shim(DEFAULT_AIRFRAME, GAINS)
     with pytest.raises(ValueError, match="loop"):

@@ -38,9 +38,9 @@ bench: $(STAMP)
 	$(PIN) $(VENV)/bin/backstop bench filter --json | tee bench/out/filter.json
 	$(PIN) $(VENV)/bin/sitl-shim bench --json | tee bench/out/shim.json
 	$(PY) -m sitl_shim.harness.bench_latency --json --seconds 60 --rates 50,250 | tee bench/out/latency.json
-	# the same with the daemon's default model preset (px4: T = 20 s, a ~1.4 ms filter step)
+	# the same with the daemon's default model preset (px4-v1.16: T = 6 s)
 	$(PY) -m sitl_shim.harness.bench_latency --json --seconds 60 --rates 50,250 \
-		--daemon-set filter.model_preset=px4 | tee bench/out/latency_px4.json
+		--daemon-set 'filter.model_preset="px4-v1.16"' | tee bench/out/latency_default.json
 	# a million fuzzed MAVLink frames at each endpoint of a running daemon, then a flight
 	$(PY) -m sitl_shim.harness.fuzz_mavlink --json --frames 1000000 | tee bench/out/fuzz.json
 

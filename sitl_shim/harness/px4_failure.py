@@ -1,4 +1,4 @@
-"""Today's Backstop against the shim's ``px4-v1.16`` pairing: issue 7's failure, measured.
+"""Backstop against the shim's ``px4-v1.16`` pairing, flown as on a real PX4 and measured.
 
     python -m sitl_shim.harness.px4_failure [--seeds 0-9] [--walls square,45] [--json]
                                             [--out DIR] [--stop-at-first]
@@ -6,9 +6,10 @@
 On a real PX4 v1.16 (SIH), ``backstop run --config deploy/backstop.toml`` unchanged and a stock
 MAVSDK planner commanding 5 m/s at a wall let the vehicle hit it (issue 7, "Why"): Backstop
 committed to zero velocity about 10 m out, and PX4's velocity integral (carrying SIH's drag)
-and its biased velocity estimate crept the vehicle on into the wall. This measures the same
+and its biased velocity estimate crept the vehicle on into the wall. This flies the same
 flight against the shim's PX4 v1.16 position control and px4-sih estimator, for each wall and
-seed, with real processes over loopback exactly as a user runs them:
+seed, with real processes over loopback exactly as a user runs them (issue 8's figures:
+README, "Against PX4 v1.16"):
 
 - ``sitl-shim --world wall --pairing px4-v1.16 --seed S --summary FILE`` (the 45° wall adds
   ``--start 0,-18,0``: its course meets the wall 8 m west of the centre, and the vehicle,

@@ -81,6 +81,8 @@ __all__ = ["Runtime", "run_main"]
 log = logging.getLogger("backstop")
 
 AUTOPILOT = "autopilot"
+# PX4's custom_mode main mode (bits 16-23) for OFFBOARD (px4_custom_mode.h: 6).
+PX4_MAIN_MODE_OFFBOARD = 6
 STATE_MESSAGES = {
     "ODOMETRY": mavlink.MAVLINK_MSG_ID_ODOMETRY,
     "ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
@@ -499,6 +501,10 @@ class Runtime:
         if not self.links[dest].send(data):
             self.counters["send_errors"] += 1
 
+    def _autopilot_in_offboard(self) -> bool:
+        """PX4's main mode (custom_mode bits 16-23) is OFFBOARD (6), by its last heartbeat."""
+        return (self._autopilot_mode >> 16) & 0xFF == PX4_MAIN_MODE_OFFBOARD
+
     def _to_planners(self, msg) -> None:
         for name in self.links:
             if name != AUTOPILOT:
@@ -522,6 +528,12 @@ class Runtime:
         command = self.commands.command(now, pos_ned)
         snap = self._snapshot
         cloud_id, cloud = (None, None) if snap is None else snap
+        if not self._autopilot_in_offboard():
+            # PX4 flies its own mode (take-off, hold, land): nothing Backstop sent is in
+            # force, so no in-flight command and no hold under way carry over (a hold of
+            # where the vehicle was during its take-off would pull it back down once offboard
+            # starts; measured through processes).
+            self.filter.reset()
         t0 = time.perf_counter()
         decision = self.filter.step(vstate if vnow is not None else None, cloud, command, now)
         step_s = time.perf_counter() - t0

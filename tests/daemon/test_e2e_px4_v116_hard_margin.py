@@ -68,3 +68,7 @@ def test_backstop_keeps_the_hard_margin_against_px4_v116_at_both_walls_for_every
             run = _flown(wall, seed, tmp_path)
             # THEN the vehicle stayed outside the hard margin, by the shim's ground truth
             _assert_outside_hard_margin(run)
+            # AND it did fly at the wall (face 10 m north): a guard that keeps the vehicle
+            # from moving is not safe but broken; 6 m leaves 3.75 m of clearance, more than
+            # the 5 m/s hold's 2.9 m excursion plus the soft margin
+            assert run["offboard_max_north_m"] > 6.0, format_row(run)

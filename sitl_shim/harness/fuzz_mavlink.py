@@ -30,8 +30,9 @@ setpoints reach the filter with a real cloud, and PX4's hold ignores whatever Ba
    datagrams the kernel dropped at the daemon's sockets (``socket_drops``, /proc/net/udp).
 3. **Checks.** The relay parses every frame Backstop sends towards PX4 whose message id is a
    setpoint kind (:func:`setpoint_violation`): each must be Backstop's own
-   SET_POSITION_TARGET_LOCAL_NED (system 1, component 191), velocity type mask 0x05C7 in
-   LOCAL_NED and finite (else a guard violation: unfiltered or non-finite), and is also
+   SET_POSITION_TARGET_LOCAL_NED (system 1, component 191), velocity type mask 0x05C7 or a
+   hold (0x05F8, 0x05C0) in LOCAL_NED and finite (else a guard violation: unfiltered or
+   non-finite), and is also
    checked against ``filter.max_speed_mps`` and ``filter.max_yaw_rate_radps`` (reported per
    phase of the run: take-off, fuzz, landing, flight). Crashes: the daemon exiting, or a
    Python traceback in its log while it ran. The report carries the daemon's counters.
@@ -94,6 +95,8 @@ AUTOPILOT_ID = (1, 1)
 PLANNER_ID = (245, 190)  # MAVSDK's default as a ground station
 MARKER_ID = (200, 200)  # the pacing markers' sender: no one else's id
 VELOCITY_MASK = 0x05C7
+#: Backstop's hold of a point (position only) and its moving hold (position + velocity)
+HOLD_MASKS = frozenset({0x05F8, 0x05C0})
 MAV_FRAME_LOCAL_NED = 1
 #: the limits the checks apply, set on the daemon too (filter.max_speed_mps / _yaw_rate_)
 MAX_SPEED_MPS = 5.0
@@ -437,18 +440,24 @@ class FrameFuzzer:
 def setpoint_violation(msg, max_speed_mps: float, max_yaw_rate_radps: float) -> str | None:
     """Why a setpoint-kind message sent towards PX4 breaks the guard; None if it does not.
 
-    Only Backstop's own velocity setpoints may reach PX4: SET_POSITION_TARGET_LOCAL_NED from
-    Backstop's id, type mask 0x05C7 in LOCAL_NED, finite, within the speed and yaw-rate
-    limits (1e-4 of float32 rounding). Any other setpoint kind is unfiltered.
+    Only Backstop's own setpoints may reach PX4: SET_POSITION_TARGET_LOCAL_NED from
+    Backstop's id in LOCAL_NED, finite, within the speed and yaw-rate limits (1e-4 of float32
+    rounding), either a velocity (type mask 0x05C7) or its backup's hold of a point, alone
+    (0x05F8) or moving at a feed-forward velocity (0x05C0). Any other setpoint kind is
+    unfiltered.
     """
     if msg.get_type() != "SET_POSITION_TARGET_LOCAL_NED":
         return "unfiltered_kind"
     if (msg.get_srcSystem(), msg.get_srcComponent()) != BACKSTOP_ID:
         return "not_backstop"
     values = (msg.vx, msg.vy, msg.vz, msg.yaw_rate)
+    if msg.type_mask in HOLD_MASKS:
+        values += (msg.x, msg.y, msg.z)
     if not all(math.isfinite(v) for v in values):
         return "non_finite"
-    if msg.type_mask != VELOCITY_MASK or msg.coordinate_frame != MAV_FRAME_LOCAL_NED:
+    if msg.coordinate_frame != MAV_FRAME_LOCAL_NED or not (
+        msg.type_mask == VELOCITY_MASK or msg.type_mask in HOLD_MASKS
+    ):
         return "not_velocity"
     if math.sqrt(msg.vx**2 + msg.vy**2 + msg.vz**2) > max_speed_mps + 1e-4:
         return "too_fast"

@@ -66,10 +66,12 @@ def test_categories_are_what_they_say_and_commands_never_reach_the_vehicle():
     assert _fuzzer(7).datagram(3) == (data, kinds)
 
 
-def _backstop_setpoint(vx: float, vz: float = 0.0, mask: int = fz.VELOCITY_MASK, src=None):
+def _backstop_setpoint(
+    vx: float, vz: float = 0.0, mask: int = fz.VELOCITY_MASK, src=None, x: float = 0.0
+):
     mav = mavlink.MAVLink(None, *(src or fz.BACKSTOP_ID))
     msg = mavlink.MAVLink_set_position_target_local_ned_message(
-        0, 1, 1, 1, mask, 0, 0, 0, vx, 0, vz, 0, 0, 0, 0, 0.5
+        0, 1, 1, 1, mask, x, 0, 0, vx, 0, vz, 0, 0, 0, 0, 0.5
     )
     return _parse(bytes(msg.pack(mav)))
 
@@ -84,6 +86,12 @@ def test_setpoint_violation_names_what_is_wrong():
     assert check(_backstop_setpoint(4.0, 3.1)) == "too_fast"
     assert check(_backstop_setpoint(math.nan)) == "non_finite"
     assert check(_backstop_setpoint(1.0, mask=0x0DF8)) == "not_velocity"
+    # AND its backup's holds (a point, or a point moving at a feed-forward) are its own too,
+    # judged the same way
+    assert check(_backstop_setpoint(0.0, mask=0x05F8, x=3.0)) is None
+    assert check(_backstop_setpoint(-0.2, mask=0x05C0, x=3.0)) is None
+    assert check(_backstop_setpoint(0.0, mask=0x05F8, x=math.inf)) == "non_finite"
+    assert check(_backstop_setpoint(6.0, mask=0x05C0, x=3.0)) == "too_fast"
     assert check(_backstop_setpoint(1.0, src=fz.PLANNER_ID)) == "not_backstop"
     attitude = mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 0, [1, 0, 0, 0], 0, 0, 0, 0.5)
     assert check(attitude) == "unfiltered_kind"

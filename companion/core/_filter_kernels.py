@@ -67,6 +67,10 @@ decay time constant after T; with coast_s >= that constant, the plan one command
 argument needs (the px4 preset creeps for seconds).
 h_b = (stop_speed - |v_T|) * stop_barrier_time: positive iff the end state is slower than
 ``stop_speed``; scaled to metres so that, at rest, it does not cap h_T^Ω below the λ scale.
+The barrier also finds the first sample below 0 (the plan enters the hard margin) and the
+first below -hard margin (the body reaches an obstacle), exactly: until each is found, a
+sample is skipped only if a bound proves it above that level too. The least-unsafe ranking
+of a step where no plan passes uses them (``_less_unsafe``; safety_filter, step 4).
 """
 
 from __future__ import annotations
@@ -119,9 +123,11 @@ OUT_DIM = 27
 C_CANDIDATE = 0
 C_V_B = 1
 C_ZERO = 2
-# When no plan passes, a non-zero plan is sent only if its h beats zero's by more than this
-# (m): above the integration noise; one period of v_b's push gains millimetres to centimetres.
+# When no plan passes (_less_unsafe): minima of h within this (m) tie, above the integration
+# noise (one period of v_b's push gains millimetres to centimetres); so do approach speeds
+# within LEAST_UNSAFE_TOL_MPS (m/s), above rounding; a complete tie keeps zero, then v_b.
 LEAST_UNSAFE_TOL_M = 1e-3
+LEAST_UNSAFE_TOL_MPS = 1e-3
 # Recovery rule (h(x0) < 0): a plan passes if no sample's tightened h is below that of sample
 # 0 by more than this (m) and it stops (h_b >= 0). It absorbs the tightening's growth while a
 # push-out accelerates from rest (the speed of the next sample enters it before the distance
@@ -569,30 +575,43 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
 
 @njit(cache=True)
 def trajectory_barrier(
-    traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tube, k_vel,
-    tail_box_m, upper_m, ck, box,
+    traj, n, dt_s, tree, clear_radius_m, contact_h_m, stop_speed_mps, hb_time_s, coast_s, tube,
+    k_vel, tail_box_m, upper_m, ck, box,
 ):  # fmt: skip
-    """h_T^Ω of traj[0..n] (eq. 9, tightened): returns (h_T, h_min, h_b, k_min, queries).
+    """h_T^Ω of traj[0..n] (eq. 9, tightened): returns (h_T, h_min, h_b, k_min, queries,
+    k_enter, k_contact).
 
     h_min is the tightened minimum of h over the samples (upper_m - clear_radius_m if no
-    point is within upper_m); h_b is the end-set term. A non-finite sample gives -inf.
-    ck (>= n + 1,) and box (6,) are scratch.
+    point is within upper_m); h_b is the end-set term. k_enter is the first sample whose
+    tightened h is below 0 (the plan enters the hard margin there), k_contact the first below
+    contact_h_m (<= 0; -hard margin: the body itself reaches an obstacle); n + 1: never. A
+    non-finite sample gives -inf and k_enter = k_contact = -1. ck (>= n + 1,) and box (6,)
+    are scratch.
 
     Exact except for the stationary tail: the last samples that all fit in a box of diagonal
     <= tail_box_m are bounded together by one box query, so h_min is never above the exact
-    value and at most tail_box_m below it (tail_box_m = 0: exact). Then sample 0 is queried,
-    then chunks of _CHUNK samples: a chunk whose bounding box is already too far to lower the
-    running minimum is skipped whole; otherwise its samples are queried one by one, each
-    skipped if a triangle-inequality bound from the last queried sample proves it cannot
-    lower the minimum, and each query is bounded by the running minimum (upper_m).
+    value and at most tail_box_m below it, and an entry (contact) in the tail is never found
+    later than it is (exact for tail_box_m = 0). Then sample 0 is queried, then chunks of
+    _CHUNK samples, in order: a chunk whose bounding box is already too far to matter is
+    skipped whole; otherwise its samples are queried one by one, each skipped if a
+    triangle-inequality bound from the last queried sample proves it does not matter, and each
+    query is bounded (upper_m). A sample matters if it could lower the running minimum or, up
+    to the first entry, be below 0, and then, up to the first contact, below contact_h_m: the
+    threshold is max(running minimum, that level), so both indices are exact too. Pruning is
+    the plain running minimum's once both are found, and for a plan whose running minimum
+    stays >= 0 (every passing plan).
     """
     for k in range(n + 1):
         for i in range(6):
             if not math.isfinite(traj[k, i]):
-                return -math.inf, -math.inf, -math.inf, k, 0
+                return -math.inf, -math.inf, -math.inf, k, 0, -1, -1
     _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck)
     best = math.inf  # running minimum of the (lower bounds of) h_k
     k_min = -1
+    # Not (yet) found: every sample so far is at or above the level.
+    k_enter = n + 1
+    k_contact = n + 1
+    level = 0.0  # the level still sought: 0 (entry), then contact_h_m, then none
     queries = 0
 
     # 1. The stationary tail, as one box.
@@ -618,6 +637,7 @@ def trajectory_barrier(
         k -= 1
     d, i = ik.nearest_to_box(tree, box[0:3], box[3:6], upper_m)
     queries += 1
+    d_tail = d if i >= 0 else math.inf  # a lower bound of every tail sample's distance
     if i >= 0:
         best = d - c_tail
         k_min = k_tail
@@ -628,13 +648,21 @@ def trajectory_barrier(
     az = traj[0, 2]
     a_d = -math.inf
     if k_tail > 0:
-        bound = min(best + ck[0], upper_m)
+        bound = min(max(best, level) + ck[0], upper_m)
         d, i = ik.nearest_to_point(tree, ax, ay, az, bound)
         queries += 1
         a_d = d
-        if i >= 0 and d - ck[0] < best:
-            best = d - ck[0]
-            k_min = 0
+        if i >= 0:
+            h = d - ck[0]
+            if h < 0.0:
+                k_enter = 0
+                level = contact_h_m
+                if h < contact_h_m:
+                    k_contact = 0
+                    level = -math.inf
+            if h < best:
+                best = h
+                k_min = 0
 
     # 3. The rest, chunk by chunk.
     start = 1
@@ -651,15 +679,15 @@ def trajectory_barrier(
                 box[3 + c] = max(box[3 + c], traj[k, c])
         box_d = -math.inf
         if best < math.inf:
-            bound = min(best + c_max, upper_m)
+            bound = min(max(best, level) + c_max, upper_m)
             d, i = ik.nearest_to_box(tree, box[0:3], box[3:6], bound)
             queries += 1
             if i < 0:
                 start = end
-                continue  # every sample of the chunk is at least best + c_max away
+                continue  # every sample of the chunk is at least max(best, level) + c_max away
             box_d = d
         for k in range(start, end):
-            bound = min(best + ck[k], upper_m)
+            bound = min(max(best, level) + ck[k], upper_m)
             if box_d >= bound:
                 continue
             x = traj[k, 0]
@@ -674,14 +702,32 @@ def trajectory_barrier(
             ay = y
             az = z
             a_d = d  # exact, or == bound (a lower bound) when nothing is closer
-            if i >= 0 and d - ck[k] < best:
-                best = d - ck[k]
-                k_min = k
+            if i >= 0:
+                h = d - ck[k]
+                if k_enter > n and h < 0.0:
+                    k_enter = k
+                    level = contact_h_m
+                if k_contact > n and h < contact_h_m:
+                    k_contact = k
+                    level = -math.inf
+                if h < best:
+                    best = h
+                    k_min = k
         start = end
+    # 4. An entry (contact) in the tail: the first tail sample whose bound (the box's
+    # distance less its own tightening) is below the level (exact for a one-point tail).
+    for k in range(k_tail, n + 1):
+        if k_contact <= n:
+            break
+        h = d_tail - ck[k]
+        if k_enter > n and h < 0.0:
+            k_enter = k
+        if h < contact_h_m:
+            k_contact = k
     if best == math.inf:
         best = upper_m - clear_radius_m
     h_b = (stop_speed_mps - _speed(traj, n)) * hb_time_s
-    return min(best, h_b), best, h_b, k_min, queries
+    return min(best, h_b), best, h_b, k_min, queries, k_enter, k_contact
 
 
 @njit(cache=True)
@@ -699,6 +745,7 @@ def plan_barrier(
     traj,
     tree,
     clear_radius_m,
+    contact_h_m,
     stop_speed_mps,
     hb_time_s,
     coast_s,
@@ -717,8 +764,8 @@ def plan_barrier(
         if anchor[3] > 0.5 and steps_b == 0:
             k_vel = 0
     return trajectory_barrier(
-        traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tube, k_vel,
-        tail_box_m, upper_m, ck, box,
+        traj, n, dt_s, tree, clear_radius_m, contact_h_m, stop_speed_mps, hb_time_s, coast_s, tube,
+        k_vel, tail_box_m, upper_m, ck, box,
     )  # fmt: skip
 
 
@@ -782,6 +829,7 @@ def filter_core(
     py = x0[1]
     pz = x0[2]
     clear_radius = radius_m + hard_m
+    contact_h = -hard_m  # h below this: the body itself reaches an obstacle
     d_now, i_now = ik.nearest_to_point(tree, px, py, pz, upper_m)
     out[O_D_NOW] = d_now
     out[O_I_NOW] = i_now
@@ -790,9 +838,9 @@ def filter_core(
     # h_T^Ω(x) of the backup (eq. 9); the plan does not depend on the performance filter.
     for i in range(4):
         cmd[i] = 0.0
-    h_t, h_min, h_b, _, q0 = plan_barrier(
-        x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup, anchor, tube, traj,
-        tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck, box,
+    h_t, h_min, h_b, _, q0, _, _ = plan_barrier(
+        x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup, anchor, tube, traj, tree,
+        clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck, box,
     )  # fmt: skip
     out[O_H_T] = h_t
     out[O_H_B] = h_b
@@ -845,146 +893,190 @@ def filter_core(
     cmd[3] = lam * yaw_des
 
     # Discrete-time commit (DESIGN §3.5): hold the candidate for one period, then back up.
-    # Order: the blend, v_b, zero. If none passes, the least unsafe (see below).
+    # Order: the blend, v_b, zero, then v_perf itself (the escape: zero failing means
+    # h_T^Ω < 0, so λ = 0 and the blend is v_b; v_perf is the planner's own command through
+    # the performance filter, and one that moves away must not be blocked). If none passes,
+    # the least unsafe (see below).
     queries = q0
-    least_unsafe = 0.0
-    commit = C_CANDIDATE
     h_now = out[O_H_NOW]
     recovering = i_now >= 0 and h_now < 0.0
     out[O_RECOVERING] = 1.0 if recovering else 0.0
-    if recovering:
-        # Already inside the hard margin: every plan's h_T^Ω <= h(x0) < 0, so the check above
-        # would reject all of them. Judge plans by "no worse than now, and stops" instead, in
-        # the order v_perf (inside the soft margin it pushes out; an away command passes
-        # unchanged), v_b, zero; if none passes, the least-unsafe fallback below. "No worse":
-        # no sample's bound is below sample 0's (d(x0) - ck[0]: the sampling interval around
-        # now, which no command can change) by more than RECOVER_TOL_M.
-        for i in range(3):
-            cmd[i] = v_perf[i]
-        cmd[3] = 0.0
-        h_r, hm_r, hb_r, _, q = plan_barrier(
-            x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-            tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck,
-            box,
-        )  # fmt: skip
-        queries += q
-        if hm_r >= d_now - ck[0] - RECOVER_TOL_M and hb_r >= 0.0:
-            commit = C_CANDIDATE
-            h_c = h_r
-        else:
-            commit = -1
-            vb_is_zero = v_b[0] == 0.0 and v_b[1] == 0.0 and v_b[2] == 0.0
-            same = v_b[0] == v_perf[0] and v_b[1] == v_perf[1] and v_b[2] == v_perf[2]
-            if not vb_is_zero and not same:
-                for i in range(3):
-                    cmd[i] = v_b[i]
-                cmd[3] = 0.0
-                h_r, hm_r, hb_r, _, q = plan_barrier(
-                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
-                    upper_m, ck, box,
-                )  # fmt: skip
-                queries += q
-                if hm_r >= d_now - ck[0] - RECOVER_TOL_M and hb_r >= 0.0:
-                    commit = C_V_B
-                    h_c = h_r
-            if commit < 0 and h_min >= d_now - ck0_zero - RECOVER_TOL_M and h_b >= 0.0:
-                commit = C_ZERO
-                h_c = h_t
-            if commit == C_ZERO:
-                for i in range(4):
-                    cmd[i] = 0.0
-            elif commit < 0:
-                # Fall through to the least-unsafe ranking (h_T^Ω) with v_perf as candidate.
-                for i in range(3):
-                    cmd[i] = v_perf[i]
-                cmd[3] = 0.0
-        if commit >= 0:
-            out[O_V_SAFE] = cmd[0]
-            out[O_V_SAFE + 1] = cmd[1]
-            out[O_V_SAFE + 2] = cmd[2]
-            out[O_YAW_SAFE] = cmd[3]
-            out[O_H_COMMIT] = h_c
-            out[O_COMMIT] = commit
-            out[O_LEAST_UNSAFE] = 0.0
-            out[O_QUERIES] = queries
-            return
+    vb_is_zero = v_b[0] == 0.0 and v_b[1] == 0.0 and v_b[2] == 0.0
+    vp_is_zero = v_perf[0] == 0.0 and v_perf[1] == 0.0 and v_perf[2] == 0.0
+    vp_is_vb = v_perf[0] == v_b[0] and v_perf[1] == v_b[1] and v_perf[2] == v_b[2]
     c0 = cmd[0]
     c1 = cmd[1]
     c2 = cmd[2]
     c3 = cmd[3]
-    h_c, _, _, _, q = plan_barrier(
-        x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-        tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck, box,
-    )  # fmt: skip
-    queries += q
-    if not (h_c >= 0.0):
-        h_cand = h_c if h_c == h_c else -math.inf  # NaN (non-finite plan) ranks last
-        commit = -1
-        h_vb = -math.inf
-        vb_is_zero = v_b[0] == 0.0 and v_b[1] == 0.0 and v_b[2] == 0.0
-        if not vb_is_zero:
+    # The plans judged, for the ranking: v_perf's and v_b's h_T^Ω, h_min, entry and contact.
+    have_p = False
+    h_p = -math.inf
+    hm_p = -math.inf
+    k_p = -1
+    kc_p = -1
+    have_v = False
+    h_v = -math.inf
+    hm_v = -math.inf
+    k_v = -1
+    kc_v = -1
+    commit = -1
+    cand_is_perf = False  # the candidate sent is v_perf (yaw rate 0), not the blend
+    h_c = -math.inf
+    if recovering:
+        # Already inside the hard margin: every plan's h_T^Ω <= h(x0) < 0, so the check above
+        # would reject all of them. Judge plans by "no worse than now, and stops" instead, in
+        # the order v_perf (inside the soft margin it pushes out; an away command passes
+        # unchanged), v_b, zero; if none passes, the least-unsafe ranking below. "No worse":
+        # no sample's bound is below sample 0's (d(x0) - ck[0]: the sampling interval around
+        # now, which no command can change) by more than RECOVER_TOL_M.
+        cand_is_perf = True
+        for i in range(3):
+            cmd[i] = v_perf[i]
+        cmd[3] = 0.0
+        h_p, hm_p, hb_p, _, q, k_p, kc_p = plan_barrier(
+            x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
+            tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
+            upper_m, ck, box,
+        )  # fmt: skip
+        queries += q
+        have_p = True
+        if hm_p >= d_now - ck[0] - RECOVER_TOL_M and hb_p >= 0.0:
+            commit = C_CANDIDATE
+            h_c = h_p
+        elif not vb_is_zero and not vp_is_vb:
             for i in range(3):
                 cmd[i] = v_b[i]
             cmd[3] = 0.0
-            h_v2, _, _, _, q = plan_barrier(
-                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-                tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m,
-                ck, box,
+            h_v, hm_v, hb_v, _, q, k_v, kc_v = plan_barrier(
+                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
+                traj, tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s,
+                tail_box_m, upper_m, ck, box,
             )  # fmt: skip
             queries += q
-            if h_v2 == h_v2:
-                h_vb = h_v2
-            if h_vb >= 0.0:
+            have_v = True
+            if hm_v >= d_now - ck[0] - RECOVER_TOL_M and hb_v >= 0.0:
                 commit = C_V_B
-                h_c = h_vb
+                h_c = h_v
+        if commit < 0 and h_min >= d_now - ck0_zero - RECOVER_TOL_M and h_b >= 0.0:
+            commit = C_ZERO
+            h_c = h_t
+    else:
+        h_k, hm_k, _, _, q, k_k, kc_k = plan_barrier(
+            x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
+            tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
+            upper_m, ck, box,
+        )  # fmt: skip
+        queries += q
+        if h_k >= 0.0:
+            commit = C_CANDIDATE
+            h_c = h_k
+        if commit < 0 and not vb_is_zero:
+            if c0 == v_b[0] and c1 == v_b[1] and c2 == v_b[2] and c3 == 0.0:
+                # λ = 0: the blend is v_b, whose plan was just judged
+                h_v = h_k
+                hm_v = hm_k
+                k_v = k_k
+                kc_v = kc_k
+            else:
+                for i in range(3):
+                    cmd[i] = v_b[i]
+                cmd[3] = 0.0
+                h_v, hm_v, _, _, q, k_v, kc_v = plan_barrier(
+                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
+                    traj, tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s,
+                    tail_box_m, upper_m, ck, box,
+                )  # fmt: skip
+                queries += q
+            have_v = True
+            if h_v >= 0.0:
+                commit = C_V_B
+                h_c = h_v
         # Zero: its plan is the backup from x0 (prev_cmd still in flight), h_T^Ω.
         if commit < 0 and h_t >= 0.0:
             commit = C_ZERO
             h_c = h_t
-        if commit < 0:
-            # Nothing passes: send the least unsafe. Zero is ranked by its plan of the same
-            # length as the others (zero held for one period, then the backup), so that its
-            # h_b is not judged one period earlier; a zero blend is that same plan.
-            least_unsafe = 1.0
-            if c0 == 0.0 and c1 == 0.0 and c2 == 0.0 and c3 == 0.0:
-                h_zero = h_cand
-            else:
-                for i in range(4):
-                    cmd[i] = 0.0
-                h_z, _, _, _, q = plan_barrier(
-                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
-                    upper_m, ck, box,
-                )  # fmt: skip
-                queries += q
-                h_zero = h_z if h_z == h_z else -math.inf
-            # h saturates near -(radius + hard margin) for every plan through an obstacle,
-            # where its ranking means nothing: a plan beats zero only by more than
-            # LEAST_UNSAFE_TOL_M and only if it keeps the body off every obstacle
-            # (h > -hard margin). Ties go to zero, then v_b.
-            commit = C_ZERO
-            h_c = h_zero
-            floor = max(h_zero + LEAST_UNSAFE_TOL_M, -hard_m)
-            if h_vb > floor:
-                commit = C_V_B
-                h_c = h_vb
-            if h_cand > floor and h_cand > h_c:
-                commit = C_CANDIDATE
-                h_c = h_cand
-        # Load the chosen command.
-        if commit == C_ZERO:
-            for i in range(4):
-                cmd[i] = 0.0
-        elif commit == C_V_B:
+        if commit < 0 and not vp_is_zero and not vp_is_vb:
+            # The escape: v_perf itself (yaw rate 0, as λ = 0 gives), sent if its plan passes.
             for i in range(3):
-                cmd[i] = v_b[i]
+                cmd[i] = v_perf[i]
             cmd[3] = 0.0
-        else:
-            cmd[0] = c0
-            cmd[1] = c1
-            cmd[2] = c2
-            cmd[3] = c3
+            h_p, hm_p, _, _, q, k_p, kc_p = plan_barrier(
+                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
+                traj, tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s,
+                tail_box_m, upper_m, ck, box,
+            )  # fmt: skip
+            queries += q
+            have_p = True
+            if h_p >= 0.0:
+                commit = C_CANDIDATE
+                cand_is_perf = True
+                h_c = h_p
+    least_unsafe = 0.0
+    if commit < 0:
+        # Nothing passes: send the least unsafe of v_perf, v_b and zero by _less_unsafe (the
+        # plan entering the hard margin last; then reaching contact last; then the highest
+        # minimum of h; then the slowest approach to the nearest point), not by h_T^Ω, which
+        # saturates near -(radius + hard margin) for every plan through an obstacle (and whose
+        # h_b can dominate it). Zero is judged by what it sends (the backup from x0, prev_cmd
+        # still in flight) over the others' horizon, so entries and minima cover equal times.
+        least_unsafe = 1.0
+        for i in range(4):
+            cmd[i] = 0.0
+        h_z, hm_z, _, _, q, k_z, kc_z = plan_barrier(
+            x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup + per_steps, anchor, tube,
+            traj, tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s,
+            tail_box_m, upper_m, ck, box,
+        )  # fmt: skip
+        queries += q
+        never = lat_steps + per_steps + n_backup + 1  # every ranked plan has this many samples
+        # A command's approach: its component towards the nearest point (zero's is 0, one
+        # moving away from the obstacle is negative).
+        ux = 0.0
+        uy = 0.0
+        uz = 0.0
+        if i_now >= 0 and d_now > 1e-12:
+            pts = tree[0]
+            ux = (pts[i_now, 0] - px) / d_now
+            uy = (pts[i_now, 1] - py) / d_now
+            uz = (pts[i_now, 2] - pz) / d_now
+        commit = C_ZERO
+        h_c = h_z
+        k_best = k_z
+        kc_best = kc_z
+        hm_best = hm_z
+        ap_best = 0.0
+        if have_v:
+            ap = v_b[0] * ux + v_b[1] * uy + v_b[2] * uz
+            if _less_unsafe(k_v, kc_v, hm_v, ap, k_best, kc_best, hm_best, ap_best, never):
+                commit = C_V_B
+                h_c = h_v
+                k_best = k_v
+                kc_best = kc_v
+                hm_best = hm_v
+                ap_best = ap
+        if have_p:
+            ap = v_perf[0] * ux + v_perf[1] * uy + v_perf[2] * uz
+            if _less_unsafe(k_p, kc_p, hm_p, ap, k_best, kc_best, hm_best, ap_best, never):
+                commit = C_CANDIDATE
+                cand_is_perf = True
+                h_c = h_p
+    # Load the chosen command.
+    if commit == C_ZERO:
+        for i in range(4):
+            cmd[i] = 0.0
+    elif commit == C_V_B:
+        for i in range(3):
+            cmd[i] = v_b[i]
+        cmd[3] = 0.0
+    elif cand_is_perf:
+        for i in range(3):
+            cmd[i] = v_perf[i]
+        cmd[3] = 0.0
+    else:
+        cmd[0] = c0
+        cmd[1] = c1
+        cmd[2] = c2
+        cmd[3] = c3
     out[O_V_SAFE] = cmd[0]
     out[O_V_SAFE + 1] = cmd[1]
     out[O_V_SAFE + 2] = cmd[2]
@@ -993,6 +1085,24 @@ def filter_core(
     out[O_COMMIT] = commit
     out[O_LEAST_UNSAFE] = least_unsafe
     out[O_QUERIES] = queries
+
+
+@njit(cache=True)
+def _less_unsafe(k_a, kc_a, hm_a, ap_a, k_b, kc_b, hm_b, ap_b, never):
+    """Plan a ranks above plan b when no plan passes (k: entry sample, kc: contact sample,
+    ``never`` = n + 1 if none; -1: a non-finite plan, last). First-passage times first, as
+    they do not saturate: a enters the hard margin at a later sample, else its body reaches an
+    obstacle at a later sample; then, if neither reaches one, a's tightened minimum h is
+    higher by more than LEAST_UNSAFE_TOL_M (the minimum of a plan through an obstacle
+    saturates near -(radius + hard margin): it ranks nothing); else a's command approaches the
+    nearest point slower by more than LEAST_UNSAFE_TOL_MPS (ap, m/s)."""
+    if k_a != k_b:
+        return k_a > k_b
+    if kc_a != kc_b:
+        return kc_a > kc_b
+    if kc_a == never and abs(hm_a - hm_b) > LEAST_UNSAFE_TOL_M:
+        return hm_a > hm_b
+    return ap_a < ap_b - LEAST_UNSAFE_TOL_MPS
 
 
 @njit(cache=True)

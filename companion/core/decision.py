@@ -21,7 +21,8 @@ class Reason(enum.Enum):
     PASS = "pass"  # v_safe == v_des
     PERF_LIMITED = "perf_limited"  # performance filter removed approach speed / pushed out
     BLENDED = "blended"  # λ < 1: blended towards v_b (eq. 22)
-    # h_T^Ω <= 0: λ = 0, v_safe = v_b (with Decision.recovering: v_perf, see safety_filter)
+    # h_T^Ω <= 0: λ = 0, v_safe = v_b (v_perf when recovering, or when only its plan passed:
+    # the escape; see safety_filter)
     BACKUP_BARRIER = "backup_barrier"
     # Holding v_safe for one period failed: sent v_b (or, with Decision.least_unsafe, the
     # non-zero plan that was least unsafe).
@@ -205,13 +206,21 @@ class Decision:
         nearest_distance_m: distance from the body centre to it (inf if none).
         reason: the most severe :class:`Reason`.
         commit: which command passed the discrete-time commit check: "candidate", "v_b",
-            "zero", or "none" (fail-safe, filter not run). With least_unsafe, the one sent.
-        least_unsafe: no plan passed the commit check; commit names the one sent, the one
-            whose plan had the largest h_T^Ω (h_commit_m; ties -> "zero", then "v_b"; a
-            non-zero plan only if it keeps the body off every obstacle, see safety_filter).
+            "zero", or "none" (fail-safe, filter not run). "candidate" is the blend, or
+            v_perf itself (yaw rate 0) when recovering or in the escape (blend, v_b and zero
+            failed, v_perf's plan passed). With least_unsafe, the one sent.
+        least_unsafe: no plan passed the commit check (nor, when recovering, the recovery
+            rule); commit names the one sent: of v_perf ("candidate"), v_b and zero, the plan
+            that enters the hard margin (tightened h < 0) at the latest sample, never being
+            latest; on a tie, whose body reaches an obstacle (h < -hard margin) latest; then,
+            if neither reaches one, the highest minimum of h (by > 1 mm); then the command
+            approaching the nearest point slowest (by > 1 mm/s); a full tie keeps "zero",
+            then "v_b" (see safety_filter, step 4). h_commit_m is its h_T^Ω.
         recovering: h(x0) < 0 (already inside the hard margin): plans were judged by the
             recovery rule (no sample below h(x0), stops at the end; see safety_filter), in
-            the order v_perf ("candidate"), v_b, zero; least_unsafe if none passed it.
+            the order v_perf ("candidate"), v_b, zero; least_unsafe if none passed it. At
+            h(x0) >= 0 a vehicle that cannot stop in time is not recovering: the commit
+            check's escape and least_unsafe cover it.
         margin_inflation_m: extra margin applied for a stale-ish cloud.
         command_clamped: the command's speed or yaw rate was clamped.
         hold_position_m: (3,) core frame, or None. When set, the setpoint to send is a hold

@@ -14,15 +14,23 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
 3. Blend, eqs. (22)–(23): ``λ = 1 − exp(−3 h_T^Ω / Δm)`` (0 where h_T^Ω ≤ 0), Δm = soft −
    hard margin; ``v_safe = λ v_perf + (1 − λ) v_b``, yaw rate ``λ · yaw_rate_des``.
 4. Discrete-time commit (DESIGN §3.5, beyond the paper): the plan "the previously sent
-   command for the link latency (it is still in flight), then the candidate for one command
-   period, then the backup for T" must have h_T^Ω ≥ 0. Otherwise try ``v_b`` as candidate.
-   If that fails too, zero velocity (the pure backup) if its plan passes. If no plan
-   passes, send the least unsafe: of candidate, ``v_b`` and zero the one whose plan (each
-   held for one period, then the backup) has the largest h_T^Ω; ties (within 1 mm) go to
-   zero, then ``v_b``, and a non-zero plan must also keep the body off every obstacle
-   (h_T^Ω > −hard margin): plans through an obstacle all saturate near −(radius + hard
-   margin), where ranking them means nothing. ``v_b`` pushes away from the obstacle, which
-   against a vehicle that creeps on beats zero. ``Decision.commit`` says which was sent,
+   command for the link latency (it is still in flight), then the candidate for the commit
+   hold, then the backup for T" must have h_T^Ω ≥ 0. Otherwise try ``v_b`` as candidate.
+   If that fails too, zero (the pure backup) if its plan passes. If that fails too (then
+   h_T^Ω < 0, so λ = 0 and the blend is ``v_b``), try ``v_perf`` itself, yaw rate 0: the
+   escape, the planner's command through the performance filter (commit "candidate"). If no
+   plan passes, send the least unsafe of ``v_perf``, ``v_b`` and zero (zero judged by what it
+   sends, the backup from x0, over the others' horizon), ranked by, in turn:
+   (a) the first sample whose tightened h is below 0, when the plan enters the hard margin:
+   later is better, never best; (b) the first below −hard margin, when the body reaches the
+   obstacle: later is better; (c) if neither reaches it, the minimum of h over the samples
+   (not combined with h_b), higher by more than ``LEAST_UNSAFE_TOL_M`` (1 mm); (d) the
+   command's speed towards the nearest point, lower by more than ``LEAST_UNSAFE_TOL_MPS``
+   (1 mm/s). A complete tie keeps zero, then ``v_b``. Not h_T^Ω: it saturates, every plan
+   through an obstacle ending near −(radius + hard margin) whatever it does, and h_b (a plan
+   still moving at T) can dominate it; the first-passage times do not saturate (a command
+   away delays them, one on advances them), and the minimum is compared only where it has
+   not saturated (no contact). ``Decision.commit`` says which was sent,
    ``Decision.least_unsafe`` that none passed.
 5. Recovery (beyond the paper): when h(x0) < 0 (inside the hard margin: the guarantee is
    already lost, the goal is to get out), every plan has h_T^Ω <= h(x0) < 0 and step 4 would
@@ -32,8 +40,13 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    no command changes) by more than ``RECOVER_TOL_M`` (0.1 mm, for a push-out starting from
    rest), and h_b >= 0. Candidates in order: ``v_perf`` (inside the soft margin it pushes
    out of the nearest obstacle; a command pointing away passes unchanged), ``v_b``, zero; if
-   none passes, the least-unsafe fallback of step 4. ``Decision.recovering`` says so; λ = 0.
-   At h(x0) >= 0 (including exactly 0) nothing changes.
+   none passes, the least-unsafe ranking of step 4 (all plans enter at sample 0 there, so
+   (b)-(d) decide). ``Decision.recovering`` says so; λ = 0. At h(x0) >= 0 (including
+   exactly 0) step 4 applies; a vehicle outside the margin that cannot stop in time (every
+   plan fails) is covered by its escape and ranking: a command whose plan passes is sent,
+   and zero or a hold is sent in place of a command away only if its own plan enters the
+   margin later, or reaches the obstacle later, or dips less, or (a complete tie) the
+   command does not approach the nearest point slower.
 
 Guarantee (nominal). Assume (A1) the prediction model is the vehicle's true closed loop
 (autopilot + airframe) and no disturbance acts; (A2) the state estimate is exact; (A3) the
@@ -47,11 +60,12 @@ inter-sample tightening making this hold in continuous time up to the RK4 error)
 candidate at step i + 1 is exactly the tail of that plan, so some command always passes the
 commit check and the vehicle keeps ``clearance ≥ hard_margin_m`` for all time. A state
 where even the zero plan fails (e.g. at start-up, or after a violated assumption) gets the
-least-unsafe plan (largest h_T^Ω), the best available action, and a decision that says so.
-Recovery (step 5) only acts where this guarantee is already void (h(x0) < 0). Under
-(A1)-(A5) the next step starts from the committed plan's sample one period in, so each step
-loses at most ``dt/2 · |v|`` (sample 0's tightening) + RECOVER_TOL_M of h, which caps any
-approach while recovering at about RECOVER_TOL_M / (period − dt/2) (7 mm/s at the defaults);
+least-unsafe plan (step 4's ranking), the best available action, and a decision that says
+so. The escape and the ranking (step 4) only act where zero fails and recovery (step 5) only
+where h(x0) < 0: where this guarantee is already void. Under (A1)-(A5) the next step starts
+from the committed plan's sample one period in, so each step loses at most ``dt/2 · |v|``
+(sample 0's tightening) + RECOVER_TOL_M of h, which caps any approach while recovering at
+about RECOVER_TOL_M / (period − dt/2) (7 mm/s at the defaults);
 v_perf and v_b push out, so in practice h rises until step 4 takes over at h(x0) >= 0.
 Disturbances, estimator error and a partial cloud break (A1)-(A3); the robust filter
 (interval tubes, DESIGN §3.7) is the version that covers bounded ones. h_T^Ω over the samples
@@ -60,8 +74,10 @@ bounds the stationary tail by one box query and makes h_T^Ω a lower bound withi
 of the exact value (a plan's recomputed value can then dip that much below zero without the
 vehicle being any less safe).
 
-Cost: two rollouts (λ's backup and the commit plan; a third only when the candidate fails)
-and about a hundred exact nearest-point queries per step at T = 2 s, dt = 10 ms; see
+Cost: two rollouts (λ's backup and the commit plan; at most two more when the candidate
+fails: ``v_b`` unless it is the blend, ``v_perf`` when zero fails too, zero over the full
+horizon when none passes) and about a hundred exact nearest-point queries per step at T = 2 s,
+dt = 10 ms (a failing plan is pruned less until its entry and contact are found); see
 ``companion.core._bench``. Give the cloud a voxel index for the performance filter
 (``CloudSnapshot.from_points``) so its direction search does not grow with density.
 

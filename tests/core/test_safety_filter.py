@@ -37,24 +37,39 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
     return CloudSnapshot(0.0, PointIndex.build(_worlds.wall(distance_m).points(0.05)))
 
 
-def brute_barrier(
-    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, rho=0.0, beta=0.0, k_vel=0
-):
-    """The definition of the tightened h_T^Ω, by querying every sample against every point;
-    the estimator tube rho + beta x (velocity-controlled time up to the sample, k_vel steps
-    at most) grows every sample."""
+def brute_h(traj, dt_s, pts, clear_radius, coast_s, rho=0.0, beta=0.0, k_vel=0):
+    """The tightened h of every sample, by querying every sample against every point: the
+    estimator tube rho + beta x (velocity-controlled time up to the sample, k_vel steps at
+    most) grows every sample; the last is lowered by coast_s x its speed."""
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
-    d = np.sqrt(((traj[:, None, 0:3] - pts[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+    d = np.concatenate([
+        np.sqrt(((traj[k : k + 256, None, 0:3] - pts[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+        for k in range(0, n + 1, 256)
+    ])  # fmt: skip
     vmax = np.maximum(
         speeds, np.maximum(np.r_[speeds[0], speeds[:-1]], np.r_[speeds[1:], speeds[-1]])
     )
     c = clear_radius + 0.5 * dt_s * vmax
     c += rho + beta * dt_s * np.minimum(np.arange(n + 1), k_vel)
     c[n] += coast_s * speeds[n]
-    h_min = float((d - c).min())
-    h_b = (stop_speed - speeds[n]) * hb_time
+    return d - c
+
+
+def brute_barrier(
+    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, rho=0.0, beta=0.0, k_vel=0
+):
+    """The definition of the tightened h_T^Ω (see brute_h): (h_T, h_min, h_b)."""
+    h_min = float(brute_h(traj, dt_s, pts, clear_radius, coast_s, rho, beta, k_vel).min())
+    h_b = (stop_speed - np.linalg.norm(traj[-1, 3:6])) * hb_time
     return min(h_min, h_b), h_min, h_b
+
+
+def first_below(h: np.ndarray, level: float) -> int:
+    """The first sample of h below level (n + 1 if none): a plan's entry into the hard margin
+    (level 0) or its contact (-hard margin: the body reaches the obstacle)."""
+    below = np.flatnonzero(h < level)
+    return int(below[0]) if below.size else h.shape[0]
 
 
 # ---------------------------------------------------------------------------- h_T^Ω
@@ -96,19 +111,35 @@ def test_pruned_barrier_equals_brute_force(
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
     ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, rho, beta, k_vel)
+    contact = -0.2
     tube = np.array([rho, beta])
+    h_ref = brute_h(traj, dt, pts, 0.45, coast_s, rho, beta, k_vel)
+
+    def first(level, slack=0.0):
+        return first_below(h_ref, level + slack)
+
     for tail_box_m in (0.0, 0.01):
-        h_t, h_min, h_b, _, queries = fk.trajectory_barrier(
-            traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3, ck, box
-        )
+        h_t, h_min, h_b, _, queries, k_enter, k_contact = fk.trajectory_barrier(
+            traj, n, dt, tree, 0.45, contact, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3,
+            ck, box,
+        )  # fmt: skip
         # THEN they agree exactly (to rounding) without a tail box; with one, the result is
         # never above the definition and at most the box diagonal below it
         assert h_min <= ref[1] + 1e-12
         assert h_min >= ref[1] - tail_box_m - 1e-12
         assert h_b == pytest.approx(ref[2], abs=1e-12)
         assert h_t == pytest.approx(min(h_min, h_b), abs=1e-15)
+        # and the first samples below 0 (entering the hard margin) and below -hard margin
+        # (contact) are those of the definition, although the pruning skips samples: exactly
+        # without a tail box; with one never later, and no earlier than the definition's less
+        # the box diagonal (the tail's bound is that much low at most)
         if tail_box_m == 0.0:
             assert h_t == pytest.approx(ref[0], abs=1e-12)
+            assert k_enter == first(0.0)
+            assert k_contact == first(contact)
+        else:
+            assert first(0.0, tail_box_m) <= k_enter <= first(0.0)
+            assert first(contact, tail_box_m) <= k_contact <= first(contact)
         # and pruning never costs more than querying every sample, one box per chunk of 8
         # and the tail box (the old bound n + 3 was beaten by a hypothesis example: one point,
         # a jittery slow trajectory, where most chunk boxes fail to prune)
@@ -178,7 +209,11 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed():
         lam = 0.0 if d.h_T_m <= 0 else 1.0 - math.exp(-3.0 * d.h_T_m / CFG.margin_gap_m)
         # THEN λ is eq. (23) of h_T^Ω
         assert d.lambda_ == pytest.approx(lam, abs=1e-12)
-        if d.commit == "candidate":
+        if d.commit == "candidate" and lam == 0.0 and np.any(d.v_safe != d.v_b):
+            # (the escape of safety_filter step 4: at λ = 0, v_perf itself)
+            np.testing.assert_array_equal(d.v_safe, d.v_perf)
+            assert d.yaw_rate_safe == 0.0
+        elif d.commit == "candidate":
             # and v_safe is eq. (22)
             np.testing.assert_allclose(d.v_safe, lam * d.v_perf + (1 - lam) * d.v_b, atol=1e-12)
             assert d.yaw_rate_safe == pytest.approx(lam * d.yaw_rate_des)
@@ -356,83 +391,201 @@ def test_vehicle_state_from_kinematics_hovers_and_validates_shape():
         Command(0.0, (1.0, 2.0))
 
 
-def _plan_h(filt: SafetyFilter, x: np.ndarray, cloud: CloudSnapshot, cmd4) -> float:
-    """h_T^Ω of the plan "zero in flight for the latency, cmd4 for one period, then backup"."""
-    ws = filt._ws
+def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
+    """The plans the least-unsafe rule ranks for decision ``d`` of a fresh filter (nothing in
+    flight, no hold under way), rolled out with the model and judged by brute force (every
+    sample against every point): {name: {h_T, h_min, enter, contact, never, approach}}.
+    "zero" is what a zero commit sends (the backup from x0) over the others' horizon; enter
+    and contact are sample indices, ``never`` (n + 1) if the plan does not get there."""
     cfg = filt.config
-    x_model = PredictionModel(filt.model_params).model_state(x)
-    h, *_ = fk.plan_barrier(
-        x_model, np.zeros(4), filt.latency_steps, np.asarray(cmd4, dtype=float),
-        filt.commit_steps, filt._p, filt.dt_s, filt.n_backup, np.zeros(4), ws["tube"],
-        ws["traj"], cloud.index.tree, RADIUS + cfg.hard_margin_m, cfg.stop_speed_mps,
-        cfg.stop_barrier_time_s, filt.coast_time_s, cfg.tail_box_m, 1e3, ws["ck"], ws["box"],
-    )  # fmt: skip
-    return float(h)
+    assert cfg.estimate_position_error_m == 0.0
+    assert cfg.estimate_velocity_bias_mps == 0.0
+    x0 = filt._x.copy()  # the step's model state (the loop's integral prior included)
+    lat, hold, n_b = filt.latency_steps, filt.commit_steps, filt.n_backup
+    clear = filt.vehicle_radius_m + cfg.hard_margin_m
+    pts = cloud.index.points
+    towards = (d.nearest_point - x0[0:3]) / d.nearest_distance_m
+    plans = {"zero": (np.zeros(3), 0, n_b + hold)}
+    if np.any(d.v_b != 0.0):
+        plans["v_b"] = (d.v_b, hold, n_b)
+    if np.any(d.v_perf != 0.0) and np.any(d.v_perf != d.v_b):
+        plans["candidate"] = (d.v_perf, hold, n_b)
+    out = {}
+    for name, (v, steps_b, n_backup) in plans.items():
+        traj = np.zeros((lat + hold + n_b + 1, x0.shape[0]))
+        n = fk.plan_rollout(
+            x0, np.zeros(4), lat, np.array([*v, 0.0]), steps_b, np.zeros(4), filt._p,
+            filt.dt_s, n_backup, traj,
+        )  # fmt: skip
+        assert n == lat + hold + n_b
+        h = brute_h(traj, filt.dt_s, pts, clear, filt.coast_time_s)
+        h_b = (cfg.stop_speed_mps - np.linalg.norm(traj[n, 3:6])) * cfg.stop_barrier_time_s
+        out[name] = {
+            "h_T": min(float(h.min()), h_b),
+            "h_min": float(h.min()),
+            "enter": first_below(h, 0.0),
+            "contact": first_below(h, -cfg.hard_margin_m),
+            "never": n + 1,
+            "approach": float(np.dot(v, towards)),
+        }
+    return out
 
 
-@pytest.mark.parametrize(
-    ("preset", "wall_m", "speed"),
-    [("paper", 0.5, 0.2), ("paper", 0.55, 0.5), ("paper", 0.6, 1.0), ("px4", 0.55, 0.3),
-     ("px4", 0.6, 0.1), ("paper", 0.55, 3.0)],
-)  # fmt: skip
-def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed):
-    # GIVEN the vehicle too fast too close to a wall (inside the soft margin, so v_b pushes
-    # out): no plan can keep the hard margin
+def _ranks_above(a: dict, b: dict) -> bool:
+    """The least-unsafe rule of safety_filter step 4, written out for two brute-force plans."""
+    if a["enter"] != b["enter"]:
+        return a["enter"] > b["enter"]  # enters the hard margin later (never is latest)
+    if a["contact"] != b["contact"]:
+        return a["contact"] > b["contact"]  # the body reaches the obstacle later
+    if a["contact"] == a["never"] and abs(a["h_min"] - b["h_min"]) > fk.LEAST_UNSAFE_TOL_M:
+        return a["h_min"] > b["h_min"]  # neither reaches it: the shallower dip
+    return a["approach"] < b["approach"] - fk.LEAST_UNSAFE_TOL_MPS  # the slower approach
+
+
+def _least_unsafe_by_the_rule(plans: dict) -> str:
+    best = "zero"
+    for name in ("v_b", "candidate"):  # a complete tie keeps the earlier
+        if name in plans and _ranks_above(plans[name], plans[best]):
+            best = name
+    return best
+
+
+def _creeping_at_a_wall(preset: str, wall_m: float, speed: float, v_cmd, cfg=None):
+    """A fresh filter's decision for the vehicle flying at ``speed`` straight at a wall
+    ``wall_m`` ahead, commanded ``v_cmd``; (filter, decision, cloud)."""
     params = get_preset(preset)
-    filt = SafetyFilter(FilterConfig(horizon_s=2.0) if preset == "paper" else CFG_PX4, params)
+    filt = SafetyFilter(cfg or FilterConfig(), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     x[3] = speed
     cloud = wall_cloud(wall_m)
-    # WHEN the filter decides
-    d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (speed, 0.0, 0.0)), 0.0)
-    # THEN it says no plan passed and sends the least unsafe: v_b if its plan's h beats
-    # zero's by more than the tolerance and keeps the body off the wall (h > -hard margin),
-    # else zero
+    return filt, filt.step(VehicleState(0.0, x), cloud, Command(0.0, v_cmd), 0.0), cloud
+
+
+_SENT = {"zero": Reason.BACKUP_COMMIT_ZERO, "v_b": Reason.BACKUP_COMMIT}
+
+
+@pytest.mark.parametrize(
+    ("preset", "wall_m", "speed", "v_cmd", "sent"),
+    [
+        # inside the soft margin, commanded on: v_perf is v_b's push-out, which stops shorter
+        ("paper", 0.5, 0.2, (0.2, 0.0, 0.0), "v_b"),
+        ("paper", 0.55, 0.5, (0.5, 0.0, 0.0), "v_b"),
+        ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), "v_b"),
+        # the push-out beats the commanded slide along the wall (the same push, later entry
+        # or a shallower dip)
+        ("paper", 0.6, 1.0, (0.5, 1.0, 0.0), "v_b"),
+        ("px4", 0.6, 0.5, (0.5, 1.0, 0.0), "v_b"),
+        # outside the soft margin (v_b = 0), commanded on: v_perf still approaches, zero wins
+        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), "zero"),
+        ("px4", 0.75, 0.5, (0.5, 1.0, 0.0), "zero"),
+        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), "zero"),
+        ("paper", 1.5, 3.0, (4.0, 1.0, 0.0), "zero"),
+        # commanded away: the command is sent
+        ("paper", 0.6, 1.0, (-1.0, 0.0, 0.0), "candidate"),
+        ("paper", 0.7, 2.0, (-0.7, 0.7, 0.0), "candidate"),
+        ("px4", 0.6, 1.0, (-0.7, 0.7, 0.0), "candidate"),
+        ("px4-v1.16", 0.75, 1.0, (-1.0, 0.0, 0.0), "candidate"),
+    ],
+)  # fmt: skip
+def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_cmd, sent):
+    # GIVEN the vehicle too fast too close to a wall, outside the hard margin
+    filt, d, cloud = _creeping_at_a_wall(preset, wall_m, speed, v_cmd)
+    assert d.h_now_m >= 0.0
+    assert not d.recovering
+    # WHEN every plan (v_perf, v_b, zero; recomputed by brute force) enters the hard margin
+    plans = _brute_plans(filt, d, cloud)
+    assert all(p["h_T"] < 0.0 for p in plans.values())
+    # THEN the decision says so and sends the plan that ranks first by the rule: the latest
+    # entry into the hard margin, then the latest contact, then (none reaching contact) the
+    # highest minimum of h, then the slowest approach; here the expected one
     assert d.least_unsafe
-    assert d.h_commit_m < 0.0
-    assert d.v_b[0] < 0.0  # v_b pushes away from the wall
-    hard = filt.config.hard_margin_m
-    h_zero = _plan_h(filt, x, cloud, np.zeros(4))
-    h_vb = _plan_h(filt, x, cloud, [*d.v_b, 0.0])
-    v_b_wins = h_vb > max(h_zero + fk.LEAST_UNSAFE_TOL_M, -hard)
-    assert d.commit == ("v_b" if v_b_wins else "zero")
-    assert d.h_commit_m == pytest.approx(h_vb if v_b_wins else h_zero, abs=1e-9)
-    if d.commit == "v_b":
-        np.testing.assert_array_equal(d.v_safe, d.v_b)
-        assert d.reason is Reason.BACKUP_COMMIT
-    else:
-        np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
-        assert d.reason is Reason.BACKUP_COMMIT_ZERO
+    assert d.commit == _least_unsafe_by_the_rule(plans) == sent
+    assert d.h_commit_m == pytest.approx(plans[sent]["h_T"], abs=1e-9)
+    expected_v = {"zero": np.zeros(3), "v_b": d.v_b, "candidate": d.v_perf}[sent]
+    np.testing.assert_array_equal(d.v_safe, expected_v)
+    assert d.yaw_rate_safe == 0.0
+    assert d.reason is _SENT.get(sent, Reason.BACKUP_COMMIT)
+    assert (d.hold_position_m is not None) == (sent == "zero" and filt.holds_position)
+    # AND what it sent does not rank below what it did not
+    for name, p in plans.items():
+        assert not _ranks_above(p, plans[sent]), name
     assert d.to_record()["least_unsafe"] is True
 
 
-def test_least_unsafe_prefers_the_push_out_when_it_keeps_the_body_off():
-    # GIVEN 0.2 m/s towards a wall 0.5 m ahead (clearance 0.25 m, inside the soft margin):
-    # every plan enters the hard margin but none touches the wall
-    filt = make_filter()
-    x = MODEL.hover_state(np.zeros(3))
-    x[3] = 0.2
-    d = filt.step(VehicleState(0.0, x), wall_cloud(0.5), Command(0.0, (0.2, 0.0, 0.0)), 0.0)
-    # THEN no plan passes, v_b's push away from the wall is the least unsafe and is sent
+def test_least_unsafe_ranks_by_entry_time_where_h_saturates():
+    # GIVEN the px4 preset creeping at 0.5 m/s towards a wall 0.7 m ahead, commanded away:
+    # every plan's rollout runs into the wall (this preset brakes over seconds), so h_T^Ω
+    # saturates near -(radius + hard margin) for all of them, zero's a little higher
+    filt, d, cloud = _creeping_at_a_wall("px4", 0.7, 0.5, (-1.0, 0.0, 0.0))
+    plans = _brute_plans(filt, d, cloud)
+    clear = filt.vehicle_radius_m + filt.config.hard_margin_m
+    for p in plans.values():
+        assert p["h_T"] == pytest.approx(-clear, abs=5e-3)
+        assert p["contact"] < p["never"]
+    assert plans["zero"]["h_T"] > plans["candidate"]["h_T"]  # ranking by h_T^Ω: zero
+    # THEN the command away, whose plan enters the hard margin later, is sent
+    assert plans["candidate"]["enter"] > plans["zero"]["enter"]
+    assert d.least_unsafe
+    assert d.commit == "candidate"
+    np.testing.assert_array_equal(d.v_safe, (-1.0, 0.0, 0.0))
+
+
+def test_least_unsafe_on_a_complete_tie_sends_the_slower_approach_not_zero():
+    # GIVEN the px4 preset creeping at 0.5 m/s at a wall 0.6 m ahead, commanded on: v_perf is
+    # v_b's push-out (-0.1 m/s), too weak to change this slow preset's entry or contact sample
+    filt, d, cloud = _creeping_at_a_wall("px4", 0.6, 0.5, (0.5, 0.0, 0.0))
+    plans = _brute_plans(filt, d, cloud)
+    np.testing.assert_allclose(d.v_perf, d.v_b, atol=1e-12)
+    for p in plans.values():
+        assert p["enter"] == plans["zero"]["enter"]
+        assert p["contact"] == plans["zero"]["contact"] < p["never"]
+    # THEN the push-out, which approaches the wall slower than zero, is sent
     assert d.least_unsafe
     assert d.commit == "v_b"
-    assert d.v_safe[0] < 0.0
-    assert -CFG.hard_margin_m < d.h_commit_m < 0.0
+    assert d.v_safe[0] == pytest.approx(-0.1)
 
 
-def test_least_unsafe_sends_zero_when_every_plan_hits():
-    # GIVEN the px4 preset creeping at 0.5 m/s with the wall 0.6 m ahead: every plan's
-    # rollout reaches the wall, where h saturates and ranking plans means nothing
-    params = get_preset("px4")
-    filt = SafetyFilter(CFG_PX4, params)
-    x = PredictionModel(params).hover_state(np.zeros(3))
-    x[3] = 0.5
-    d = filt.step(VehicleState(0.0, x), wall_cloud(0.6), Command(0.0, (0.5, 0.0, 0.0)), 0.0)
-    # THEN the paper's backup, zero, is sent
+@pytest.mark.parametrize("v_away", [(-1.0, 0.0, 0.0), (-0.6, 0.8, 0.0)])
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_creeping_at_a_wall_inside_the_stopping_distance_the_command_away_is_sent(preset, v_away):
+    # GIVEN the vehicle creeping at 0.5 m/s towards a wall 0.5 m ahead (5 cm outside the hard
+    # margin, inside its stopping distance), the planner commanding away from it
+    filt, d, cloud = _creeping_at_a_wall(preset, 0.5, 0.5, v_away)
+    assert d.h_now_m == pytest.approx(0.05)
+    assert not d.recovering
+    # WHEN no plan passes: zero (a hold for position-hold presets), v_b and the command away
+    # all enter the hard margin (brute force)
+    plans = _brute_plans(filt, d, cloud)
+    assert set(plans) == {"zero", "v_b", "candidate"}
+    assert all(p["h_T"] < 0.0 for p in plans.values())
     assert d.least_unsafe
-    assert d.h_commit_m <= -CFG_PX4.hard_margin_m
-    assert d.commit == "zero"
-    np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
+    # THEN the command away is sent as commanded: its direction and speed, not zero, not a
+    # hold, not v_b's push
+    assert d.commit == "candidate"
+    np.testing.assert_allclose(d.v_safe, v_away, atol=1e-12)
+    assert d.hold_position_m is None
+    assert d.reason is Reason.BACKUP_COMMIT
+    # AND it ranks above zero, the old rule's choice
+    assert _ranks_above(plans["candidate"], plans["zero"])
+
+
+def test_when_zero_fails_and_the_command_away_passes_it_is_sent():
+    # GIVEN px4-v1.16 creeping at 0.5 m/s towards a wall 0.7 m ahead: its hold (zero) would
+    # enter the hard margin, so λ = 0 and the blend is v_b = 0, which fails too
+    filt, d, cloud = _creeping_at_a_wall("px4-v1.16", 0.7, 0.5, (-1.0, 0.0, 0.0))
+    plans = _brute_plans(filt, d, cloud)
+    assert d.h_T_m < 0.0
+    assert d.lambda_ == 0.0
+    assert plans["zero"]["h_T"] < 0.0
+    np.testing.assert_array_equal(d.v_b, (0.0, 0.0, 0.0))
+    # THEN the command away, whose plan passes the commit check, is sent (not least unsafe)
+    assert plans["candidate"]["h_T"] >= 0.0
+    assert not d.least_unsafe
+    assert d.commit == "candidate"
+    np.testing.assert_array_equal(d.v_safe, (-1.0, 0.0, 0.0))
+    assert d.h_commit_m == pytest.approx(plans["candidate"]["h_T"], abs=1e-9)
+    assert d.hold_position_m is None
+    assert d.reason is Reason.BACKUP_BARRIER
 
 
 def test_a_failing_blend_with_a_passing_zero_plan_is_not_least_unsafe():

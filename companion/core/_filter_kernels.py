@@ -67,10 +67,10 @@ decay time constant after T; with coast_s >= that constant, the plan one command
 argument needs (the px4 preset creeps for seconds).
 h_b = (stop_speed - |v_T|) * stop_barrier_time: positive iff the end state is slower than
 ``stop_speed``; scaled to metres so that, at rest, it does not cap h_T^Ω below the λ scale.
-The barrier also finds the first sample below 0 (the plan enters the hard margin) and the
-first below -hard margin (the body reaches an obstacle), exactly: until each is found, a
-sample is skipped only if a bound proves it above that level too. The least-unsafe ranking
-of a step where no plan passes uses them (``_less_unsafe``; safety_filter, step 4).
+The barrier also returns the first sample whose tightened h is below ENTER_H_M (the plan
+enters the hard margin there), exactly: until it is found, a sample is skipped only if a bound
+proves it at or above that level too. The ranking of a step where no plan passes uses it
+(``_rank``; safety_filter, step 4): unlike h_T^Ω it does not saturate.
 """
 
 from __future__ import annotations
@@ -89,6 +89,7 @@ _BISECT_ITERS = 16
 _OPPOSITE_COS = math.cos(math.radians(10.0))  # snap directions closer than 10° to opposite
 _CHUNK = 8  # samples per chunk of the barrier's box pruning
 _CAP_COS = 0.8  # cos of the half-angle of the cap that estimates a direction's normal
+_SAME_MPS = 1e-9  # commands closer than this (sum of |component differences|) are one
 # The braking limit is for the slow horizontal (tilt) loop against near-vertical surfaces.
 # A lidar sees the ground below as a ring of points, each a direction ~35-40° down
 # that a horizontal command "approaches": those keep the fixed band (else they lift the
@@ -115,10 +116,11 @@ O_PERF_LIMITED = 18
 O_N_DIRS = 19
 O_H_MIN = 20
 O_QUERIES = 21
-O_LEAST_UNSAFE = 22  # 1.0 when no plan passed the commit check (least-unsafe fallback)
+O_LEAST_UNSAFE = 22  # RANK_* when no plan passed the commit check (least unsafe), else 0
 O_RECOVERING = 23  # 1.0 when h(x0) < 0 and plans were judged by the recovery rule
 O_ANCHOR = 24  # (3,) the point the backup holds (position-hold backups; see rollout)
-OUT_DIM = 27
+O_T_ENTRY = 27  # s, when the sent command, kept, enters the hard margin (inf: not within T)
+OUT_DIM = 28
 # The estimator tube's packed parameters (see _tightening), one float64 array.
 TUBE_RHO0 = 0  # m, position-error change at a zero window
 TUBE_RHO_RATE = 1  # m/s, its growth with the window
@@ -131,11 +133,22 @@ TUBE_DIM = 6
 C_CANDIDATE = 0
 C_V_B = 1
 C_ZERO = 2
-# When no plan passes (_less_unsafe): minima of h within this (m) tie, above the integration
-# noise (one period of v_b's push gains millimetres to centimetres); so do approach speeds
-# within LEAST_UNSAFE_TOL_MPS (m/s), above rounding; a complete tie keeps zero, then v_b.
+# When no plan passes (_rank): minima of h within this (m) tie, above the integration noise
+# (one period of v_b's push gains millimetres to centimetres); so do approach speeds within
+# LEAST_UNSAFE_TOL_MPS (m/s), above rounding; a complete tie keeps zero, then v_b.
 LEAST_UNSAFE_TOL_M = 1e-3
 LEAST_UNSAFE_TOL_MPS = 1e-3
+# A plan enters the hard margin where its tightened h is first below this (m): 1 mm in, so
+# that rounding does not decide (at rest under a tube growing 10 mm a sample, h reaches
+# exactly 0 on a sample, and a command from rest is 1e-17 m/s faster there).
+ENTER_H_M = -LEAST_UNSAFE_TOL_M
+# What decided the least-unsafe choice (O_LEAST_UNSAFE; 0: a plan passed): the deepest
+# criterion of _rank needed to separate the sent plan from every other ranked plan.
+RANK_ENTRY = 1  # it enters the hard margin later
+RANK_H_MIN = 2  # same entry sample: its minimum of h is higher
+RANK_APPROACH = 3  # and that ties too: its command approaches the nearest point slower
+RANK_ORDER = 4  # a complete tie: the order zero, v_b, candidate
+RANK_ONLY = 5  # the only plan ranked (v_b and v_perf are zero)
 # Recovery rule (h(x0) < 0): a plan passes if no sample's tightened h is below that of sample
 # 0 by more than this (m) and it stops (h_b >= 0). It absorbs the tightening's growth while a
 # push-out accelerates from rest (the speed of the next sample enters it before the distance
@@ -597,43 +610,38 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
 
 @njit(cache=True)
 def trajectory_barrier(
-    traj, n, dt_s, tree, clear_radius_m, contact_h_m, stop_speed_mps, hb_time_s, coast_s, tube,
-    k_vel, tail_box_m, upper_m, ck, box,
+    traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tube, k_vel,
+    tail_box_m, upper_m, ck, box,
 ):  # fmt: skip
     """h_T^Ω of traj[0..n] (eq. 9, tightened): returns (h_T, h_min, h_b, k_min, queries,
-    k_enter, k_contact).
+    k_enter).
 
     h_min is the tightened minimum of h over the samples (upper_m - clear_radius_m if no
-    point is within upper_m); h_b is the end-set term. k_enter is the first sample whose
-    tightened h is below 0 (the plan enters the hard margin there), k_contact the first below
-    contact_h_m (<= 0; -hard margin: the body itself reaches an obstacle); n + 1: never. A
-    non-finite sample gives -inf and k_enter = k_contact = -1. ck (>= n + 1,) and box (6,)
-    are scratch.
+    point is within upper_m); h_b is the end-set term; k_enter is the first sample whose
+    tightened h is below ENTER_H_M (the plan enters the hard margin there), n + 1 if none. A
+    non-finite sample gives -inf and k_enter = -1. ck (>= n + 1,) and box (6,) are scratch.
 
     Exact except for the stationary tail: the last samples that all fit in a box of diagonal
     <= tail_box_m are bounded together by one box query, so h_min is never above the exact
-    value and at most tail_box_m below it, and an entry (contact) in the tail is never found
-    later than it is (exact for tail_box_m = 0). Then sample 0 is queried, then chunks of
-    _CHUNK samples, in order: a chunk whose bounding box is already too far to matter is
-    skipped whole; otherwise its samples are queried one by one, each skipped if a
-    triangle-inequality bound from the last queried sample proves it does not matter, and each
-    query is bounded (upper_m). A sample matters if it could lower the running minimum or, up
-    to the first entry, be below 0, and then, up to the first contact, below contact_h_m: the
-    threshold is max(running minimum, that level), so both indices are exact too. Pruning is
-    the plain running minimum's once both are found, and for a plan whose running minimum
-    stays >= 0 (every passing plan).
+    value and at most tail_box_m below it, and an entry in the tail is never found later than
+    it is (exact for tail_box_m = 0). Then sample 0 is queried, then chunks of _CHUNK samples,
+    in order: a chunk whose bounding box is already too far to matter is skipped whole;
+    otherwise its samples are queried one by one, each skipped if a triangle-inequality bound
+    from the last queried sample proves it does not matter, and each query is bounded
+    (upper_m). A sample matters if it could lower the running minimum or, until the entry is
+    found, be below ENTER_H_M: the threshold is max(running minimum, ENTER_H_M) until then, so
+    k_enter is exact too. Before the entry every sample is >= ENTER_H_M, so this prunes as
+    much as the plain running minimum except after a tail below that.
     """
     for k in range(n + 1):
         for i in range(6):
             if not math.isfinite(traj[k, i]):
-                return -math.inf, -math.inf, -math.inf, k, 0, -1, -1
+                return -math.inf, -math.inf, -math.inf, k, 0, -1
     _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck)
     best = math.inf  # running minimum of the (lower bounds of) h_k
     k_min = -1
-    # Not (yet) found: every sample so far is at or above the level.
-    k_enter = n + 1
-    k_contact = n + 1
-    level = 0.0  # the level still sought: 0 (entry), then contact_h_m, then none
+    k_enter = n + 1  # not (yet) found: every sample so far is >= ENTER_H_M
+    level = ENTER_H_M  # the entry level while it is sought, then -inf
     queries = 0
 
     # 1. The stationary tail, as one box.
@@ -676,12 +684,9 @@ def trajectory_barrier(
         a_d = d
         if i >= 0:
             h = d - ck[0]
-            if h < 0.0:
+            if h < ENTER_H_M:
                 k_enter = 0
-                level = contact_h_m
-                if h < contact_h_m:
-                    k_contact = 0
-                    level = -math.inf
+                level = -math.inf
             if h < best:
                 best = h
                 k_min = 0
@@ -726,30 +731,24 @@ def trajectory_barrier(
             a_d = d  # exact, or == bound (a lower bound) when nothing is closer
             if i >= 0:
                 h = d - ck[k]
-                if k_enter > n and h < 0.0:
+                if k_enter > n and h < ENTER_H_M:
                     k_enter = k
-                    level = contact_h_m
-                if k_contact > n and h < contact_h_m:
-                    k_contact = k
                     level = -math.inf
                 if h < best:
                     best = h
                     k_min = k
         start = end
-    # 4. An entry (contact) in the tail: the first tail sample whose bound (the box's
-    # distance less its own tightening) is below the level (exact for a one-point tail).
-    for k in range(k_tail, n + 1):
-        if k_contact <= n:
-            break
-        h = d_tail - ck[k]
-        if k_enter > n and h < 0.0:
+    # 4. An entry in the tail: the first tail sample whose bound (the box's distance less its
+    # own tightening) is below ENTER_H_M (exact for a one-point tail).
+    k = k_tail
+    while k_enter > n and k <= n:
+        if d_tail - ck[k] < ENTER_H_M:
             k_enter = k
-        if h < contact_h_m:
-            k_contact = k
+        k += 1
     if best == math.inf:
         best = upper_m - clear_radius_m
     h_b = (stop_speed_mps - _speed(traj, n)) * hb_time_s
-    return min(best, h_b), best, h_b, k_min, queries, k_enter, k_contact
+    return min(best, h_b), best, h_b, k_min, queries, k_enter
 
 
 @njit(cache=True)
@@ -767,7 +766,6 @@ def plan_barrier(
     traj,
     tree,
     clear_radius_m,
-    contact_h_m,
     stop_speed_mps,
     hb_time_s,
     coast_s,
@@ -775,8 +773,12 @@ def plan_barrier(
     upper_m,
     ck,
     box,
+    k_vel_rank,
 ):
-    """Roll out a plan (cmd_a, cmd_b, then backup) and return its trajectory_barrier tuple."""
+    """Roll out a plan (cmd_a, cmd_b, then backup) and return its trajectory_barrier tuple.
+
+    k_vel_rank >= 0: the estimator tube counts the plan velocity-controlled for that many
+    steps (the ranking judges every plan with one tube); -1: the plan's own."""
     n = plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj)
     # Velocity-controlled steps: all of them under a zero-velocity backup; up to the hold
     # otherwise (none if a hold is under way and no new candidate follows it).
@@ -785,9 +787,11 @@ def plan_barrier(
         k_vel = steps_a + steps_b
         if anchor[3] > 0.5 and steps_b == 0:
             k_vel = 0
+    if k_vel_rank >= 0:
+        k_vel = min(k_vel_rank, n)
     return trajectory_barrier(
-        traj, n, dt_s, tree, clear_radius_m, contact_h_m, stop_speed_mps, hb_time_s, coast_s, tube,
-        k_vel, tail_box_m, upper_m, ck, box,
+        traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tube, k_vel,
+        tail_box_m, upper_m, ck, box,
     )  # fmt: skip
 
 
@@ -851,7 +855,6 @@ def filter_core(
     py = x0[1]
     pz = x0[2]
     clear_radius = radius_m + hard_m
-    contact_h = -hard_m  # h below this: the body itself reaches an obstacle
     d_now, i_now = ik.nearest_to_point(tree, px, py, pz, upper_m)
     out[O_D_NOW] = d_now
     out[O_I_NOW] = i_now
@@ -860,9 +863,9 @@ def filter_core(
     # h_T^Ω(x) of the backup (eq. 9); the plan does not depend on the performance filter.
     for i in range(4):
         cmd[i] = 0.0
-    h_t, h_min, h_b, _, q0, _, _ = plan_barrier(
+    h_t, h_min, h_b, _, q0, _ = plan_barrier(
         x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup, anchor, tube, traj, tree,
-        clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck, box,
+        clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck, box, -1,
     )  # fmt: skip
     out[O_H_T] = h_t
     out[O_H_B] = h_b
@@ -914,68 +917,53 @@ def filter_core(
         cmd[i] = lam * v_perf[i] + (1.0 - lam) * v_b[i]
     cmd[3] = lam * yaw_des
 
-    # Discrete-time commit (DESIGN §3.5): hold the candidate for one period, then back up.
-    # Order: the blend, v_b, zero, then v_perf itself (the escape: zero failing means
-    # h_T^Ω < 0, so λ = 0 and the blend is v_b; v_perf is the planner's own command through
-    # the performance filter, and one that moves away must not be blocked). If none passes,
-    # the least unsafe (see below).
+    # Discrete-time commit (DESIGN §3.5): hold the candidate for the commit hold, then back
+    # up. Order: the blend, v_b, zero, then v_perf itself (the escape: zero failing means
+    # h_T^Ω < 0, so λ = 0 and the blend is v_b, which is zero outside the soft margin; v_perf
+    # is the planner's command through the performance filter, and one that moves away must
+    # not be blocked). If none passes, the least unsafe (_least_unsafe).
     queries = q0
-    h_now = out[O_H_NOW]
-    recovering = i_now >= 0 and h_now < 0.0
+    recovering = i_now >= 0 and out[O_H_NOW] < 0.0
     out[O_RECOVERING] = 1.0 if recovering else 0.0
     vb_is_zero = v_b[0] == 0.0 and v_b[1] == 0.0 and v_b[2] == 0.0
     vp_is_zero = v_perf[0] == 0.0 and v_perf[1] == 0.0 and v_perf[2] == 0.0
-    vp_is_vb = v_perf[0] == v_b[0] and v_perf[1] == v_b[1] and v_perf[2] == v_b[2]
-    c0 = cmd[0]
-    c1 = cmd[1]
-    c2 = cmd[2]
-    c3 = cmd[3]
-    # The plans judged, for the ranking: v_perf's and v_b's h_T^Ω, h_min, entry and contact.
-    have_p = False
-    h_p = -math.inf
-    hm_p = -math.inf
-    k_p = -1
-    kc_p = -1
-    have_v = False
+    # v_perf equal to v_b up to rounding (both a push-out of the same constraints): one plan
+    vp_is_vb = (
+        abs(v_perf[0] - v_b[0]) + abs(v_perf[1] - v_b[1]) + abs(v_perf[2] - v_b[2]) <= _SAME_MPS
+    )
+    blend_is_vb = cmd[0] == v_b[0] and cmd[1] == v_b[1] and cmd[2] == v_b[2] and cmd[3] == 0.0
+    h_p = -math.inf  # h_T^Ω of v_perf's plan (p) and v_b's (v) in the commit check
     h_v = -math.inf
-    hm_v = -math.inf
-    k_v = -1
-    kc_v = -1
     commit = -1
-    cand_is_perf = False  # the candidate sent is v_perf (yaw rate 0), not the blend
+    send_perf = False  # the candidate sent is v_perf (yaw rate 0), not the blend
     h_c = -math.inf
     if recovering:
-        # Already inside the hard margin: every plan's h_T^Ω <= h(x0) < 0, so the check above
+        # Already inside the hard margin: every plan's h_T^Ω <= h(x0) < 0, so the check below
         # would reject all of them. Judge plans by "no worse than now, and stops" instead, in
         # the order v_perf (inside the soft margin it pushes out; an away command passes
-        # unchanged), v_b, zero; if none passes, the least-unsafe ranking below. "No worse":
-        # no sample's bound is below sample 0's (d(x0) - ck[0]: the sampling interval around
+        # unchanged), v_b, zero; if none passes, the least-unsafe ranking. "No worse": no
+        # sample's bound is below sample 0's (d(x0) - ck[0]: the sampling interval around
         # now, which no command can change) by more than RECOVER_TOL_M.
-        cand_is_perf = True
-        for i in range(3):
-            cmd[i] = v_perf[i]
-        cmd[3] = 0.0
-        h_p, hm_p, hb_p, _, q, k_p, kc_p = plan_barrier(
+        _load(cmd, v_perf)
+        h_p, hm_p, hb_p, _, q, _ = plan_barrier(
             x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-            tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
-            upper_m, ck, box,
+            tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck,
+            box, -1,
         )  # fmt: skip
         queries += q
-        have_p = True
+        h_v = h_p  # v_b's own plan, if v_b is v_perf
         if hm_p >= d_now - ck[0] - RECOVER_TOL_M and hb_p >= 0.0:
             commit = C_CANDIDATE
+            send_perf = True
             h_c = h_p
         elif not vb_is_zero and not vp_is_vb:
-            for i in range(3):
-                cmd[i] = v_b[i]
-            cmd[3] = 0.0
-            h_v, hm_v, hb_v, _, q, k_v, kc_v = plan_barrier(
+            _load(cmd, v_b)
+            h_v, hm_v, hb_v, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                traj, tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s,
-                tail_box_m, upper_m, ck, box,
+                traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
+                upper_m, ck, box, -1,
             )  # fmt: skip
             queries += q
-            have_v = True
             if hm_v >= d_now - ck[0] - RECOVER_TOL_M and hb_v >= 0.0:
                 commit = C_V_B
                 h_c = h_v
@@ -983,33 +971,25 @@ def filter_core(
             commit = C_ZERO
             h_c = h_t
     else:
-        h_k, hm_k, _, _, q, k_k, kc_k = plan_barrier(
+        h_k, _, _, _, q, _ = plan_barrier(
             x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-            tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
-            upper_m, ck, box,
+            tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck,
+            box, -1,
         )  # fmt: skip
         queries += q
         if h_k >= 0.0:
             commit = C_CANDIDATE
             h_c = h_k
-        if commit < 0 and not vb_is_zero:
-            if c0 == v_b[0] and c1 == v_b[1] and c2 == v_b[2] and c3 == 0.0:
-                # λ = 0: the blend is v_b, whose plan was just judged
-                h_v = h_k
-                hm_v = hm_k
-                k_v = k_k
-                kc_v = kc_k
-            else:
-                for i in range(3):
-                    cmd[i] = v_b[i]
-                cmd[3] = 0.0
-                h_v, hm_v, _, _, q, k_v, kc_v = plan_barrier(
+        elif not vb_is_zero:
+            h_v = h_k  # λ = 0: the blend is v_b, whose plan was just judged
+            if not blend_is_vb:
+                _load(cmd, v_b)
+                h_v, _, _, _, q, _ = plan_barrier(
                     x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                    traj, tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s,
-                    tail_box_m, upper_m, ck, box,
+                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
+                    upper_m, ck, box, -1,
                 )  # fmt: skip
                 queries += q
-            have_v = True
             if h_v >= 0.0:
                 commit = C_V_B
                 h_c = h_v
@@ -1018,113 +998,177 @@ def filter_core(
             commit = C_ZERO
             h_c = h_t
         if commit < 0 and not vp_is_zero and not vp_is_vb:
-            # The escape: v_perf itself (yaw rate 0, as λ = 0 gives), sent if its plan passes.
-            for i in range(3):
-                cmd[i] = v_perf[i]
-            cmd[3] = 0.0
-            h_p, hm_p, _, _, q, k_p, kc_p = plan_barrier(
+            _load(cmd, v_perf)  # the escape (yaw rate 0, as λ = 0 gives)
+            h_p, _, _, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                traj, tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s,
-                tail_box_m, upper_m, ck, box,
+                traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
+                upper_m, ck, box, -1,
             )  # fmt: skip
             queries += q
-            have_p = True
             if h_p >= 0.0:
                 commit = C_CANDIDATE
-                cand_is_perf = True
+                send_perf = True
                 h_c = h_p
-    least_unsafe = 0.0
+    out[O_LEAST_UNSAFE] = 0.0
+    out[O_T_ENTRY] = math.inf
     if commit < 0:
-        # Nothing passes: send the least unsafe of v_perf, v_b and zero by _less_unsafe (the
-        # plan entering the hard margin last; then reaching contact last; then the highest
-        # minimum of h; then the slowest approach to the nearest point), not by h_T^Ω, which
-        # saturates near -(radius + hard margin) for every plan through an obstacle (and whose
-        # h_b can dominate it). Zero is judged by what it sends (the backup from x0, prev_cmd
-        # still in flight) over the others' horizon, so entries and minima cover equal times.
-        least_unsafe = 1.0
+        # Nothing passes: rank zero, v_b and v_perf (safety_filter step 4), each by what it
+        # does when kept: the filter decides again every period, and while no plan passes a
+        # command away keeps ranking first, so it is flown for more than the commit hold.
+        # Judged on the commit plan instead (the command for the commit hold, then a hold
+        # anchored where it begins, deeper in), a hold ranks above a command away for a
+        # vehicle whose hold brakes slower than the command does (px4-v1.16 from 0.5 m/s).
+        # One estimator tube for all (velocity-controlled through the latency and the commit
+        # hold; throughout under a zero-velocity backup): it bounds the estimate's error,
+        # whatever is sent; with each plan's own, a hold would rank above every command
+        # merely for not being velocity-controlled (px4-v1.16's 1 m/s bias bound grows 0.2 m
+        # over the 0.2 s hold, in any direction).
+        keep = per_steps + n_backup
+        k_rank = lat_steps + keep
+        if p[mk.P_BACKUP_HOLD] > 0.5:
+            k_rank = lat_steps + per_steps
         for i in range(4):
             cmd[i] = 0.0
-        h_z, hm_z, _, _, q, k_z, kc_z = plan_barrier(
-            x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup + per_steps, anchor, tube,
-            traj, tree, clear_radius, contact_h, stop_speed_mps, hb_time_s, coast_s,
-            tail_box_m, upper_m, ck, box,
+        k_z, hm_z, q_z = _kept_plan(
+            True, cmd, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj, tree,
+            clear_radius, tail_box_m, upper_m, ck, box, k_rank,
         )  # fmt: skip
-        queries += q
-        never = lat_steps + per_steps + n_backup + 1  # every ranked plan has this many samples
-        # A command's approach: its component towards the nearest point (zero's is 0, one
-        # moving away from the obstacle is negative).
-        ux = 0.0
-        uy = 0.0
-        uz = 0.0
-        if i_now >= 0 and d_now > 1e-12:
-            pts = tree[0]
-            ux = (pts[i_now, 0] - px) / d_now
-            uy = (pts[i_now, 1] - py) / d_now
-            uz = (pts[i_now, 2] - pz) / d_now
-        commit = C_ZERO
-        h_c = h_z
-        k_best = k_z
-        kc_best = kc_z
-        hm_best = hm_z
-        ap_best = 0.0
-        if have_v:
-            ap = v_b[0] * ux + v_b[1] * uy + v_b[2] * uz
-            if _less_unsafe(k_v, kc_v, hm_v, ap, k_best, kc_best, hm_best, ap_best, never):
-                commit = C_V_B
-                h_c = h_v
-                k_best = k_v
-                kc_best = kc_v
-                hm_best = hm_v
-                ap_best = ap
-        if have_p:
-            ap = v_perf[0] * ux + v_perf[1] * uy + v_perf[2] * uz
-            if _less_unsafe(k_p, kc_p, hm_p, ap, k_best, kc_best, hm_best, ap_best, never):
-                commit = C_CANDIDATE
-                cand_is_perf = True
-                h_c = h_p
+        have_v = not vb_is_zero
+        k_v, hm_v, q_v = _kept_plan(
+            have_v, v_b, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj,
+            tree, clear_radius, tail_box_m, upper_m, ck, box, k_rank,
+        )  # fmt: skip
+        have_p = not vp_is_zero and not vp_is_vb
+        k_p, hm_p, q_p = _kept_plan(
+            have_p, v_perf, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj,
+            tree, clear_radius, tail_box_m, upper_m, ck, box, k_rank,
+        )  # fmt: skip
+        queries += q_z + q_v + q_p
+        ux, uy, uz = _unit_towards(tree, i_now, d_now, px, py, pz)
+        ap_v = v_b[0] * ux + v_b[1] * uy + v_b[2] * uz
+        ap_p = v_perf[0] * ux + v_perf[1] * uy + v_perf[2] * uz
+        commit, by, k_sent = _least_unsafe(
+            k_z, hm_z, have_v, k_v, hm_v, ap_v, have_p, k_p, hm_p, ap_p
+        )
+        send_perf = commit == C_CANDIDATE
+        h_c = h_t if commit == C_ZERO else (h_v if commit == C_V_B else h_p)
+        out[O_LEAST_UNSAFE] = by
+        if k_sent <= lat_steps + keep:
+            out[O_T_ENTRY] = k_sent * dt_s
     # Load the chosen command.
     if commit == C_ZERO:
         for i in range(4):
             cmd[i] = 0.0
     elif commit == C_V_B:
-        for i in range(3):
-            cmd[i] = v_b[i]
-        cmd[3] = 0.0
-    elif cand_is_perf:
-        for i in range(3):
-            cmd[i] = v_perf[i]
-        cmd[3] = 0.0
+        _load(cmd, v_b)
+    elif send_perf:
+        _load(cmd, v_perf)
     else:
-        cmd[0] = c0
-        cmd[1] = c1
-        cmd[2] = c2
-        cmd[3] = c3
+        for i in range(3):
+            cmd[i] = lam * v_perf[i] + (1.0 - lam) * v_b[i]
+        cmd[3] = lam * yaw_des
     out[O_V_SAFE] = cmd[0]
     out[O_V_SAFE + 1] = cmd[1]
     out[O_V_SAFE + 2] = cmd[2]
     out[O_YAW_SAFE] = cmd[3]
     out[O_H_COMMIT] = h_c
     out[O_COMMIT] = commit
-    out[O_LEAST_UNSAFE] = least_unsafe
     out[O_QUERIES] = queries
 
 
 @njit(cache=True)
-def _less_unsafe(k_a, kc_a, hm_a, ap_a, k_b, kc_b, hm_b, ap_b, never):
-    """Plan a ranks above plan b when no plan passes (k: entry sample, kc: contact sample,
-    ``never`` = n + 1 if none; -1: a non-finite plan, last). First-passage times first, as
-    they do not saturate: a enters the hard margin at a later sample, else its body reaches an
-    obstacle at a later sample; then, if neither reaches one, a's tightened minimum h is
-    higher by more than LEAST_UNSAFE_TOL_M (the minimum of a plan through an obstacle
-    saturates near -(radius + hard margin): it ranks nothing); else a's command approaches the
-    nearest point slower by more than LEAST_UNSAFE_TOL_MPS (ap, m/s)."""
+def _kept_plan(
+    use, v, x0, prev_cmd, lat_steps, cmd, keep_steps, p, dt_s, anchor, tube, traj, tree,
+    clear_radius_m, tail_box_m, upper_m, ck, box, k_vel,
+):  # fmt: skip
+    """(entry sample, h_min, queries) of the ranking's plan for the command v (3,; loaded into
+    cmd with yaw rate 0; v may be cmd itself): prev_cmd for the latency (still in flight),
+    then v kept for keep_steps; for a zero v, the backup instead (what a zero commit sends).
+    (-1, -inf, 0) if not use. The estimator tube counts k_vel velocity-controlled steps. No
+    coast term: it covers the next step's longer horizon in the commit argument, and a kept
+    command still moving at the end would have its last sample lowered for it (h_b is not
+    used)."""
+    if not use:
+        return -1, -math.inf, 0
+    _load(cmd, v)
+    is_zero = cmd[0] == 0.0 and cmd[1] == 0.0 and cmd[2] == 0.0 and cmd[3] == 0.0
+    steps_b = 0 if is_zero else keep_steps
+    _, h_min, _, _, q, k_enter = plan_barrier(
+        x0, prev_cmd, lat_steps, cmd, steps_b, p, dt_s, keep_steps - steps_b, anchor, tube,
+        traj, tree, clear_radius_m, 0.0, 0.0, 0.0, tail_box_m, upper_m, ck, box, k_vel,
+    )  # fmt: skip
+    return k_enter, h_min, q
+
+
+@njit(cache=True)
+def _load(cmd, v):
+    """cmd = [v, yaw rate 0]."""
+    for i in range(3):
+        cmd[i] = v[i]
+    cmd[3] = 0.0
+
+
+@njit(cache=True)
+def _unit_towards(tree, i_near, d_near, px, py, pz):
+    """The unit vector from (px, py, pz) to the nearest point i_near at d_near (0 if none)."""
+    if i_near < 0 or d_near <= 1e-12:
+        return 0.0, 0.0, 0.0
+    pts = tree[0]
+    return (
+        (pts[i_near, 0] - px) / d_near,
+        (pts[i_near, 1] - py) / d_near,
+        (pts[i_near, 2] - pz) / d_near,
+    )
+
+
+@njit(cache=True)
+def _rank(k_a, hm_a, ap_a, k_b, hm_b, ap_b):
+    """(criterion, a above b): plan a against plan b when no plan passes (safety_filter step 4;
+    k: entry sample, n + 1 if none, -1 for a non-finite plan; hm: tightened minimum of h,
+    not combined with h_b; ap: the command's speed towards the nearest point, m/s).
+
+    First the entry into the hard margin, later above: unlike h_T^Ω it does not saturate (a
+    plan through an obstacle ends near -(radius + hard margin) whatever it does, a command
+    away delays the entry). On the same sample the higher minimum of h (by more than
+    LEAST_UNSAFE_TOL_M), then the slower approach (by more than LEAST_UNSAFE_TOL_MPS: a
+    command that moves away is not beaten by zero on a tie); else RANK_ORDER (a tie)."""
     if k_a != k_b:
-        return k_a > k_b
-    if kc_a != kc_b:
-        return kc_a > kc_b
-    if kc_a == never and abs(hm_a - hm_b) > LEAST_UNSAFE_TOL_M:
-        return hm_a > hm_b
-    return ap_a < ap_b - LEAST_UNSAFE_TOL_MPS
+        return RANK_ENTRY, k_a > k_b
+    if abs(hm_a - hm_b) > LEAST_UNSAFE_TOL_M:
+        return RANK_H_MIN, hm_a > hm_b
+    if abs(ap_a - ap_b) > LEAST_UNSAFE_TOL_MPS:
+        return RANK_APPROACH, ap_a < ap_b
+    return RANK_ORDER, False
+
+
+@njit(cache=True)
+def _least_unsafe(k_z, hm_z, have_v, k_v, hm_v, ap_v, have_p, k_p, hm_p, ap_p):
+    """(commit code, RANK_* that decided, entry sample of the sent plan): the first by _rank
+    of zero (z, approach 0), v_b (v, if have_v) and v_perf (p, if have_p), a tie keeping the
+    earlier. The RANK_* is the deepest criterion needed to separate the sent plan from every
+    other (RANK_ONLY if it was the only one)."""
+    best = C_ZERO
+    k_b = k_z
+    hm_b = hm_z
+    ap_b = 0.0
+    if have_v and _rank(k_v, hm_v, ap_v, k_b, hm_b, ap_b)[1]:
+        best = C_V_B
+        k_b = k_v
+        hm_b = hm_v
+        ap_b = ap_v
+    if have_p and _rank(k_p, hm_p, ap_p, k_b, hm_b, ap_b)[1]:
+        best = C_CANDIDATE
+        k_b = k_p
+        hm_b = hm_p
+        ap_b = ap_p
+    by = 0
+    if best != C_ZERO:
+        by = max(by, _rank(k_b, hm_b, ap_b, k_z, hm_z, 0.0)[0])
+    if have_v and best != C_V_B:
+        by = max(by, _rank(k_b, hm_b, ap_b, k_v, hm_v, ap_v)[0])
+    if have_p and best != C_CANDIDATE:
+        by = max(by, _rank(k_b, hm_b, ap_b, k_p, hm_p, ap_p)[0])
+    return best, (by if by > 0 else RANK_ONLY), k_b
 
 
 @njit(cache=True)

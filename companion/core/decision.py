@@ -24,10 +24,10 @@ class Reason(enum.Enum):
     # h_T^Ω <= 0: λ = 0, v_safe = v_b (v_perf when recovering, or when only its plan passed:
     # the escape; see safety_filter)
     BACKUP_BARRIER = "backup_barrier"
-    # Holding v_safe for one period failed: sent v_b (or, with Decision.least_unsafe, the
-    # non-zero plan that was least unsafe).
+    # Holding v_safe for the commit hold failed: sent v_b (or, with Decision.least_unsafe,
+    # the non-zero plan that ranked first).
     BACKUP_COMMIT = "backup_commit"
-    # v_b failed the commit check too: sent zero (with least_unsafe: zero was least unsafe)
+    # v_b failed the commit check too: sent zero (with least_unsafe: zero ranked first)
     BACKUP_COMMIT_ZERO = "backup_commit_zero"
     NO_COMMAND = "no_command"  # no (fresh) command: v_des = 0
     INVALID_COMMAND = "invalid_command"  # NaN/inf/absurd command: v_des = 0
@@ -210,17 +210,23 @@ class Decision:
             v_perf itself (yaw rate 0) when recovering or in the escape (blend, v_b and zero
             failed, v_perf's plan passed). With least_unsafe, the one sent.
         least_unsafe: no plan passed the commit check (nor, when recovering, the recovery
-            rule); commit names the one sent: of v_perf ("candidate"), v_b and zero, the plan
-            that enters the hard margin (tightened h < 0) at the latest sample, never being
-            latest; on a tie, whose body reaches an obstacle (h < -hard margin) latest; then,
-            if neither reaches one, the highest minimum of h (by > 1 mm); then the command
-            approaching the nearest point slowest (by > 1 mm/s); a full tie keeps "zero",
-            then "v_b" (see safety_filter, step 4). h_commit_m is its h_T^Ω.
+            rule); commit names the one sent, ranked first of v_perf ("candidate"), v_b and
+            zero by what each does when kept (see safety_filter, step 4): the one that enters
+            the hard margin (tightened h < -1 mm) at the latest sample, never being latest;
+            on the same sample the highest minimum of h (by > 1 mm); then the command
+            approaching the nearest point slowest (by > 1 mm/s, so a command away beats
+            zero); a complete tie keeps "zero", then "v_b". h_commit_m is its commit plan's
+            h_T^Ω. This holds at h(x0) >= 0 too (outside the margin but unable to stop in
+            time: no plan passes).
+        least_unsafe_by: with least_unsafe, the deepest criterion needed to separate the sent
+            command from every other ranked one: "entry", "h_min", "approach", "order" (a
+            complete tie) or "only" (v_b and v_perf were zero); "" otherwise.
+        t_entry_s: with least_unsafe, the time from now at which the sent command, kept,
+            first enters the hard margin (inf: not within the horizon; inf without
+            least_unsafe).
         recovering: h(x0) < 0 (already inside the hard margin): plans were judged by the
             recovery rule (no sample below h(x0), stops at the end; see safety_filter), in
-            the order v_perf ("candidate"), v_b, zero; least_unsafe if none passed it. At
-            h(x0) >= 0 a vehicle that cannot stop in time is not recovering: the commit
-            check's escape and least_unsafe cover it.
+            the order v_perf ("candidate"), v_b, zero; least_unsafe if none passed it.
         margin_inflation_m: extra margin applied for a stale-ish cloud.
         command_clamped: the command's speed or yaw rate was clamped.
         hold_position_m: (3,) core frame, or None. When set, the setpoint to send is a hold
@@ -248,6 +254,8 @@ class Decision:
     margin_inflation_m: float = 0.0
     command_clamped: bool = False
     least_unsafe: bool = False
+    least_unsafe_by: str = ""
+    t_entry_s: float = math.inf
     recovering: bool = False
     hold_position_m: np.ndarray | None = None
 
@@ -354,6 +362,8 @@ class Decision:
             rec["hold"] = rv(self.hold_position_m)
         if self.least_unsafe:
             rec["least_unsafe"] = True
+            rec["ranked_by"] = self.least_unsafe_by
+            rec["t_entry_s"] = r(self.t_entry_s)
         if self.recovering:
             rec["recovering"] = True
         return rec

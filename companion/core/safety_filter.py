@@ -19,19 +19,28 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    If that fails too, zero (the pure backup) if its plan passes. If that fails too (then
    h_T^Ω < 0, so λ = 0 and the blend is ``v_b``), try ``v_perf`` itself, yaw rate 0: the
    escape, the planner's command through the performance filter (commit "candidate"). If no
-   plan passes, send the least unsafe of ``v_perf``, ``v_b`` and zero (zero judged by what it
-   sends, the backup from x0, over the others' horizon), ranked by, in turn:
-   (a) the first sample whose tightened h is below 0, when the plan enters the hard margin:
-   later is better, never best; (b) the first below −hard margin, when the body reaches the
-   obstacle: later is better; (c) if neither reaches it, the minimum of h over the samples
-   (not combined with h_b), higher by more than ``LEAST_UNSAFE_TOL_M`` (1 mm); (d) the
-   command's speed towards the nearest point, lower by more than ``LEAST_UNSAFE_TOL_MPS``
-   (1 mm/s). A complete tie keeps zero, then ``v_b``. Not h_T^Ω: it saturates, every plan
-   through an obstacle ending near −(radius + hard margin) whatever it does, and h_b (a plan
-   still moving at T) can dominate it; the first-passage times do not saturate (a command
-   away delays them, one on advances them), and the minimum is compared only where it has
-   not saturated (no contact). ``Decision.commit`` says which was sent,
-   ``Decision.least_unsafe`` that none passed.
+   plan passes, send the least unsafe of ``v_perf``, ``v_b`` and zero, each judged by what it
+   does when kept (after the setpoint in flight, the command for the commit hold and the
+   horizon; zero: the backup from x0), ranked by, in turn: (a) the first sample whose
+   tightened h is more than ``LEAST_UNSAFE_TOL_M`` (1 mm) below 0, when the plan enters the
+   hard margin: later is better, never best; (b) on the same sample, the minimum of h over
+   the samples (not combined with h_b), higher by more than 1 mm; (c) the command's speed
+   towards the nearest point, lower by more than ``LEAST_UNSAFE_TOL_MPS`` (1 mm/s): zero
+   does not beat a command away on a tie. A complete tie keeps zero, then ``v_b``. Not
+   h_T^Ω: it saturates (every plan through an obstacle ends near −(radius + hard margin)
+   whatever it does, and h_b of a plan still moving at T can dominate it), so ties sent
+   zero, and zero does not stop a vehicle that creeps on; the entry time does not saturate
+   (a command away delays it, one on advances it). Kept, because the filter decides again
+   every period and a command away that ranks first keeps ranking first: judged on its
+   commit plan (a hold anchored where the commit hold ends, deeper in), the hold would rank
+   above a command away wherever the hold brakes slower than the command (px4-v1.16 from
+   0.5 m/s). One estimator tube for all (velocity-controlled through the latency and the
+   commit hold; throughout under a zero-velocity backup): it bounds the estimate's error
+   whatever is sent, and with each plan's own a hold would out-rank every command merely
+   for not being velocity-controlled. ``Decision.commit`` says which was sent (h_commit_m:
+   its commit plan's h_T^Ω), ``Decision.least_unsafe`` that none passed,
+   ``Decision.least_unsafe_by`` which criterion decided and ``Decision.t_entry_s`` when the
+   sent command, kept, enters the hard margin.
 5. Recovery (beyond the paper): when h(x0) < 0 (inside the hard margin: the guarantee is
    already lost, the goal is to get out), every plan has h_T^Ω <= h(x0) < 0 and step 4 would
    reject them all and send zero forever (a trap: commanding away does nothing). Instead a
@@ -41,12 +50,11 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    rest), and h_b >= 0. Candidates in order: ``v_perf`` (inside the soft margin it pushes
    out of the nearest obstacle; a command pointing away passes unchanged), ``v_b``, zero; if
    none passes, the least-unsafe ranking of step 4 (all plans enter at sample 0 there, so
-   (b)-(d) decide). ``Decision.recovering`` says so; λ = 0. At h(x0) >= 0 (including
+   (b)-(c) decide). ``Decision.recovering`` says so; λ = 0. At h(x0) >= 0 (including
    exactly 0) step 4 applies; a vehicle outside the margin that cannot stop in time (every
-   plan fails) is covered by its escape and ranking: a command whose plan passes is sent,
-   and zero or a hold is sent in place of a command away only if its own plan enters the
-   margin later, or reaches the obstacle later, or dips less, or (a complete tie) the
-   command does not approach the nearest point slower.
+   plan fails) gets its escape and ranking: a command whose plan passes is sent, else the
+   one ranked first, so zero or a hold is sent in place of a command away only if its own
+   plan enters the margin later or dips less.
 
 Guarantee (nominal). Assume (A1) the prediction model is the vehicle's true closed loop
 (autopilot + airframe) and no disturbance acts; (A2) the state estimate is exact; (A3) the
@@ -75,9 +83,11 @@ of the exact value (a plan's recomputed value can then dip that much below zero 
 vehicle being any less safe).
 
 Cost: two rollouts (λ's backup and the commit plan; at most two more when the candidate
-fails: ``v_b`` unless it is the blend, ``v_perf`` when zero fails too, zero over the full
-horizon when none passes) and about a hundred exact nearest-point queries per step at T = 2 s,
-dt = 10 ms (a failing plan is pruned less until its entry and contact are found); see
+fails: ``v_b`` unless it is the blend, ``v_perf`` when zero fails too; and the ranking's three
+when none passes, each kept command and zero's backup: for px4-v1.16 at T = 6 s about 8 ms
+against 2 ms for a passing step, on a shared 2-core machine) and about a hundred exact
+nearest-point queries per step at T = 2 s, dt = 10 ms (a failing plan is pruned less until
+its entry is found); see
 ``companion.core._bench``. Give the cloud a voxel index for the performance filter
 (``CloudSnapshot.from_points``) so its direction search does not grow with density.
 
@@ -125,6 +135,8 @@ _MAX_ABS_RATE_RADPS = 100.0
 _MAX_ABS_MOTOR_RADPS = 1.0e5
 _MAX_ABS_YAW_RAD = 1.0e6
 _COMMIT_NAMES = ("candidate", "v_b", "zero")
+# Decision.least_unsafe_by for the kernel's RANK_* codes (index = code).
+_RANK_NAMES = ("", "entry", "h_min", "approach", "order", "only")
 
 
 def _steps(duration_s: float, dt_s: float) -> int:
@@ -312,7 +324,8 @@ class SafetyFilter:
         v_safe = out[fk.O_V_SAFE : fk.O_V_SAFE + 3].copy()
         yaw_safe = float(out[fk.O_YAW_SAFE])
         commit = int(out[fk.O_COMMIT])
-        least_unsafe = bool(out[fk.O_LEAST_UNSAFE] > 0.0)
+        ranked_by = _RANK_NAMES[int(out[fk.O_LEAST_UNSAFE])]
+        least_unsafe = ranked_by != ""
         recovering = bool(out[fk.O_RECOVERING] > 0.0)
         if not (np.all(np.isfinite(v_safe)) and math.isfinite(yaw_safe)):
             # Cannot happen for a validated state; never let it out.
@@ -352,6 +365,8 @@ class SafetyFilter:
             reason=reason,
             commit=_COMMIT_NAMES[commit],
             least_unsafe=least_unsafe,
+            least_unsafe_by=ranked_by,
+            t_entry_s=float(out[fk.O_T_ENTRY]),
             recovering=recovering,
             margin_inflation_m=inflation,
             command_clamped=clamped,

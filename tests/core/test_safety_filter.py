@@ -101,8 +101,8 @@ def brute_barrier(
 
 
 def first_below(h: np.ndarray, level: float) -> int:
-    """The first sample of h below level (n + 1 if none): a plan's entry into the hard margin
-    (level 0) or its contact (-hard margin: the body reaches the obstacle)."""
+    """The first sample of h below level (n + 1 if none): at ENTER_H_M, a plan's entry into
+    the hard margin."""
     below = np.flatnonzero(h < level)
     return int(below[0]) if below.size else h.shape[0]
 
@@ -150,35 +150,28 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
     ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, tube, k_vel)
-    contact = -0.2
     h_ref = brute_h(traj, dt, pts, 0.45, coast_s, tube, k_vel)
     tube = np.array(tube)
-
-    def first(level, slack=0.0):
-        return first_below(h_ref, level + slack)
-
     for tail_box_m in (0.0, 0.01):
-        h_t, h_min, h_b, _, queries, k_enter, k_contact = fk.trajectory_barrier(
-            traj, n, dt, tree, 0.45, contact, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3,
-            ck, box,
-        )  # fmt: skip
+        h_t, h_min, h_b, _, queries, k_enter = fk.trajectory_barrier(
+            traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3, ck, box
+        )
         # THEN they agree exactly (to rounding) without a tail box; with one, the result is
         # never above the definition and at most the box diagonal below it
         assert h_min <= ref[1] + 1e-12
         assert h_min >= ref[1] - tail_box_m - 1e-12
         assert h_b == pytest.approx(ref[2], abs=1e-12)
         assert h_t == pytest.approx(min(h_min, h_b), abs=1e-15)
-        # and the first samples below 0 (entering the hard margin) and below -hard margin
-        # (contact) are those of the definition, although the pruning skips samples: exactly
-        # without a tail box; with one never later, and no earlier than the definition's less
-        # the box diagonal (the tail's bound is that much low at most)
+        # and the first sample below ENTER_H_M (the plan enters the hard margin) is the
+        # definition's, although the pruning skips samples: exactly without a tail box; with
+        # one never later, and no earlier than the first below ENTER_H_M + the box diagonal
+        # (the tail's bound is that much low at most)
         if tail_box_m == 0.0:
             assert h_t == pytest.approx(ref[0], abs=1e-12)
-            assert k_enter == first(0.0)
-            assert k_contact == first(contact)
+            assert k_enter == first_below(h_ref, fk.ENTER_H_M)
         else:
-            assert first(0.0, tail_box_m) <= k_enter <= first(0.0)
-            assert first(contact, tail_box_m) <= k_contact <= first(contact)
+            lo = first_below(h_ref, fk.ENTER_H_M + tail_box_m)
+            assert lo <= k_enter <= first_below(h_ref, fk.ENTER_H_M)
         # and pruning never costs more than querying every sample, one box per chunk of 8
         # and the tail box (the old bound n + 3 was beaten by a hypothesis example: one point,
         # a jittery slow trajectory, where most chunk boxes fail to prune)
@@ -506,37 +499,55 @@ def test_vehicle_state_from_kinematics_hovers_and_validates_shape():
 def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
     """The plans the least-unsafe rule ranks for decision ``d`` of a fresh filter (nothing in
     flight, no hold under way), rolled out with the model and judged by brute force (every
-    sample against every point): {name: {h_T, h_min, enter, contact, never, approach}}.
-    "zero" is what a zero commit sends (the backup from x0) over the others' horizon; enter
-    and contact are sample indices, ``never`` (n + 1) if the plan does not get there."""
+    sample against every point): {name: {h_T, enter, h_min, never, approach}}.
+
+    h_T: h_T^Ω of its commit-check plan (the command for the commit hold, then the backup;
+    zero's is d.h_T_m). enter, h_min: the ranking's plan (the command kept after the latency
+    for the commit hold and the horizon; zero: the backup from x0), with one estimator tube
+    for all (velocity-controlled through the latency and the commit hold under a hold backup,
+    throughout otherwise) and no coast term; enter is the first sample below ENTER_H_M (1 mm
+    inside the hard margin), ``never`` (n + 1) if none.
+    approach: the command's speed towards the nearest point."""
     cfg = filt.config
-    assert cfg.estimate_position_error_m == 0.0
-    assert cfg.estimate_velocity_bias_mps == 0.0
+    tube = tuple(filt._ws["tube"])  # the estimator tube of this step (the cloud's age in it)
     x0 = filt._x.copy()  # the step's model state (the loop's integral prior included)
     lat, hold, n_b = filt.latency_steps, filt.commit_steps, filt.n_backup
     clear = filt.vehicle_radius_m + cfg.hard_margin_m
     pts = cloud.index.points
     towards = (d.nearest_point - x0[0:3]) / d.nearest_distance_m
-    plans = {"zero": (np.zeros(3), 0, n_b + hold)}
+    n = lat + hold + n_b
+    k_rank = lat + hold if filt.holds_position else n
+
+    def rollout(v, steps_b, n_backup):
+        traj = np.zeros((n + 1, x0.shape[0]))
+        cmd = np.array([*v, 0.0])
+        m = fk.plan_rollout(
+            x0, np.zeros(4), lat, cmd, steps_b, np.zeros(4), filt._p, filt.dt_s, n_backup, traj
+        )
+        return traj[: m + 1]
+
+    plans = {"zero": np.zeros(3)}
     if np.any(d.v_b != 0.0):
-        plans["v_b"] = (d.v_b, hold, n_b)
-    if np.any(d.v_perf != 0.0) and np.any(d.v_perf != d.v_b):
-        plans["candidate"] = (d.v_perf, hold, n_b)
+        plans["v_b"] = d.v_b
+    if np.any(d.v_perf != 0.0) and np.abs(d.v_perf - d.v_b).sum() > fk._SAME_MPS:
+        plans["candidate"] = d.v_perf
     out = {}
-    for name, (v, steps_b, n_backup) in plans.items():
-        traj = np.zeros((lat + hold + n_b + 1, x0.shape[0]))
-        n = fk.plan_rollout(
-            x0, np.zeros(4), lat, np.array([*v, 0.0]), steps_b, np.zeros(4), filt._p,
-            filt.dt_s, n_backup, traj,
-        )  # fmt: skip
-        assert n == lat + hold + n_b
-        h = brute_h(traj, filt.dt_s, pts, clear, filt.coast_time_s)
-        h_b = (cfg.stop_speed_mps - np.linalg.norm(traj[n, 3:6])) * cfg.stop_barrier_time_s
+    for name, v in plans.items():
+        if name == "zero":
+            h_t = d.h_T_m
+            kept = rollout(v, 0, hold + n_b)
+        else:
+            traj = rollout(v, hold, n_b)
+            k_vel = lat + hold if filt.holds_position else n
+            h = brute_h(traj, filt.dt_s, pts, clear, filt.coast_time_s, tube, k_vel)
+            h_b = (cfg.stop_speed_mps - np.linalg.norm(traj[n, 3:6])) * cfg.stop_barrier_time_s
+            h_t = min(float(h.min()), h_b)
+            kept = rollout(v, hold + n_b, 0)
+        h_kept = brute_h(kept, filt.dt_s, pts, clear, 0.0, tube, k_rank)  # no coast term
         out[name] = {
-            "h_T": min(float(h.min()), h_b),
-            "h_min": float(h.min()),
-            "enter": first_below(h, 0.0),
-            "contact": first_below(h, -cfg.hard_margin_m),
+            "h_T": h_t,
+            "enter": first_below(h_kept, fk.ENTER_H_M),
+            "h_min": float(h_kept.min()),
             "never": n + 1,
             "approach": float(np.dot(v, towards)),
         }
@@ -547,10 +558,8 @@ def _ranks_above(a: dict, b: dict) -> bool:
     """The least-unsafe rule of safety_filter step 4, written out for two brute-force plans."""
     if a["enter"] != b["enter"]:
         return a["enter"] > b["enter"]  # enters the hard margin later (never is latest)
-    if a["contact"] != b["contact"]:
-        return a["contact"] > b["contact"]  # the body reaches the obstacle later
-    if a["contact"] == a["never"] and abs(a["h_min"] - b["h_min"]) > fk.LEAST_UNSAFE_TOL_M:
-        return a["h_min"] > b["h_min"]  # neither reaches it: the shallower dip
+    if abs(a["h_min"] - b["h_min"]) > fk.LEAST_UNSAFE_TOL_M:
+        return a["h_min"] > b["h_min"]  # on the same sample: the shallower dip
     return a["approach"] < b["approach"] - fk.LEAST_UNSAFE_TOL_MPS  # the slower approach
 
 
@@ -577,42 +586,48 @@ _SENT = {"zero": Reason.BACKUP_COMMIT_ZERO, "v_b": Reason.BACKUP_COMMIT}
 
 
 @pytest.mark.parametrize(
-    ("preset", "wall_m", "speed", "v_cmd", "sent"),
+    ("preset", "wall_m", "speed", "v_cmd", "sent", "by"),
     [
-        # inside the soft margin, commanded on: v_perf is v_b's push-out, which stops shorter
-        ("paper", 0.5, 0.2, (0.2, 0.0, 0.0), "v_b"),
-        ("paper", 0.55, 0.5, (0.5, 0.0, 0.0), "v_b"),
-        ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), "v_b"),
-        # the push-out beats the commanded slide along the wall (the same push, later entry
-        # or a shallower dip)
-        ("paper", 0.6, 1.0, (0.5, 1.0, 0.0), "v_b"),
-        ("px4", 0.6, 0.5, (0.5, 1.0, 0.0), "v_b"),
+        # inside the soft margin, commanded on: v_perf is v_b's push-out, which enters later
+        # or dips less than zero
+        ("paper", 0.5, 0.2, (0.2, 0.0, 0.0), "v_b", "entry"),
+        ("paper", 0.55, 0.5, (0.5, 0.0, 0.0), "v_b", "h_min"),
+        ("paper", 0.6, 1.0, (0.5, 1.0, 0.0), "v_b", "h_min"),
+        # the slide along the wall with the push-out beats both (px4 brakes slower than paper)
+        ("px4", 0.6, 0.5, (0.5, 1.0, 0.0), "candidate", "h_min"),
+        # both the hold and the kept 0.1 m/s push cross the wall's points (h saturates at the
+        # crossing), on the same sample: the hold crosses slower
+        ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), "zero", "h_min"),
         # outside the soft margin (v_b = 0), commanded on: v_perf still approaches, zero wins
-        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), "zero"),
-        ("px4", 0.75, 0.5, (0.5, 1.0, 0.0), "zero"),
-        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), "zero"),
-        ("paper", 1.5, 3.0, (4.0, 1.0, 0.0), "zero"),
+        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), "zero", "approach"),
+        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), "zero", "h_min"),
+        ("paper", 1.5, 3.0, (4.0, 1.0, 0.0), "zero", "entry"),
         # commanded away: the command is sent
-        ("paper", 0.6, 1.0, (-1.0, 0.0, 0.0), "candidate"),
-        ("paper", 0.7, 2.0, (-0.7, 0.7, 0.0), "candidate"),
-        ("px4", 0.6, 1.0, (-0.7, 0.7, 0.0), "candidate"),
-        ("px4-v1.16", 0.75, 1.0, (-1.0, 0.0, 0.0), "candidate"),
+        ("paper", 0.6, 1.0, (-1.0, 0.0, 0.0), "candidate", "h_min"),
+        ("paper", 0.7, 2.0, (-0.7, 0.7, 0.0), "candidate", "h_min"),
+        ("px4", 0.6, 1.0, (-0.7, 0.7, 0.0), "candidate", "h_min"),
+        ("px4", 0.7, 0.5, (-1.0, 0.0, 0.0), "candidate", "entry"),
+        ("px4-v1.16", 0.75, 1.0, (-1.0, 0.0, 0.0), "candidate", "h_min"),
     ],
 )  # fmt: skip
-def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_cmd, sent):
-    # GIVEN the vehicle too fast too close to a wall, outside the hard margin
+def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_cmd, sent, by):
+    # GIVEN the vehicle too fast too close to a wall, outside the hard margin (each preset
+    # with its estimator tube)
     filt, d, cloud = _creeping_at_a_wall(preset, wall_m, speed, v_cmd)
     assert d.h_now_m >= 0.0
     assert not d.recovering
-    # WHEN every plan (v_perf, v_b, zero; recomputed by brute force) enters the hard margin
+    # WHEN every plan (v_perf, v_b, zero; recomputed by brute force) fails the commit check
     plans = _brute_plans(filt, d, cloud)
     assert all(p["h_T"] < 0.0 for p in plans.values())
-    # THEN the decision says so and sends the plan that ranks first by the rule: the latest
-    # entry into the hard margin, then the latest contact, then (none reaching contact) the
-    # highest minimum of h, then the slowest approach; here the expected one
+    # THEN the decision says so and sends the plan that ranks first by the rule (each command
+    # kept: the latest entry into the hard margin, then the highest minimum of h, then the
+    # slowest approach); here the expected one, decided by the expected criterion
     assert d.least_unsafe
     assert d.commit == _least_unsafe_by_the_rule(plans) == sent
+    assert d.least_unsafe_by == by
     assert d.h_commit_m == pytest.approx(plans[sent]["h_T"], abs=1e-9)
+    k = plans[sent]["enter"]
+    assert d.t_entry_s == (math.inf if k == plans[sent]["never"] else k * filt.dt_s)
     expected_v = {"zero": np.zeros(3), "v_b": d.v_b, "candidate": d.v_perf}[sent]
     np.testing.assert_array_equal(d.v_safe, expected_v)
     assert d.yaw_rate_safe == 0.0
@@ -621,52 +636,59 @@ def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_c
     # AND what it sent does not rank below what it did not
     for name, p in plans.items():
         assert not _ranks_above(p, plans[sent]), name
-    assert d.to_record()["least_unsafe"] is True
+    rec = d.to_record()
+    assert rec["least_unsafe"] is True
+    assert rec["ranked_by"] == by
+    json.dumps(rec)
 
 
 def test_least_unsafe_ranks_by_entry_time_where_h_saturates():
     # GIVEN the px4 preset creeping at 0.5 m/s towards a wall 0.7 m ahead, commanded away:
-    # every plan's rollout runs into the wall (this preset brakes over seconds), so h_T^Ω
-    # saturates near -(radius + hard margin) for all of them, zero's a little higher
+    # every commit plan runs into the wall (this preset brakes over seconds), so h_T^Ω
+    # saturates at -(radius + hard margin) for all of them, zero's a little higher
     filt, d, cloud = _creeping_at_a_wall("px4", 0.7, 0.5, (-1.0, 0.0, 0.0))
     plans = _brute_plans(filt, d, cloud)
     clear = filt.vehicle_radius_m + filt.config.hard_margin_m
     for p in plans.values():
         assert p["h_T"] == pytest.approx(-clear, abs=5e-3)
-        assert p["contact"] < p["never"]
     assert plans["zero"]["h_T"] > plans["candidate"]["h_T"]  # ranking by h_T^Ω: zero
     # THEN the command away, whose plan enters the hard margin later, is sent
     assert plans["candidate"]["enter"] > plans["zero"]["enter"]
     assert d.least_unsafe
+    assert d.least_unsafe_by == "entry"
     assert d.commit == "candidate"
     np.testing.assert_array_equal(d.v_safe, (-1.0, 0.0, 0.0))
 
 
-def test_least_unsafe_on_a_complete_tie_sends_the_slower_approach_not_zero():
+def test_least_unsafe_on_a_tie_sends_the_slower_approach_not_zero():
     # GIVEN the px4 preset creeping at 0.5 m/s at a wall 0.6 m ahead, commanded on: v_perf is
-    # v_b's push-out (-0.1 m/s), too weak to change this slow preset's entry or contact sample
+    # v_b's push-out (-0.1 m/s), too weak to change this slow preset's entry sample or its
+    # minimum of h by a millimetre
     filt, d, cloud = _creeping_at_a_wall("px4", 0.6, 0.5, (0.5, 0.0, 0.0))
     plans = _brute_plans(filt, d, cloud)
     np.testing.assert_allclose(d.v_perf, d.v_b, atol=1e-12)
-    for p in plans.values():
-        assert p["enter"] == plans["zero"]["enter"]
-        assert p["contact"] == plans["zero"]["contact"] < p["never"]
+    assert set(plans) == {"zero", "v_b"}
+    assert plans["v_b"]["enter"] == plans["zero"]["enter"] < plans["zero"]["never"]
+    assert abs(plans["v_b"]["h_min"] - plans["zero"]["h_min"]) <= fk.LEAST_UNSAFE_TOL_M
     # THEN the push-out, which approaches the wall slower than zero, is sent
     assert d.least_unsafe
+    assert d.least_unsafe_by == "approach"
     assert d.commit == "v_b"
     assert d.v_safe[0] == pytest.approx(-0.1)
 
 
 @pytest.mark.parametrize("v_away", [(-1.0, 0.0, 0.0), (-0.6, 0.8, 0.0)])
-@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("preset", PRESET_NAMES)
 def test_creeping_at_a_wall_inside_the_stopping_distance_the_command_away_is_sent(preset, v_away):
-    # GIVEN the vehicle creeping at 0.5 m/s towards a wall 0.5 m ahead (5 cm outside the hard
-    # margin, inside its stopping distance), the planner commanding away from it
+    # GIVEN the vehicle creeping at 0.5 m/s towards a wall 0.5 m ahead, 5 cm outside the hard
+    # margin and so inside its stopping distance, with the preset's backup (a hold for
+    # px4-v1.16) and estimator tube; the planner commands away from the wall
     filt, d, cloud = _creeping_at_a_wall(preset, 0.5, 0.5, v_away)
     assert d.h_now_m == pytest.approx(0.05)
+    assert d.h_now_m < stop_distance_m(preset, 0.5)
     assert not d.recovering
-    # WHEN no plan passes: zero (a hold for position-hold presets), v_b and the command away
-    # all enter the hard margin (brute force)
+    # WHEN no plan passes: zero (the hold for position-hold presets), v_b and the command
+    # away all fail the commit check (brute force)
     plans = _brute_plans(filt, d, cloud)
     assert set(plans) == {"zero", "v_b", "candidate"}
     assert all(p["h_T"] < 0.0 for p in plans.values())
@@ -681,18 +703,68 @@ def test_creeping_at_a_wall_inside_the_stopping_distance_the_command_away_is_sen
     assert _ranks_above(plans["candidate"], plans["zero"])
 
 
+@pytest.mark.parametrize("v_away", [(-1.0, 0.0, 0.0), (-0.6, 0.8, 0.0)])
+def test_creeping_px4_v116_flown_in_closed_loop_turns_away_and_leaves(v_away):
+    # GIVEN px4-v1.16 (its hold backup and estimator tube, not an exact estimate) creeping at
+    # 0.5 m/s (its setpoint in flight) towards a wall 0.5 m ahead: clearance 0.25 m, 5 cm
+    # outside the hard margin, inside its 0.17 m stopping distance plus the tube
+    preset, v0 = "px4-v1.16", 0.5
+    params = get_preset(preset)
+    model = PredictionModel(params)
+    filt = SafetyFilter(FilterConfig(), params)
+    radius = params.airframe.vehicle_radius_m
+    x = model.hover_state(np.zeros(3))
+    x[3] = v0
+    cloud = wall_cloud(0.5)
+    # WHEN the planner commands away for 2 s, flown in closed loop on the model (latency, the
+    # holds the filter sends, PX4's integral)
+    decisions, trace, ts = _fly(filt, params, x, cloud, v_away, 2.0, sent=(v0, 0, 0, 0))
+    clearance = 0.5 - trace[:, 0] - radius  # the wall is the plane x = 0.5
+    # THEN the first setpoint is the command away, as commanded (no plan passes)
+    assert decisions[0].least_unsafe
+    np.testing.assert_allclose(decisions[0].v_safe, v_away, atol=1e-12)
+    # AND while no plan passes (the escape), every setpoint sent points away from the wall by
+    # at least v_b's push: never zero, never a hold (the planner's command, or v_b's
+    # push-out where that ranks first)
+    escape = [d for d in decisions if d.least_unsafe]
+    assert len(escape) >= 10
+    for d in escape:
+        assert d.hold_position_m is None
+        assert d.commit != "zero"
+        assert d.v_safe[0] < 0.0  # the wall's normal is +x
+        assert d.v_safe[0] <= d.v_b[0] + 1e-12
+    # AND the vehicle stops approaching no later than the backup would have stopped it from
+    # 0.5 m/s (its stopping time), goes no deeper than the backup would have (the latency at
+    # 0.5 m/s, then the backup's stopping distance), and from the turn on the clearance never
+    # decreases while the escape lasts, nor falls below the turn's afterwards
+    k_turn = int(np.argmax(trace[:, 3] <= 0.0))
+    assert trace[k_turn, 3] <= 0.0
+    assert ts[k_turn] <= model.stopping_time_s(v0)
+    c0 = clearance[0]
+    assert clearance.min() >= c0 - v0 * filt.config.link_latency_s - model.stopping_distance_m(v0)
+    k_end = 2 * filt.period_steps * max(i for i, d in enumerate(decisions) if d.least_unsafe)
+    assert k_end > k_turn
+    assert np.all(np.diff(clearance[k_turn : k_end + 1]) >= -1e-9)
+    assert clearance[k_turn:].min() >= clearance[k_turn] - 1e-9
+    # AND it leaves the hard margin, where a plan passes again
+    assert decisions[-1].h_now_m > 0.0
+    assert not decisions[-1].least_unsafe
+
+
 def test_when_zero_fails_and_the_command_away_passes_it_is_sent():
-    # GIVEN px4-v1.16 creeping at 0.5 m/s towards a wall 0.7 m ahead: its hold (zero) would
-    # enter the hard margin, so λ = 0 and the blend is v_b = 0, which fails too
-    filt, d, cloud = _creeping_at_a_wall("px4-v1.16", 0.7, 0.5, (-1.0, 0.0, 0.0))
+    # GIVEN the paper preset creeping at 0.5 m/s towards a wall 0.62 m ahead, the estimate
+    # exact: the backup (zero) would enter the hard margin, so λ = 0 and the blend is v_b
+    # (a weak push-out), whose plan fails too
+    filt, d, cloud = _creeping_at_a_wall("paper", 0.62, 0.5, (-1.0, 0.0, 0.0), EXACT_ESTIMATE)
     plans = _brute_plans(filt, d, cloud)
     assert d.h_T_m < 0.0
     assert d.lambda_ == 0.0
-    assert plans["zero"]["h_T"] < 0.0
-    np.testing.assert_array_equal(d.v_b, (0.0, 0.0, 0.0))
-    # THEN the command away, whose plan passes the commit check, is sent (not least unsafe)
+    assert plans["v_b"]["h_T"] < 0.0
+    # THEN the command away, whose plan passes the commit check, is sent (the escape; not
+    # least unsafe)
     assert plans["candidate"]["h_T"] >= 0.0
     assert not d.least_unsafe
+    assert d.least_unsafe_by == ""
     assert d.commit == "candidate"
     np.testing.assert_array_equal(d.v_safe, (-1.0, 0.0, 0.0))
     assert d.h_commit_m == pytest.approx(plans["candidate"]["h_T"], abs=1e-9)
@@ -740,24 +812,37 @@ def test_a_passing_plan_is_not_least_unsafe(name):
 # ---------------------------------------------------------------------------- recovery
 
 
-def _fly(filt: SafetyFilter, params, x, cloud, v_cmd, duration_s: float):
-    """A small closed loop on the prediction model: step the filter every command period and
-    fly its v_safe for one period (the cloud is re-stamped: always fresh). Returns
-    (decisions, states)."""
-    model = PredictionModel(params)
-    n_sub = max(1, int(round(filt.config.command_period_s / filt.dt_s)))
-    decisions, states = [], [x.copy()]
+def _fly(filt: SafetyFilter, params, x, cloud, v_cmd, duration_s: float, sent=None):
+    """A small closed loop on the prediction model (the plant), from the 16-state x: the
+    filter steps every command period (the cloud re-stamped: always fresh); what it sends
+    acts after the link latency (the setpoint before it until then; ``sent`` (4,) at the
+    start, the filter is told), holds flown as position setpoints; the plant carries PX4's
+    velocity integral, from its steady state for x's velocity (the filter's prior), and the
+    filter observes it. Returns (decisions, positions and velocities (n, 6) at every dt,
+    times (n,))."""
+    plant = PredictionModel(params)
+    xs = plant.model_state(x)
+    if params.loop == "px4":
+        xs[16:18] = params.airframe.drag_coeff_kgps / params.airframe.mass_kg * x[3:5]
+    xs[19:22] = x[3:6]  # the derivative filter at rest
+    sent = np.zeros(4) if sent is None else np.asarray(sent, dtype=float)
+    filt.note_sent(sent)
+    lat, per, dt = filt.latency_steps, filt.period_steps, filt.dt_s
+    hold_sent = None
+    decisions, trace, ts = [], [xs[0:6].copy()], [0.0]
     t = 0.0
-    for _ in range(int(round(duration_s / filt.config.command_period_s))):
-        fresh = CloudSnapshot(t, cloud.index)
-        d = filt.step(VehicleState(t, x), fresh, Command(t, v_cmd), t)
-        cmd = np.array([*d.v_safe, d.yaw_rate_safe])
-        for _ in range(n_sub):
-            x = model.step(x, cmd, filt.dt_s)
-        t += filt.config.command_period_s
+    for _ in range(int(round(duration_s / (per * dt)))):
+        state = VehicleState(t, xs[0:16], velocity_integral_mps2=xs[16:19], integral_bound_mps2=0)
+        d = filt.step(state, CloudSnapshot(t, cloud.index), Command(t, v_cmd), t)
         decisions.append(d)
-        states.append(x.copy())
-    return decisions, np.array(states)
+        for j in range(per):
+            cmd, hold = (sent, hold_sent) if j < lat else (d.command, d.hold_position_m)
+            xs = plant.step(xs, cmd, dt, hold_position_m=hold)
+            trace.append(xs[0:6].copy())
+            ts.append(ts[-1] + dt)
+        sent, hold_sent = d.command, d.hold_position_m
+        t += per * dt
+    return decisions, np.array(trace), np.array(ts)
 
 
 @pytest.mark.parametrize("preset", PRESET_NAMES)
@@ -778,7 +863,7 @@ def test_inside_the_hard_margin_a_command_away_is_sent_and_the_vehicle_leaves(pr
     assert d.to_record()["recovering"] is True
     # AND flown in closed loop on the model, the vehicle leaves the hard margin and keeps going
     filt.reset()
-    decisions, xs = _fly(filt, params, x, cloud, (-2.0, 0.0, 0.0), 2.0)
+    decisions, xs, _ = _fly(filt, params, x, cloud, (-2.0, 0.0, 0.0), 2.0)
     assert xs[-1, 0] < -0.5
     assert decisions[-1].h_now_m > 0.0
     assert not decisions[-1].recovering
@@ -795,14 +880,14 @@ def test_inside_the_hard_margin_a_command_away_is_sent_and_the_vehicle_leaves(pr
 def test_inside_the_hard_margin_a_command_into_the_wall_never_approaches(
     clearance_m, angle_rad, speed_mps, preset
 ):
-    # GIVEN the vehicle hovering inside the hard margin of a wall
+    # GIVEN the vehicle hovering inside the hard margin of a wall (the preset's estimator tube)
     params = get_preset(preset)
-    filt = SafetyFilter(EXACT_ESTIMATE, params)
+    filt = SafetyFilter(FilterConfig(), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     cloud = wall_cloud(params.airframe.vehicle_radius_m + clearance_m)
     # WHEN the command points into the wall (up to 72 deg off its normal)
     v = speed_mps * np.array([math.cos(angle_rad), math.sin(angle_rad), 0.0])
-    decisions, xs = _fly(filt, params, x, cloud, v, 0.6)
+    decisions, xs, _ = _fly(filt, params, x, cloud, v, 0.6)
     # THEN every decision inside the hard margin recovers, and the vehicle never gets closer
     assert decisions[0].recovering
     assert decisions[0].v_safe[0] < 0.0
@@ -827,10 +912,19 @@ def test_exactly_at_the_hard_margin_the_commit_rule_is_unchanged(name):
     # moving plans' sampled bound dips below 0 and zero (h stays at 0) is sent
     assert d.h_now_m == 0.0
     assert not d.recovering
-    assert d.commit == "zero"
-    assert d.reason is Reason.BACKUP_COMMIT_ZERO
-    np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
     assert "recovering" not in d.to_record()
+    if d.least_unsafe:
+        # (px4: its hover settles by ~1e-14 m, so zero's h_T^Ω rounds to a hair below 0 and
+        # no plan passes) the ranking sends the command away, not zero: no plan enters the
+        # margin by a millimetre, their minima tie, and it approaches slowest
+        assert d.h_T_m > -1e-9
+        assert d.least_unsafe_by == "approach"
+        assert d.commit == "candidate"
+        np.testing.assert_allclose(d.v_safe, (-2.0, 0.0, 0.0))
+    else:
+        assert d.commit == "zero"
+        assert d.reason is Reason.BACKUP_COMMIT_ZERO
+        np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
     # AND a hair inside the margin the recovery rule takes over and sends the command
     cloud_in = CloudSnapshot(0.0, PointIndex.build(np.array([[px - 1e-6, 0.0, 0.0]])))
     filt.reset()

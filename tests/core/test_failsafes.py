@@ -9,7 +9,6 @@ added later are covered), each with its recommended horizon.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -193,20 +192,19 @@ def test_command_age_exactly_at_timeout_passes_and_just_over_times_out(rig):
 
 
 def test_no_command_near_a_wall_inside_the_soft_margin_pushes_out(rig):
-    # GIVEN the vehicle 0.3 m from a wall (inside the soft margin), no command, and an exact
-    # estimate (with px4-v1.16's estimator tube, 0.335 m over the commit hold, no push-out
-    # plan commits this close and the hold is sent: test_safety_filter covers the tube)
-    exact = dataclasses.replace(
-        CFG,
-        estimate_position_error_m=0.0,
-        estimate_position_drift_mps=0.0,
-        estimate_position_error_max_m=0.0,
-        estimate_velocity_bias_mps=0.0,
-    )
-    filt = SafetyFilter(exact, rig.params)
-    d = rig.step(v=None, cloud=PointIndex.build(_worlds.wall(0.55).points(0.05)), filt=filt)
-    # THEN v_des = 0 and the backup target v_b moves it away from the wall
-    assert d.reason is Reason.NO_COMMAND
+    # GIVEN the vehicle 0.3 m from a wall (inside the soft margin), no command (each preset
+    # with its estimator tube)
+    d = rig.step(v=None, cloud=PointIndex.build(_worlds.wall(0.55).points(0.05)))
+    # THEN v_des = 0 and the backup target v_b moves it away from the wall: through the
+    # blend, or (px4-v1.16: its tube grows 0.2 m over the commit hold, so no plan passes this
+    # close, the hold's neither) as the least unsafe, v_b's push dipping less than the hold
+    np.testing.assert_array_equal(d.v_des, (0.0, 0.0, 0.0))
+    if d.least_unsafe:
+        assert d.commit == "v_b"
+        assert d.reason is Reason.BACKUP_COMMIT
+        assert d.hold_position_m is None
+    else:
+        assert d.reason is Reason.NO_COMMAND
     assert d.v_safe[0] < 0.0
     assert d.intervening
 

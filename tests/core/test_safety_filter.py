@@ -66,14 +66,12 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
     return CloudSnapshot(0.0, PointIndex.build(_worlds.wall(distance_m).points(0.05)))
 
 
-def brute_barrier(
-    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 7, k_vel=0
-):
-    """The definition of the tightened h_T^Ω, by querying every sample against every point;
-    the estimator tube (rho0, rate, rho_max, beta, window, age, point): min(rho0 + rate w,
+def brute_h(traj, dt_s, pts, clear_radius, coast_s, tube=(0.0,) * 7, k_vel=0):
+    """The tightened h of every sample, by querying every sample against every point; the
+    estimator tube (rho0, rate, rho_max, beta, window, age, point): min(rho0 + rate w,
     rho_max) with w = age (+ the held time after k_vel steps, at most window) plus beta x the
     velocity-controlled time up to the sample plus the cloud's point error grows every
-    sample."""
+    sample; the last is lowered by coast_s x its speed."""
     rho0, rate, rho_max, beta, window, age, point = tube
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
@@ -91,9 +89,23 @@ def brute_barrier(
     w = age + np.minimum(np.maximum(k - k_vel, 0) * dt_s, window)
     c += np.minimum(rho0 + rate * w, rho_max) + point + beta * dt_s * np.minimum(k, k_vel)
     c[n] += coast_s * speeds[n]
-    h_min = float((d - c).min())
-    h_b = (stop_speed - speeds[n]) * hb_time
+    return d - c
+
+
+def brute_barrier(
+    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 7, k_vel=0
+):
+    """The definition of the tightened h_T^Ω (see brute_h): (h_T, h_min, h_b)."""
+    h_min = float(brute_h(traj, dt_s, pts, clear_radius, coast_s, tube, k_vel).min())
+    h_b = (stop_speed - np.linalg.norm(traj[-1, 3:6])) * hb_time
     return min(h_min, h_b), h_min, h_b
+
+
+def first_below(h: np.ndarray, level: float) -> int:
+    """The first sample of h below level (n + 1 if none): at ENTER_H_M, a plan's entry into
+    the hard margin."""
+    below = np.flatnonzero(h < level)
+    return int(below[0]) if below.size else h.shape[0]
 
 
 # ---------------------------------------------------------------------------- h_T^Ω
@@ -140,9 +152,10 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
     ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, tube, k_vel)
+    h_ref = brute_h(traj, dt, pts, 0.45, coast_s, tube, k_vel)
     tube = np.array(tube)
     for tail_box_m in (0.0, 0.01):
-        h_t, h_min, h_b, _, queries = fk.trajectory_barrier(
+        h_t, h_min, h_b, _, queries, k_enter = fk.trajectory_barrier(
             traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3, ck, box
         )
         # THEN they agree exactly (to rounding) without a tail box; with one, the result is
@@ -151,8 +164,16 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_
         assert h_min >= ref[1] - tail_box_m - 1e-12
         assert h_b == pytest.approx(ref[2], abs=1e-12)
         assert h_t == pytest.approx(min(h_min, h_b), abs=1e-15)
+        # and the first sample below ENTER_H_M (the plan enters the hard margin) is the
+        # definition's, although the pruning skips samples: exactly without a tail box; with
+        # one never later, and no earlier than the first below ENTER_H_M + the box diagonal
+        # (the tail's bound is that much low at most)
         if tail_box_m == 0.0:
             assert h_t == pytest.approx(ref[0], abs=1e-12)
+            assert k_enter == first_below(h_ref, fk.ENTER_H_M)
+        else:
+            lo = first_below(h_ref, fk.ENTER_H_M + tail_box_m)
+            assert lo <= k_enter <= first_below(h_ref, fk.ENTER_H_M)
         # and pruning never costs more than querying every sample, one box per chunk of 8
         # and the tail box (the old bound n + 3 was beaten by a hypothesis example: one point,
         # a jittery slow trajectory, where most chunk boxes fail to prune)
@@ -317,7 +338,11 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
         lam = 0.0 if d.h_T_m <= 0 else 1.0 - math.exp(-3.0 * d.h_T_m / filt.config.margin_gap_m)
         # THEN λ is eq. (23) of h_T^Ω
         assert d.lambda_ == pytest.approx(lam, abs=1e-12)
-        if d.commit == "candidate":
+        if d.commit == "candidate" and lam == 0.0 and np.any(d.v_safe != d.v_b):
+            # (the escape of safety_filter step 4: at λ = 0, v_perf itself)
+            np.testing.assert_array_equal(d.v_safe, d.v_perf)
+            assert d.yaw_rate_safe == 0.0
+        elif d.commit == "candidate":
             # and v_safe is eq. (22)
             np.testing.assert_allclose(d.v_safe, lam * d.v_perf + (1 - lam) * d.v_b, atol=1e-12)
             assert d.yaw_rate_safe == pytest.approx(lam * d.yaw_rate_des)
@@ -528,82 +553,282 @@ def test_vehicle_state_from_kinematics_hovers_and_validates_shape():
         Command(0.0, (1.0, 2.0))
 
 
-def _plan_h(filt: SafetyFilter, x: np.ndarray, cloud: CloudSnapshot, cmd4) -> float:
-    """h_T^Ω of the plan "zero in flight for the latency, cmd4 for one period, then backup"."""
-    ws = filt._ws
+def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
+    """The plans the least-unsafe rule ranks for decision ``d`` of a fresh filter (nothing in
+    flight, no hold under way), rolled out with the model and judged by brute force (every
+    sample against every point): {name: {h_T, enter, h_min, never, approach}}.
+
+    h_T: h_T^Ω of its commit-check plan (the command for the commit hold, then the backup;
+    zero's is d.h_T_m). enter, h_min: the ranking's plan (the command kept after the latency
+    for the commit hold and the horizon; zero: the backup from x0), with one estimator tube
+    for all (velocity-controlled through the latency and the commit hold under a hold backup,
+    throughout otherwise) and no coast term; enter is the first sample below ENTER_H_M (1 mm
+    inside the hard margin), ``never`` (n + 1) if none.
+    approach: the command's speed towards the nearest point."""
     cfg = filt.config
-    x_model = PredictionModel(filt.model_params).model_state(x)
-    h, *_ = fk.plan_barrier(
-        x_model, np.zeros(4), filt.latency_steps, np.asarray(cmd4, dtype=float),
-        filt.commit_steps, filt._p, filt.dt_s, filt.n_backup, np.zeros(4), ws["tube"],
-        ws["traj"], cloud.index.tree, RADIUS + cfg.hard_margin_m, cfg.stop_speed_mps,
-        cfg.stop_barrier_time_s, filt.coast_time_s, cfg.tail_box_m, 1e3, ws["ck"], ws["box"],
-    )  # fmt: skip
-    return float(h)
+    tube = tuple(filt._ws["tube"])  # the estimator tube of this step (the cloud's age in it)
+    x0 = filt._x.copy()  # the step's model state (the loop's integral prior included)
+    lat, hold, n_b = filt.latency_steps, filt.commit_steps, filt.n_backup
+    clear = filt.vehicle_radius_m + cfg.hard_margin_m
+    pts = cloud.index.points
+    towards = (d.nearest_point - x0[0:3]) / d.nearest_distance_m
+    n = lat + hold + n_b
+    k_rank = lat + hold if filt.holds_position else n
+
+    def rollout(v, steps_b, n_backup):
+        traj = np.zeros((n + 1, x0.shape[0]))
+        cmd = np.array([*v, 0.0])
+        m = fk.plan_rollout(
+            x0, np.zeros(4), lat, cmd, steps_b, np.zeros(4), filt._p, filt.dt_s, n_backup, traj
+        )
+        return traj[: m + 1]
+
+    plans = {"zero": np.zeros(3)}
+    if np.any(d.v_b != 0.0):
+        plans["v_b"] = d.v_b
+    if np.any(d.v_perf != 0.0) and np.abs(d.v_perf - d.v_b).sum() > fk._SAME_MPS:
+        plans["candidate"] = d.v_perf
+    out = {}
+    for name, v in plans.items():
+        if name == "zero":
+            h_t = d.h_T_m
+            kept = rollout(v, 0, hold + n_b)
+        else:
+            traj = rollout(v, hold, n_b)
+            k_vel = lat + hold if filt.holds_position else n
+            h = brute_h(traj, filt.dt_s, pts, clear, filt.coast_time_s, tube, k_vel)
+            h_b = (cfg.stop_speed_mps - np.linalg.norm(traj[n, 3:6])) * cfg.stop_barrier_time_s
+            h_t = min(float(h.min()), h_b)
+            kept = rollout(v, hold + n_b, 0)
+        h_kept = brute_h(kept, filt.dt_s, pts, clear, 0.0, tube, k_rank)  # no coast term
+        out[name] = {
+            "h_T": h_t,
+            "enter": first_below(h_kept, fk.ENTER_H_M),
+            "h_min": float(h_kept.min()),
+            "never": n + 1,
+            "approach": float(np.dot(v, towards)),
+        }
+    return out
 
 
-@pytest.mark.parametrize(
-    ("preset", "wall_m", "speed"),
-    [("paper", 0.5, 0.2), ("paper", 0.55, 0.5), ("paper", 0.6, 1.0), ("paper", 0.55, 3.0)],
-)  # fmt: skip
-def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed):
-    # GIVEN the vehicle too fast too close to a wall (inside the soft margin, so v_b pushes
-    # out): no plan can keep the hard margin
+def _ranks_above(a: dict, b: dict) -> bool:
+    """The least-unsafe rule of safety_filter step 4, written out for two brute-force plans."""
+    if a["enter"] != b["enter"]:
+        return a["enter"] > b["enter"]  # enters the hard margin later (never is latest)
+    if abs(a["h_min"] - b["h_min"]) > fk.LEAST_UNSAFE_TOL_M:
+        return a["h_min"] > b["h_min"]  # on the same sample: the shallower dip
+    return a["approach"] < b["approach"] - fk.LEAST_UNSAFE_TOL_MPS  # the slower approach
+
+
+def _least_unsafe_by_the_rule(plans: dict) -> str:
+    best = "zero"
+    for name in ("v_b", "candidate"):  # a complete tie keeps the earlier
+        if name in plans and _ranks_above(plans[name], plans[best]):
+            best = name
+    return best
+
+
+def _creeping_at_a_wall(preset: str, wall_m: float, speed: float, v_cmd, cfg=None):
+    """A fresh filter's decision for the vehicle flying at ``speed`` straight at a wall
+    ``wall_m`` ahead, commanded ``v_cmd``; (filter, decision, cloud)."""
     params = get_preset(preset)
-    filt = SafetyFilter(FilterConfig(horizon_s=2.0) if preset == "paper" else CFG_PX4, params)
+    filt = SafetyFilter(cfg or FilterConfig(), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     x[3] = speed
     cloud = wall_cloud(wall_m)
-    # WHEN the filter decides
-    d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (speed, 0.0, 0.0)), 0.0)
-    # THEN it says no plan passed and sends the least unsafe: v_b if its plan's h beats
-    # zero's by more than the tolerance and keeps the body off the wall (h > -hard margin),
-    # else zero
-    assert d.least_unsafe
-    assert d.h_commit_m < 0.0
-    assert d.v_b[0] < 0.0  # v_b pushes away from the wall
-    hard = filt.config.hard_margin_m
-    h_zero = _plan_h(filt, x, cloud, np.zeros(4))
-    h_vb = _plan_h(filt, x, cloud, [*d.v_b, 0.0])
-    v_b_wins = h_vb > max(h_zero + fk.LEAST_UNSAFE_TOL_M, -hard)
-    assert d.commit == ("v_b" if v_b_wins else "zero")
-    assert d.h_commit_m == pytest.approx(h_vb if v_b_wins else h_zero, abs=1e-9)
-    if d.commit == "v_b":
-        np.testing.assert_array_equal(d.v_safe, d.v_b)
-        assert d.reason is Reason.BACKUP_COMMIT
-    else:
-        np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
-        assert d.reason is Reason.BACKUP_COMMIT_ZERO
-    assert d.to_record()["least_unsafe"] is True
+    return filt, filt.step(VehicleState(0.0, x), cloud, Command(0.0, v_cmd), 0.0), cloud
 
 
-def test_least_unsafe_prefers_the_push_out_when_it_keeps_the_body_off():
-    # GIVEN 0.2 m/s towards a wall 0.5 m ahead (clearance 0.25 m, inside the soft margin):
-    # every plan enters the hard margin but none touches the wall
-    filt = make_filter()
-    x = MODEL.hover_state(np.zeros(3))
-    x[3] = 0.2
-    d = filt.step(VehicleState(0.0, x), wall_cloud(0.5), Command(0.0, (0.2, 0.0, 0.0)), 0.0)
-    # THEN no plan passes, v_b's push away from the wall is the least unsafe and is sent
+_SENT = {"zero": Reason.BACKUP_COMMIT_ZERO, "v_b": Reason.BACKUP_COMMIT}
+
+
+@pytest.mark.parametrize(
+    ("preset", "wall_m", "speed", "v_cmd", "sent", "by"),
+    [
+        # inside the soft margin, commanded on: v_perf is v_b's push-out, which enters later
+        # or dips less than zero
+        ("paper", 0.5, 0.2, (0.2, 0.0, 0.0), "v_b", "entry"),
+        ("paper", 0.55, 0.5, (0.5, 0.0, 0.0), "v_b", "h_min"),
+        ("paper", 0.6, 1.0, (0.5, 1.0, 0.0), "v_b", "h_min"),
+        # px4-v1.16 commanded on along the wall: every plan enters on the same sample (the
+        # estimator tube grows them alike), the hold dips least
+        ("px4-v1.16", 0.6, 0.5, (0.5, 1.0, 0.0), "zero", "h_min"),
+        # both the hold and the kept 0.1 m/s push cross the wall's points (h saturates at the
+        # crossing), on the same sample: the hold crosses slower
+        ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), "zero", "h_min"),
+        # outside the soft margin (v_b = 0), commanded on: v_perf still approaches, zero wins
+        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), "zero", "approach"),
+        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), "zero", "h_min"),
+        ("paper", 1.5, 3.0, (4.0, 1.0, 0.0), "zero", "entry"),
+        # commanded away: the command is sent
+        ("paper", 0.6, 1.0, (-1.0, 0.0, 0.0), "candidate", "h_min"),
+        ("paper", 0.7, 2.0, (-0.7, 0.7, 0.0), "candidate", "h_min"),
+        ("px4-v1.16", 0.6, 1.0, (-0.7, 0.7, 0.0), "candidate", "h_min"),
+        ("px4-v1.16", 0.7, 0.5, (-1.0, 0.0, 0.0), "candidate", "h_min"),
+        ("px4-v1.16", 0.75, 1.0, (-1.0, 0.0, 0.0), "candidate", "h_min"),
+    ],
+)  # fmt: skip
+def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_cmd, sent, by):
+    # GIVEN the vehicle too fast too close to a wall, outside the hard margin (each preset
+    # with its estimator tube)
+    filt, d, cloud = _creeping_at_a_wall(preset, wall_m, speed, v_cmd)
+    assert d.h_now_m >= 0.0
+    assert not d.recovering
+    # WHEN every plan (v_perf, v_b, zero; recomputed by brute force) fails the commit check
+    plans = _brute_plans(filt, d, cloud)
+    assert all(p["h_T"] < 0.0 for p in plans.values())
+    # THEN the decision says so and sends the plan that ranks first by the rule (each command
+    # kept: the latest entry into the hard margin, then the highest minimum of h, then the
+    # slowest approach); here the expected one, decided by the expected criterion
     assert d.least_unsafe
+    assert d.commit == _least_unsafe_by_the_rule(plans) == sent
+    assert d.least_unsafe_by == by
+    assert d.h_commit_m == pytest.approx(plans[sent]["h_T"], abs=1e-9)
+    k = plans[sent]["enter"]
+    assert d.t_entry_s == (math.inf if k == plans[sent]["never"] else k * filt.dt_s)
+    expected_v = {"zero": np.zeros(3), "v_b": d.v_b, "candidate": d.v_perf}[sent]
+    np.testing.assert_array_equal(d.v_safe, expected_v)
+    assert d.yaw_rate_safe == 0.0
+    assert d.reason is _SENT.get(sent, Reason.BACKUP_COMMIT)
+    assert (d.hold_position_m is not None) == (sent == "zero" and filt.holds_position)
+    # AND what it sent does not rank below what it did not
+    for name, p in plans.items():
+        assert not _ranks_above(p, plans[sent]), name
+    rec = d.to_record()
+    assert rec["least_unsafe"] is True
+    assert rec["ranked_by"] == by
+    json.dumps(rec)
+
+
+def test_least_unsafe_ranks_past_saturation():
+    # GIVEN px4-v1.16 at 5 m/s towards a wall 1.5 m ahead, commanded away: every commit plan
+    # runs into the wall, the hold's h_T^Ω a little higher than the command away's (so the
+    # old rule, by h_T^Ω, sent the hold); kept, the hold crosses the wall's points, where h
+    # saturates at -(radius + hard margin + tube), the command away turns before
+    filt, d, cloud = _creeping_at_a_wall("px4-v1.16", 1.5, 5.0, (-1.0, 0.0, 0.0))
+    plans = _brute_plans(filt, d, cloud)
+    assert all(p["h_T"] < 0.0 for p in plans.values())
+    assert plans["zero"]["h_T"] > plans["candidate"]["h_T"]  # ranking by h_T^Ω: zero
+    assert plans["zero"]["enter"] == plans["candidate"]["enter"]
+    assert plans["candidate"]["h_min"] > plans["zero"]["h_min"] + fk.LEAST_UNSAFE_TOL_M
+    # THEN the command away is sent, not the hold
+    assert d.least_unsafe
+    assert d.least_unsafe_by == "h_min"
+    assert d.commit == "candidate"
+    np.testing.assert_array_equal(d.v_safe, (-1.0, 0.0, 0.0))
+    assert d.hold_position_m is None
+
+
+def test_least_unsafe_on_a_tie_sends_the_slower_approach_not_zero():
+    # GIVEN the paper preset at 3 m/s at a wall 0.6 m ahead, commanded on: v_perf is v_b's
+    # push-out (-0.1 m/s), too weak to change the entry sample or the minimum of h (both
+    # plans cross the wall's points) by a millimetre
+    filt, d, cloud = _creeping_at_a_wall("paper", 0.6, 3.0, (3.0, 0.0, 0.0))
+    plans = _brute_plans(filt, d, cloud)
+    np.testing.assert_allclose(d.v_perf, d.v_b, atol=1e-12)
+    assert set(plans) == {"zero", "v_b"}
+    assert plans["v_b"]["enter"] == plans["zero"]["enter"] < plans["zero"]["never"]
+    assert abs(plans["v_b"]["h_min"] - plans["zero"]["h_min"]) <= fk.LEAST_UNSAFE_TOL_M
+    # THEN the push-out, which approaches the wall slower than zero, is sent
+    assert d.least_unsafe
+    assert d.least_unsafe_by == "approach"
     assert d.commit == "v_b"
-    assert d.v_safe[0] < 0.0
-    assert -CFG.hard_margin_m < d.h_commit_m < 0.0
+    assert d.v_safe[0] == pytest.approx(-0.1)
 
 
-def test_least_unsafe_sends_zero_when_every_plan_hits():
-    # GIVEN the px4-v1.16 preset creeping at 0.5 m/s with the wall 0.6 m ahead: every plan's
-    # rollout reaches the wall, where h saturates and ranking plans means nothing
-    params = get_preset("px4-v1.16")
-    filt = SafetyFilter(CFG_PX4, params)
-    x = PredictionModel(params).hover_state(np.zeros(3))
-    x[3] = 0.5
-    d = filt.step(VehicleState(0.0, x), wall_cloud(0.6), Command(0.0, (0.5, 0.0, 0.0)), 0.0)
-    # THEN the paper's backup, zero, is sent
+@pytest.mark.parametrize("v_away", [(-1.0, 0.0, 0.0), (-0.6, 0.8, 0.0)])
+@pytest.mark.parametrize("preset", PRESET_NAMES)
+def test_creeping_at_a_wall_inside_the_stopping_distance_the_command_away_is_sent(preset, v_away):
+    # GIVEN the vehicle creeping at 0.5 m/s towards a wall 0.5 m ahead, 5 cm outside the hard
+    # margin and so inside its stopping distance, with the preset's backup (a hold for
+    # px4-v1.16) and estimator tube; the planner commands away from the wall
+    filt, d, cloud = _creeping_at_a_wall(preset, 0.5, 0.5, v_away)
+    assert d.h_now_m == pytest.approx(0.05)
+    assert d.h_now_m < stop_distance_m(preset, 0.5)
+    assert not d.recovering
+    # WHEN no plan passes: zero (the hold for position-hold presets), v_b and the command
+    # away all fail the commit check (brute force)
+    plans = _brute_plans(filt, d, cloud)
+    assert set(plans) == {"zero", "v_b", "candidate"}
+    assert all(p["h_T"] < 0.0 for p in plans.values())
     assert d.least_unsafe
-    assert d.h_commit_m <= -CFG_PX4.hard_margin_m
-    assert d.commit == "zero"
-    np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
+    # THEN the command away is sent as commanded: its direction and speed, not zero, not a
+    # hold, not v_b's push
+    assert d.commit == "candidate"
+    np.testing.assert_allclose(d.v_safe, v_away, atol=1e-12)
+    assert d.hold_position_m is None
+    assert d.reason is Reason.BACKUP_COMMIT
+    # AND it ranks above zero, the old rule's choice
+    assert _ranks_above(plans["candidate"], plans["zero"])
+
+
+@pytest.mark.parametrize("v_away", [(-1.0, 0.0, 0.0), (-0.6, 0.8, 0.0)])
+def test_creeping_px4_v116_flown_in_closed_loop_turns_away_and_leaves(v_away):
+    # GIVEN px4-v1.16 (its hold backup and estimator tube, not an exact estimate) creeping at
+    # 0.5 m/s (its setpoint in flight) towards a wall 0.5 m ahead: clearance 0.25 m, 5 cm
+    # outside the hard margin, inside its 0.17 m stopping distance plus the tube
+    preset, v0 = "px4-v1.16", 0.5
+    params = get_preset(preset)
+    model = PredictionModel(params)
+    filt = SafetyFilter(FilterConfig(), params)
+    radius = params.airframe.vehicle_radius_m
+    x = model.hover_state(np.zeros(3))
+    x[3] = v0
+    cloud = wall_cloud(0.5)
+    # WHEN the planner commands away for 2 s, flown in closed loop on the model (latency, the
+    # holds the filter sends, PX4's integral)
+    decisions, trace, ts = _fly(filt, params, x, cloud, v_away, 2.0, sent=(v0, 0, 0, 0))
+    clearance = 0.5 - trace[:, 0] - radius  # the wall is the plane x = 0.5
+    # THEN the first setpoint is the command away, as commanded (no plan passes)
+    assert decisions[0].least_unsafe
+    np.testing.assert_allclose(decisions[0].v_safe, v_away, atol=1e-12)
+    # AND while no plan passes (the escape), every setpoint sent points away from the wall by
+    # at least v_b's push: never zero, never a hold (the planner's command, or v_b's
+    # push-out where that ranks first)
+    escape = [d for d in decisions if d.least_unsafe]
+    assert len(escape) >= 10
+    for d in escape:
+        assert d.hold_position_m is None
+        assert d.commit != "zero"
+        assert d.v_safe[0] < 0.0  # the wall's normal is +x
+        assert d.v_safe[0] <= d.v_b[0] + 1e-12
+    # AND the vehicle stops approaching no later than the backup would have stopped it from
+    # 0.5 m/s (its stopping time), goes no deeper than the backup would have (the latency at
+    # 0.5 m/s, then the backup's stopping distance), and from the turn on the clearance never
+    # decreases while the escape lasts, nor falls below the turn's afterwards
+    k_turn = int(np.argmax(trace[:, 3] <= 0.0))
+    assert trace[k_turn, 3] <= 0.0
+    assert ts[k_turn] <= model.stopping_time_s(v0)
+    c0 = clearance[0]
+    assert clearance.min() >= c0 - v0 * filt.config.link_latency_s - model.stopping_distance_m(v0)
+    k_end = 2 * filt.period_steps * max(i for i, d in enumerate(decisions) if d.least_unsafe)
+    assert k_end > k_turn
+    assert np.all(np.diff(clearance[k_turn : k_end + 1]) >= -1e-9)
+    assert clearance[k_turn:].min() >= clearance[k_turn] - 1e-9
+    # AND it leaves the hard margin, where a plan passes again
+    assert decisions[-1].h_now_m > 0.0
+    assert not decisions[-1].least_unsafe
+
+
+def test_when_zero_fails_and_the_command_away_passes_it_is_sent():
+    # GIVEN the paper preset creeping at 0.5 m/s towards a wall 0.62 m ahead, the estimate
+    # exact: the backup (zero) would enter the hard margin, so λ = 0 and the blend is v_b
+    # (a weak push-out), whose plan fails too
+    filt, d, cloud = _creeping_at_a_wall("paper", 0.62, 0.5, (-1.0, 0.0, 0.0), EXACT_ESTIMATE)
+    plans = _brute_plans(filt, d, cloud)
+    assert d.h_T_m < 0.0
+    assert d.lambda_ == 0.0
+    assert plans["v_b"]["h_T"] < 0.0
+    # THEN the command away, whose plan passes the commit check, is sent (the escape; not
+    # least unsafe)
+    assert plans["candidate"]["h_T"] >= 0.0
+    assert not d.least_unsafe
+    assert d.least_unsafe_by == ""
+    assert d.commit == "candidate"
+    np.testing.assert_array_equal(d.v_safe, (-1.0, 0.0, 0.0))
+    assert d.h_commit_m == pytest.approx(plans["candidate"]["h_T"], abs=1e-9)
+    assert d.hold_position_m is None
+    assert d.reason is Reason.BACKUP_BARRIER
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
@@ -646,24 +871,37 @@ def test_a_passing_plan_is_not_least_unsafe(name):
 # ---------------------------------------------------------------------------- recovery
 
 
-def _fly(filt: SafetyFilter, params, x, cloud, v_cmd, duration_s: float):
-    """A small closed loop on the prediction model: step the filter every command period and
-    fly its v_safe for one period (the cloud is re-stamped: always fresh). Returns
-    (decisions, states)."""
-    model = PredictionModel(params)
-    n_sub = max(1, int(round(filt.config.command_period_s / filt.dt_s)))
-    decisions, states = [], [x.copy()]
+def _fly(filt: SafetyFilter, params, x, cloud, v_cmd, duration_s: float, sent=None):
+    """A small closed loop on the prediction model (the plant), from the 16-state x: the
+    filter steps every command period (the cloud re-stamped: always fresh); what it sends
+    acts after the link latency (the setpoint before it until then; ``sent`` (4,) at the
+    start, the filter is told), holds flown as position setpoints; the plant carries PX4's
+    velocity integral, from its steady state for x's velocity (the filter's prior), and the
+    filter observes it. Returns (decisions, positions and velocities (n, 6) at every dt,
+    times (n,))."""
+    plant = PredictionModel(params)
+    xs = plant.model_state(x)
+    if params.loop == "px4":
+        xs[16:18] = params.airframe.drag_coeff_kgps / params.airframe.mass_kg * x[3:5]
+    xs[19:22] = x[3:6]  # the derivative filter at rest
+    sent = np.zeros(4) if sent is None else np.asarray(sent, dtype=float)
+    filt.note_sent(sent)
+    lat, per, dt = filt.latency_steps, filt.period_steps, filt.dt_s
+    hold_sent = None
+    decisions, trace, ts = [], [xs[0:6].copy()], [0.0]
     t = 0.0
-    for _ in range(int(round(duration_s / filt.config.command_period_s))):
-        fresh = CloudSnapshot(t, cloud.index)
-        d = filt.step(VehicleState(t, x), fresh, Command(t, v_cmd), t)
-        cmd = np.array([*d.v_safe, d.yaw_rate_safe])
-        for _ in range(n_sub):
-            x = model.step(x, cmd, filt.dt_s)
-        t += filt.config.command_period_s
+    for _ in range(int(round(duration_s / (per * dt)))):
+        state = VehicleState(t, xs[0:16], velocity_integral_mps2=xs[16:19], integral_bound_mps2=0)
+        d = filt.step(state, CloudSnapshot(t, cloud.index), Command(t, v_cmd), t)
         decisions.append(d)
-        states.append(x.copy())
-    return decisions, np.array(states)
+        for j in range(per):
+            cmd, hold = (sent, hold_sent) if j < lat else (d.command, d.hold_position_m)
+            xs = plant.step(xs, cmd, dt, hold_position_m=hold)
+            trace.append(xs[0:6].copy())
+            ts.append(ts[-1] + dt)
+        sent, hold_sent = d.command, d.hold_position_m
+        t += per * dt
+    return decisions, np.array(trace), np.array(ts)
 
 
 @pytest.mark.parametrize("preset", PRESET_NAMES)
@@ -684,7 +922,7 @@ def test_inside_the_hard_margin_a_command_away_is_sent_and_the_vehicle_leaves(pr
     assert d.to_record()["recovering"] is True
     # AND flown in closed loop on the model, the vehicle leaves the hard margin and keeps going
     filt.reset()
-    decisions, xs = _fly(filt, params, x, cloud, (-2.0, 0.0, 0.0), 2.0)
+    decisions, xs, _ = _fly(filt, params, x, cloud, (-2.0, 0.0, 0.0), 2.0)
     assert xs[-1, 0] < -0.5
     assert decisions[-1].h_now_m > 0.0
     assert not decisions[-1].recovering
@@ -701,14 +939,14 @@ def test_inside_the_hard_margin_a_command_away_is_sent_and_the_vehicle_leaves(pr
 def test_inside_the_hard_margin_a_command_into_the_wall_never_approaches(
     clearance_m, angle_rad, speed_mps, preset
 ):
-    # GIVEN the vehicle hovering inside the hard margin of a wall
+    # GIVEN the vehicle hovering inside the hard margin of a wall (the preset's estimator tube)
     params = get_preset(preset)
-    filt = SafetyFilter(EXACT_ESTIMATE, params)
+    filt = SafetyFilter(FilterConfig(), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     cloud = wall_cloud(params.airframe.vehicle_radius_m + clearance_m)
     # WHEN the command points into the wall (up to 72 deg off its normal)
     v = speed_mps * np.array([math.cos(angle_rad), math.sin(angle_rad), 0.0])
-    decisions, xs = _fly(filt, params, x, cloud, v, 0.6)
+    decisions, xs, _ = _fly(filt, params, x, cloud, v, 0.6)
     # THEN every decision inside the hard margin recovers, and the vehicle never gets closer
     assert decisions[0].recovering
     assert decisions[0].v_safe[0] < 0.0
@@ -733,10 +971,19 @@ def test_exactly_at_the_hard_margin_the_commit_rule_is_unchanged(name):
     # moving plans' sampled bound dips below 0 and zero (h stays at 0) is sent
     assert d.h_now_m == 0.0
     assert not d.recovering
-    assert d.commit == "zero"
-    assert d.reason is Reason.BACKUP_COMMIT_ZERO
-    np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
     assert "recovering" not in d.to_record()
+    if d.least_unsafe:
+        # (px4: its hover settles by ~1e-14 m, so zero's h_T^Ω rounds to a hair below 0 and
+        # no plan passes) the ranking sends the command away, not zero: no plan enters the
+        # margin by a millimetre, their minima tie, and it approaches slowest
+        assert d.h_T_m > -1e-9
+        assert d.least_unsafe_by == "approach"
+        assert d.commit == "candidate"
+        np.testing.assert_allclose(d.v_safe, (-2.0, 0.0, 0.0))
+    else:
+        assert d.commit == "zero"
+        assert d.reason is Reason.BACKUP_COMMIT_ZERO
+        np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
     # AND a hair inside the margin the recovery rule takes over and sends the command
     cloud_in = CloudSnapshot(0.0, PointIndex.build(np.array([[px - 1e-6, 0.0, 0.0]])))
     filt.reset()

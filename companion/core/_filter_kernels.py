@@ -60,11 +60,6 @@ box is too far (one box query per chunk of 8 samples) or the triangle inequality
 ``d_anchor - |p_k - p_anchor|`` (anchor: the last queried sample) is; every query passes the
 running minimum (shifted by the sample's own tightening) as ``upper_m``. Sample 0 is queried
 first: the fastest part of a backup usually holds the minimum (e.g. above a floor).
-The last sample is tightened further by ``coast_s * |v_T|``: a velocity loop that decays
-exponentially never reaches exactly zero, so the vehicle still travels about |v_T| times the
-decay time constant after T; with coast_s >= that constant, the plan one command period later
-(whose horizon ends one period later) is covered by this one, which the discrete-time commit
-argument needs (the px4 preset creeps for seconds).
 h_b = (stop_speed - |v_T|) * stop_barrier_time: positive iff the end state is slower than
 ``stop_speed``; scaled to metres so that, at rest, it does not cap h_T^Ω below the λ scale.
 The barrier also returns the first sample whose tightened h is below ENTER_H_M (the plan
@@ -579,9 +574,8 @@ def _speed(traj, k):
 
 
 @njit(cache=True)
-def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
-    """ck[k] = radius + hard margin + dt/2 * vmax_k + the estimator tube (+ coast_s * |v_T| at
-    k = n).
+def _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck):
+    """ck[k] = radius + hard margin + dt/2 * vmax_k + the estimator tube.
 
     The tube (see safety_filter, "Estimator error"): the cloud lives in the estimate frame, so
     what separates the true clearance from the planned one is the change of the position
@@ -607,12 +601,11 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
         ck[k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
         s_prev = s_here
         s_here = s_next
-    ck[n] += coast_s * _speed(traj, n)
 
 
 @njit(cache=True)
 def trajectory_barrier(
-    traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tube, k_vel,
+    traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
     tail_box_m, upper_m, ck, box,
 ):  # fmt: skip
     """h_T^Ω of traj[0..n] (eq. 9, tightened): returns (h_T, h_min, h_b, k_min, queries,
@@ -639,7 +632,7 @@ def trajectory_barrier(
         for i in range(6):
             if not math.isfinite(traj[k, i]):
                 return -math.inf, -math.inf, -math.inf, k, 0, -1
-    _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck)
+    _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck)
     best = math.inf  # running minimum of the (lower bounds of) h_k
     k_min = -1
     k_enter = n + 1  # not (yet) found: every sample so far is >= ENTER_H_M
@@ -770,7 +763,6 @@ def plan_barrier(
     clear_radius_m,
     stop_speed_mps,
     hb_time_s,
-    coast_s,
     tail_box_m,
     upper_m,
     ck,
@@ -792,7 +784,7 @@ def plan_barrier(
     if k_vel_rank >= 0:
         k_vel = min(k_vel_rank, n)
     return trajectory_barrier(
-        traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, coast_s, tube, k_vel,
+        traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
         tail_box_m, upper_m, ck, box,
     )  # fmt: skip
 
@@ -829,7 +821,6 @@ def filter_core(
     cover_tilt,
     stop_speed_mps,
     hb_time_s,
-    coast_s,
     tail_box_m,
     upper_m,
     idx,
@@ -867,7 +858,7 @@ def filter_core(
         cmd[i] = 0.0
     h_t, h_min, h_b, _, q0, _ = plan_barrier(
         x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup, anchor, tube, traj, tree,
-        clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck, box, -1,
+        clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box, -1,
     )  # fmt: skip
     out[O_H_T] = h_t
     out[O_H_B] = h_b
@@ -949,7 +940,7 @@ def filter_core(
         _load(cmd, v_perf)
         h_p, hm_p, hb_p, _, q, _ = plan_barrier(
             x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-            tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck,
+            tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
             box, -1,
         )  # fmt: skip
         queries += q
@@ -962,7 +953,7 @@ def filter_core(
             _load(cmd, v_b)
             h_v, hm_v, hb_v, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
+                traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
                 upper_m, ck, box, -1,
             )  # fmt: skip
             queries += q
@@ -975,7 +966,7 @@ def filter_core(
     else:
         h_k, _, _, _, q, _ = plan_barrier(
             x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-            tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m, upper_m, ck,
+            tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
             box, -1,
         )  # fmt: skip
         queries += q
@@ -988,7 +979,7 @@ def filter_core(
                 _load(cmd, v_b)
                 h_v, _, _, _, q, _ = plan_barrier(
                     x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
+                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
                     upper_m, ck, box, -1,
                 )  # fmt: skip
                 queries += q
@@ -1003,7 +994,7 @@ def filter_core(
             _load(cmd, v_perf)  # the escape (yaw rate 0, as λ = 0 gives)
             h_p, _, _, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                traj, tree, clear_radius, stop_speed_mps, hb_time_s, coast_s, tail_box_m,
+                traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
                 upper_m, ck, box, -1,
             )  # fmt: skip
             queries += q
@@ -1086,10 +1077,7 @@ def _kept_plan(
     """(entry sample, h_min, queries) of the ranking's plan for the command v (3,; loaded into
     cmd with yaw rate 0; v may be cmd itself): prev_cmd for the latency (still in flight),
     then v kept for keep_steps; for a zero v, the backup instead (what a zero commit sends).
-    (-1, -inf, 0) if not use. The estimator tube counts k_vel velocity-controlled steps. No
-    coast term: it covers the next step's longer horizon in the commit argument, and a kept
-    command still moving at the end would have its last sample lowered for it (h_b is not
-    used)."""
+    (-1, -inf, 0) if not use. The estimator tube counts k_vel velocity-controlled steps."""
     if not use:
         return -1, -math.inf, 0
     _load(cmd, v)
@@ -1097,7 +1085,7 @@ def _kept_plan(
     steps_b = 0 if is_zero else keep_steps
     _, h_min, _, _, q, k_enter = plan_barrier(
         x0, prev_cmd, lat_steps, cmd, steps_b, p, dt_s, keep_steps - steps_b, anchor, tube,
-        traj, tree, clear_radius_m, 0.0, 0.0, 0.0, tail_box_m, upper_m, ck, box, k_vel,
+        traj, tree, clear_radius_m, 0.0, 0.0, tail_box_m, upper_m, ck, box, k_vel,
     )  # fmt: skip
     return k_enter, h_min, q
 

@@ -60,12 +60,6 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "stop_barrier_time_s": FieldSpec(
         0.01, 100.0, "h_b = (stop_speed - |v_T|) * this: metres, comparable to h"
     ),
-    "stop_coast_time_s": FieldSpec(
-        0.0,
-        30.0,
-        "the last sample's h is lowered by |v_T| * this (residual travel after T); None = the "
-        "model preset's",
-    ),
     "commit_hold_s": FieldSpec(
         0.0,
         2.0,
@@ -171,8 +165,6 @@ class FilterConfig:
     link_latency_s: float = 0.01
     stop_speed_mps: float = 0.3
     stop_barrier_time_s: float = 10.0
-    # None: the preset's (params.ModelParams.stop_coast_time_s: 5 s for the creeping px4).
-    stop_coast_time_s: float | None = None
     commit_hold_s: float = 0.2
     # The estimator tube (safety_filter, "Estimator error"); None: the model preset's.
     estimate_position_error_m: float | None = None
@@ -309,17 +301,10 @@ class FilterConfig:
         changes = {f: getattr(self, k) for k, f in keys.items() if getattr(self, k) is not None}
         return _dc.replace(base, **changes)
 
-    def resolved_coast_time_s(self, model_params: object) -> float:
-        """``stop_coast_time_s``, or the model's (``ModelParams.stop_coast_time_s``)."""
-        if self.stop_coast_time_s is not None:
-            return float(self.stop_coast_time_s)
-        return float(model_params.stop_coast_time_s)  # type: ignore[attr-defined]
-
 
 # Keys whose None means "the model preset's value".
 _OPTIONAL = (
     "horizon_s",
-    "stop_coast_time_s",
     "estimate_position_error_m",
     "estimate_position_drift_mps",
     "estimate_position_error_max_m",

@@ -226,9 +226,6 @@ class ModelParams:
     recommended_horizon_s: float = _f(
         "s", 0.1, 30.0, "stopping time from 5 m/s plus margin", default=2.0
     )
-    stop_coast_time_s: float = _f(
-        "s", 0.0, 30.0, "residual travel after T per m/s of |v_T| (a creeping loop)", default=0.0
-    )
 
     def validate(self) -> ModelParams:
         """Check every field against its range; return self. Raises ValueError."""

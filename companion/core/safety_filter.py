@@ -170,7 +170,6 @@ class SafetyFilter:
         self.period_steps = max(1, _steps(config.command_period_s, self.dt_s))
         hold_s = max(config.command_period_s, config.commit_hold_s)
         self.commit_steps = max(1, _steps(hold_s, self.dt_s))
-        self.coast_time_s = config.resolved_coast_time_s(model_params)
         self.holds_position = model_params.backup == "position_hold"
         self._px4_loop = model_params.loop == "px4"
         # Steady-state prior of the velocity integral when it is not observed: at constant
@@ -316,7 +315,7 @@ class SafetyFilter:
             cfg.approach_tolerance_mps,
             cfg.push_gain_per_s, cfg.push_max_mps,
             cfg.max_directions, cfg.cover_slack_m, self._cover_tilt, cfg.stop_speed_mps,
-            cfg.stop_barrier_time_s, self.coast_time_s, cfg.tail_box_m,
+            cfg.stop_barrier_time_s, cfg.tail_box_m,
             _UPPER_M, ws["idx"], ws["stack"], ws["planes"], ws["dirs"],
             ws["clear"], ws["b0"], ws["push"], ws["bvec"], ws["anchor"], ws["tube"],
             ws["traj"], ws["ck"], ws["box"], ws["cmd"], out,

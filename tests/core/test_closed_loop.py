@@ -243,7 +243,9 @@ def test_head_on_with_the_px4_v116_preset():
     # would violate; that adds at most a_max * hold_s of speed (a_max: the largest
     # acceleration of the flight, 3.8 m/s^2 <= g tan(max_tilt)), which moves the stop by at
     # most that times dSD/dv (the model's stopping distance per m/s up to the peak speed),
-    # and the last passing plan was shortened by stop_coast_time_s * |v_T| (eq. 9's coast).
+    # and the estimator tube keeps its largest growth along a plan in hand: the position
+    # error's change over the cloud's age (0 here) plus the hold window, and the velocity
+    # bias over the velocity-controlled latency and commit hold.
     model = PredictionModel(params)
     speed = np.linalg.norm(f.vel_mps, axis=1)
     a_max = float(np.abs(np.diff(f.vel_mps[:, 0])).max() / cfg.dt_s)
@@ -251,10 +253,10 @@ def test_head_on_with_the_px4_v116_preset():
     grid = 0.25 * np.arange(int(speed.max() / 0.25) + 2)
     sd = [model.stopping_distance_m(v, 0.02, 30.0) for v in grid]
     dsd_dv = float(np.max(np.diff(sd)) / 0.25)
-    x_peak = model.hover_state(np.zeros(3))
-    x_peak[3] = speed.max()
-    v_t = np.linalg.norm(model.rollout(x_peak, np.zeros(4), 0.0, horizon, cfg.dt_s)[-1, 3:6])
-    room_left_m = a_max * hold_s * dsd_dv + cfg.resolved_coast_time_s(params) * v_t
+    e = cfg.resolved_estimate_error(params)
+    rho = min(e.position_error_m + e.position_drift_mps * e.window_s, e.position_error_max_m)
+    tube_m = rho + e.velocity_bias_mps * hold_s
+    room_left_m = a_max * hold_s * dsd_dv + tube_m
     assert rest_x >= boundary_x - room_left_m, (rest_x, boundary_x, room_left_m)
 
 

@@ -66,12 +66,12 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
     return CloudSnapshot(0.0, PointIndex.build(_worlds.wall(distance_m).points(0.05)))
 
 
-def brute_h(traj, dt_s, pts, clear_radius, coast_s, tube=(0.0,) * 7, k_vel=0):
+def brute_h(traj, dt_s, pts, clear_radius, tube=(0.0,) * 7, k_vel=0):
     """The tightened h of every sample, by querying every sample against every point; the
     estimator tube (rho0, rate, rho_max, beta, window, age, point): min(rho0 + rate w,
     rho_max) with w = age (+ the held time after k_vel steps, at most window) plus beta x the
     velocity-controlled time up to the sample plus the cloud's point error grows every
-    sample; the last is lowered by coast_s x its speed."""
+    sample."""
     rho0, rate, rho_max, beta, window, age, point = tube
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
@@ -88,15 +88,12 @@ def brute_h(traj, dt_s, pts, clear_radius, coast_s, tube=(0.0,) * 7, k_vel=0):
     k = np.arange(n + 1)
     w = age + np.minimum(np.maximum(k - k_vel, 0) * dt_s, window)
     c += np.minimum(rho0 + rate * w, rho_max) + point + beta * dt_s * np.minimum(k, k_vel)
-    c[n] += coast_s * speeds[n]
     return d - c
 
 
-def brute_barrier(
-    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 7, k_vel=0
-):
+def brute_barrier(traj, dt_s, pts, clear_radius, stop_speed, hb_time, tube=(0.0,) * 7, k_vel=0):
     """The definition of the tightened h_T^Ω (see brute_h): (h_T, h_min, h_b)."""
-    h_min = float(brute_h(traj, dt_s, pts, clear_radius, coast_s, tube, k_vel).min())
+    h_min = float(brute_h(traj, dt_s, pts, clear_radius, tube, k_vel).min())
     h_b = (stop_speed - np.linalg.norm(traj[-1, 3:6])) * hb_time
     return min(h_min, h_b), h_min, h_b
 
@@ -116,7 +113,6 @@ def first_below(h: np.ndarray, level: float) -> int:
     st.integers(0, 2**31 - 1),
     st.integers(1, 300),
     st.floats(0.0, 8.0),
-    st.floats(0.0, 3.0),
     st.one_of(st.none(), st.integers(1, 60)),
     st.tuples(
         st.floats(0.0, 0.3),
@@ -129,7 +125,7 @@ def first_below(h: np.ndarray, level: float) -> int:
     ),
     st.integers(0, 70),
 )
-def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_at, tube, k_vel):
+def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube, k_vel):
     # GIVEN a random cloud and a random smooth trajectory (positions and velocities)
     rng = np.random.default_rng(seed)
     pts = rng.uniform(-3.0, 3.0, size=(n_points, 3))
@@ -151,12 +147,12 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_
     ck = np.zeros(n + 1)
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
-    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, tube, k_vel)
-    h_ref = brute_h(traj, dt, pts, 0.45, coast_s, tube, k_vel)
+    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, tube, k_vel)
+    h_ref = brute_h(traj, dt, pts, 0.45, tube, k_vel)
     tube = np.array(tube)
     for tail_box_m in (0.0, 0.01):
         h_t, h_min, h_b, _, queries, k_enter = fk.trajectory_barrier(
-            traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3, ck, box
+            traj, n, dt, tree, 0.45, 0.3, 10.0, tube, k_vel, tail_box_m, 1e3, ck, box
         )
         # THEN they agree exactly (to rounding) without a tail box; with one, the result is
         # never above the definition and at most the box diagonal below it
@@ -407,7 +403,7 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     )  # fmt: skip
     ref_h = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
-        cfg.stop_speed_mps, cfg.stop_barrier_time_s, filt.coast_time_s, tube, k_vel,
+        cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel,
     )  # fmt: skip
     # THEN the filter's h_commit is that value (to the formulations' rounding)
     assert d.h_commit_m == pytest.approx(ref_h[0], abs=1e-7)
@@ -562,7 +558,7 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
     zero's is d.h_T_m). enter, h_min: the ranking's plan (the command kept after the latency
     for the commit hold and the horizon; zero: the backup from x0), with one estimator tube
     for all (velocity-controlled through the latency and the commit hold under a hold backup,
-    throughout otherwise) and no coast term; enter is the first sample below ENTER_H_M (1 mm
+    throughout otherwise); enter is the first sample below ENTER_H_M (1 mm
     inside the hard margin), ``never`` (n + 1) if none.
     approach: the command's speed towards the nearest point."""
     cfg = filt.config
@@ -596,11 +592,11 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         else:
             traj = rollout(v, hold, n_b)
             k_vel = lat + hold if filt.holds_position else n
-            h = brute_h(traj, filt.dt_s, pts, clear, filt.coast_time_s, tube, k_vel)
+            h = brute_h(traj, filt.dt_s, pts, clear, tube, k_vel)
             h_b = (cfg.stop_speed_mps - np.linalg.norm(traj[n, 3:6])) * cfg.stop_barrier_time_s
             h_t = min(float(h.min()), h_b)
             kept = rollout(v, hold + n_b, 0)
-        h_kept = brute_h(kept, filt.dt_s, pts, clear, 0.0, tube, k_rank)  # no coast term
+        h_kept = brute_h(kept, filt.dt_s, pts, clear, tube, k_rank)
         out[name] = {
             "h_T": h_t,
             "enter": first_below(h_kept, fk.ENTER_H_M),

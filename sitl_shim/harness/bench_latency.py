@@ -117,6 +117,9 @@ class SetpointRelay:
     planner's in front of Backstop's planner port). Times are kernel receive stamps.
     ``drop_state = True`` stops forwarding the state streams
     (:data:`STATE_MSG_IDS`) to Backstop, as if PX4 stopped sending them.
+    ``override_velocity_ned = (vn, ve, vd)`` replaces every setpoint Backstop sends with that
+    velocity (yaw rate kept) before it reaches the shim, as if PX4 flew a stale setpoint:
+    the vehicle goes where Backstop did not send it (the recorded setpoints stay Backstop's).
     """
 
     def __init__(self, daemon_port: int, record_from_peer: bool = False) -> None:
@@ -139,6 +142,8 @@ class SetpointRelay:
         self._stop = threading.Event()
         self.drop_state = False
         self.dropped_state = 0
+        self.override_velocity_ned: tuple[float, float, float] | None = None
+        self._encoder = mavlink.MAVLink(None)
         self.setpoints: list[tuple[float, float, float, float]] = []
         self.statustexts: list[tuple[float, str]] = []
         self._thread = threading.Thread(target=self._run, name="setpoint-relay", daemon=True)
@@ -178,7 +183,7 @@ class SetpointRelay:
                         self._record(data, self._kernel_stamp(ancillary))
                 elif self._shim_addr is not None:
                     with contextlib.suppress(OSError):
-                        self._shim_sock.sendto(data, self._shim_addr)
+                        self._shim_sock.sendto(self._overridden(data), self._shim_addr)
                     if not self.record_from_peer:
                         self._record(data, self._kernel_stamp(ancillary))
 
@@ -201,6 +206,27 @@ class SetpointRelay:
                 return
         with contextlib.suppress(OSError):
             self._daemon_sock.sendto(data, self.daemon_addr)
+
+    def _overridden(self, data: bytes) -> bytes:
+        """data with each SET_POSITION_TARGET_LOCAL_NED replaced by a velocity setpoint of
+        ``override_velocity_ned`` (unchanged while that is None)."""
+        v = self.override_velocity_ned
+        if v is None:
+            return data
+        out = []
+        for msg_id, frame in _frames(data):
+            if msg_id == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+                m = mavlink.MAVLink(None).parse_char(frame)
+                if m is not None:
+                    # velocity and yaw rate used; position, acceleration and yaw ignored
+                    mask = 0b0000_0101_1100_0111
+                    frame = self._encoder.set_position_target_local_ned_encode(
+                        m.time_boot_ms, m.target_system, m.target_component,
+                        m.coordinate_frame, mask, 0.0, 0.0, 0.0, v[0], v[1], v[2],
+                        0.0, 0.0, 0.0, 0.0, m.yaw_rate,
+                    ).pack(self._encoder)  # fmt: skip
+            out.append(frame)
+        return b"".join(out)
 
     def _record(self, data: bytes, t: float) -> None:
         try:

@@ -1,0 +1,196 @@
+"""End to end over loopback (``sitl-shim`` + ``backstop run`` + a MAVSDK planner, ``e2e``):
+escape is never blocked (issue 8, item 4).
+
+The shim flies the ``px4-v1.16`` pairing (PX4 v1.16's position and velocity PID; an ideal
+estimate, so that the start is repeatable) and the daemon predicts with the ``px4-v1.16``
+preset, its position-hold backup and its estimator tube. :class:`SetpointRelay` between them
+records every setpoint Backstop sends; to bring the vehicle to where no plan passes, it
+first replaces them with 0.5 m/s north (a setpoint PX4 keeps flying), so the vehicle creeps
+at the wall 1 m ahead (at ~0.4 m/s by then) whatever Backstop sends, until it is 5 cm outside
+the hard margin, inside its stopping distance. Then Backstop's setpoints reach the shim
+again, the planner commanding away (south) all along. Clearances come from the shim's ground
+truth; what the filter decided from the daemon's decision log. Measured on a loaded 2-core
+machine: ~20 s; 103 of 103 filter steps without a passing zero sent the command away, the
+vehicle ended 1.33 m from the wall (min 0.14 m); main's filter sent the hold in all 198 and
+the vehicle ended 0.70 m from it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import copy
+import importlib.util
+import time
+
+import pytest
+
+from companion.core.decision import FAILSAFE_REASONS
+from companion.decision_log import read_log
+from sitl_shim.harness.bench_latency import SetpointRelay
+from sitl_shim.harness.planner import Planner
+from tests.daemon._e2e_helpers import (
+    READY_TIMEOUT_S,
+    Observer,
+    Ports,
+    daemon_config,
+    log_tails,
+    start_daemon,
+    start_shim,
+    stop,
+)
+
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.skipif(
+        importlib.util.find_spec("mavsdk") is None, reason="MAVSDK-Python is not installed"
+    ),
+]
+
+HARD_MARGIN_M = 0.2
+FAILSAFE = {r.value for r in FAILSAFE_REASONS}
+WALL_NORTH_M = 10.0  # the ``wall`` world's face
+START_NORTH_M = 9.0  # 1 m from the face: 0.75 m clearance at px4-v1.16's 0.25 m radius
+CREEP_MPS = 0.5
+#: the clearance at which Backstop gets the vehicle back: 5 cm outside the hard margin, inside
+#: px4-v1.16's 0.17 m stopping distance from 0.5 m/s plus its estimator tube (>= 0.05 m)
+RELEASE_CLEARANCE_M = HARD_MARGIN_M + 0.05
+AWAY_MPS = 1.0
+AWAY_S = 3.0
+PAIR = '[filter]\nmodel_preset = "px4-v1.16"\nhard_margin_m = 0.2\nlink_latency_s = 0.01\n'
+
+
+@contextlib.contextmanager
+def _system(tmp):
+    """Shim (px4-v1.16, ideal estimate, 1 m from the wall) + relay + daemon (px4-v1.16)."""
+    ports = Ports()
+    relay = SetpointRelay(ports.autopilot).start()
+    shim_ports = copy.copy(ports)
+    shim_ports.autopilot = relay.shim_port  # the shim talks to the relay
+    log = f'[log]\ndecision_log = "{tmp / "decisions.jsonl"}"\n'
+    cfg = daemon_config(ports, tmp / "backstop.toml", PAIR + log)
+    extra = ["--pairing", "px4-v1.16", "--estimator", "ideal", "--start", f"{START_NORTH_M},0,0"]
+    procs = []
+    obs = None
+    try:
+        procs.append(start_shim(shim_ports, tmp, extra=extra))
+        procs.append(start_daemon(cfg, tmp))
+        time.sleep(0.5)
+        obs = Observer(ports)
+        ready = None
+        end = time.monotonic() + READY_TIMEOUT_S
+        while ready is None and time.monotonic() < end and procs[1].poll() is None:
+            ready = obs.wait(
+                "status", lambda d: d.get("ready") and d.get("state_age_s") is not None, 0.5
+            )
+        assert ready is not None, "the daemon never reported a state\n" + log_tails(tmp)
+        yield ports, obs, relay
+    finally:
+        if obs is not None:
+            obs.close()
+        for p in reversed(procs):
+            stop(p)
+        relay.close()
+
+
+def _clearance(truth: dict) -> float | None:
+    return truth.get("clearance_m")
+
+
+async def _stream_south(p: Planner, done: asyncio.Event) -> None:
+    from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
+
+    while not done.is_set():
+        with contextlib.suppress(Exception):
+            await p.offboard.set_velocity_ned(VelocityNedYaw(-AWAY_MPS, 0.0, 0.0, 0.0))
+        await asyncio.sleep(0.05)
+
+
+async def _until(predicate, timeout_s: float):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        await asyncio.sleep(0.01)
+    return None
+
+
+def test_a_vehicle_creeping_at_a_wall_is_sent_away_and_leaves(tmp_path):
+    # GIVEN px4-v1.16 hovering 1 m from the wall, the planner commanding away (south)
+    with _system(tmp_path) as (ports, obs, relay):
+        seen: dict = {}
+
+        async def fly() -> None:
+            async with Planner(f"udpout://127.0.0.1:{ports.planner}", log=lambda s: None) as p:
+                await p.take_off(altitude_m=1.5)
+                done = asyncio.Event()
+                await p.start_offboard()
+                task = asyncio.create_task(_stream_south(p, done))
+                try:
+                    # WHEN PX4 flies 0.5 m/s north whatever Backstop sends, until the vehicle
+                    # is 5 cm outside the hard margin, still creeping
+                    relay.override_velocity_ned = (CREEP_MPS, 0.0, 0.0)
+                    seen["creep"] = time.monotonic()
+                    seen["at_release"] = await _until(
+                        lambda: (
+                            (t := obs.latest("truth"))
+                            and (_clearance(t) or 9.9) <= RELEASE_CLEARANCE_M
+                            and t
+                        ),
+                        10.0,
+                    )
+                    # AND from there Backstop's setpoints reach PX4 again
+                    relay.override_velocity_ned = None
+                    seen["release"] = time.monotonic()
+                    await asyncio.sleep(AWAY_S)
+                    seen["end"] = time.monotonic()
+                finally:
+                    relay.override_velocity_ned = None
+                    done.set()
+                    await task
+
+        try:
+            asyncio.run(asyncio.wait_for(fly(), 60.0))
+        except Exception:
+            print(log_tails(tmp_path))
+            raise
+        truth = [t for t in obs.since("truth", seen["release"]) if t["_rx"] <= seen["end"]]
+        sent = relay.setpoints_between(seen["release"], seen["end"])
+    at = seen["at_release"]
+    assert at is not None, log_tails(tmp_path)
+    c_release = _clearance(at)
+    v_release = at["velocity_ned"][0]
+    clear = [_clearance(t) for t in truth if _clearance(t) is not None]
+    # The filter's own steps (a fail-safe, e.g. a deadline missed on a loaded machine, sends
+    # the hold without the filter) with the planner commanding away while zero failed
+    # (h_T^Ω < 0): no plan stops the creeping vehicle in time.
+    steps = [r["decision"] for r in read_log(tmp_path / "decisions.jsonl") if r["kind"] == "step"]
+    escape = [
+        d
+        for d in steps
+        if d["reason"] not in FAILSAFE and d["hT"] < 0.0 and d["v_des"][0] < -0.5 * AWAY_MPS
+    ]
+    away = [d for d in escape if d["v_safe"][0] < 0.0 and d["commit"] != "zero"]
+    print(
+        f"escape: released at clearance {c_release:.3f} m, {v_release:.2f} m/s north; "
+        f"min clearance {min(clear):.3f} m, last {clear[-1]:.3f} m; {len(away)} of "
+        f"{len(escape)} steps without a passing zero sent away; {len(sent)} setpoints after the "
+        f"release, {sum(sp[1] < 0.0 for sp in sent)} away"
+    )
+    # THEN it was creeping in, inside its stopping distance, when Backstop got it back
+    assert v_release > 0.3, at
+    # AND whenever zero (the hold) could not stop it, the filter sent the command away, not
+    # zero nor a hold (the old tie-break sent the hold there)
+    assert len(escape) >= 10, len(escape)
+    assert away == escape, [d for d in escape if d not in away][:3]
+    # AND after the release Backstop kept sending setpoints, mostly away (the others are the
+    # fail-safe's holds and, once clear, holds that pass the commit check)
+    assert len(sent) > 0.8 * AWAY_S / 0.02, len(sent)
+    assert sum(sp[1] < 0.0 for sp in sent) > 0.5 * len(sent)
+    # AND by the ground truth the vehicle turned and left: it never touched the wall, and it
+    # ends farther from it than it was at the release by at least half of what 1 m/s flies
+    # in the time left after the turn (PX4 v1.16 needs < 1 s to reverse 0.5 m/s: its stopping
+    # time from 0.5 m/s under the hold is 1.97 s, under the command away shorter)
+    assert min(clear) > 0.0, min(clear)
+    assert clear[-1] > c_release + 0.5 * AWAY_MPS * (AWAY_S - 1.0), (clear[-1], c_release)

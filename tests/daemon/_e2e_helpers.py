@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import copy
 import json
 import signal
 import subprocess
@@ -12,7 +14,7 @@ from pathlib import Path
 
 import zenoh
 
-from sitl_shim.harness.bench_latency import PAPER_PAIR  # noqa: F401 - shared with the tests
+from sitl_shim.harness.bench_latency import PAPER_PAIR, SetpointRelay
 from sitl_shim.harness.processes import (
     Ports,  # noqa: F401 - shared with the tests
     stop_process_group,
@@ -67,6 +69,60 @@ def start_shim(
 
 def start_daemon(config: Path, tmp: Path, name: str = "daemon") -> subprocess.Popen:
     return start(["-m", "companion.daemon.runtime", "--config", str(config)], tmp / f"{name}.log")
+
+
+def wait_ready(obs: Observer, daemon: subprocess.Popen, tmp: Path) -> dict:
+    """Wait (READY_TIMEOUT_S at most, while the daemon runs) for its first status with a
+    vehicle state; fail the test with the logs if none comes."""
+    ready = None
+    end = time.monotonic() + READY_TIMEOUT_S
+    while ready is None and time.monotonic() < end and daemon.poll() is None:
+        ready = obs.wait(
+            "status", lambda d: d.get("ready") and d.get("state_age_s") is not None, 0.5
+        )
+    assert ready is not None, "the daemon never reported a state\n" + log_tails(tmp)
+    return ready
+
+
+async def wait_for(predicate, timeout_s: float, poll_s: float = 0.02):
+    """The first truthy value of predicate() within timeout_s (polled), else None."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        await asyncio.sleep(poll_s)
+    return None
+
+
+@contextlib.contextmanager
+def relayed_system(tmp: Path, daemon_set=(), config_extra: str = PAPER_PAIR, shim_extra=()):
+    """Shim (``shim_extra``) -> :class:`SetpointRelay` -> daemon (``config_extra`` in its
+    config, ``--set`` each of ``daemon_set``); yields (ports, observer, relay) once the daemon
+    reports a state."""
+    ports = Ports()
+    relay = SetpointRelay(ports.autopilot).start()
+    shim_ports = copy.copy(ports)
+    shim_ports.autopilot = relay.shim_port  # the shim talks to the relay
+    cfg = daemon_config(ports, tmp / "backstop.toml", config_extra)
+    args = ["-m", "companion.daemon.runtime", "--config", str(cfg)]
+    for kv in daemon_set:
+        args += ["--set", kv]
+    procs = []
+    obs = None
+    try:
+        procs.append(start_shim(shim_ports, tmp, extra=list(shim_extra)))
+        procs.append(start(args, tmp / "daemon.log"))
+        time.sleep(0.5)
+        obs = Observer(ports)
+        wait_ready(obs, procs[1], tmp)
+        yield ports, obs, relay
+    finally:
+        if obs is not None:
+            obs.close()
+        for p in reversed(procs):
+            stop(p)
+        relay.close()
 
 
 def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout_s: float = 10.0):

@@ -5,7 +5,6 @@ cloud and a raw pymavlink planner (exact control over when setpoints stop)."""
 from __future__ import annotations
 
 import contextlib
-import copy
 import socket
 import threading
 import time
@@ -14,61 +13,19 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_shim.harness.bench_latency import SetpointRelay
 from sitl_shim.pointcloud2 import encode_pointcloud2
 from sitl_shim.zenoh_io import cloud_key
-from tests.daemon._e2e_helpers import (
-    PAPER_PAIR,
-    READY_TIMEOUT_S,
-    Observer,
-    Ports,
-    daemon_config,
-    log_tails,
-    start,
-    start_shim,
-    stop,
-)
+from tests.daemon._e2e_helpers import Observer, relayed_system
 
 #: MAV_FRAME_LOCAL_NED, and a type mask that uses only vx, vy, vz (+ yaw rate ignored)
 _FRAME_LOCAL_NED = 1
 _VELOCITY_ONLY_MASK = 0x05C7
 
 
-@contextlib.contextmanager
 def system(tmp: Path, daemon_set: list[str] = ()):
     """Shim (``--lidar none``) -> relay -> daemon (paper pair, ``--set`` each of
     ``daemon_set``); yields (ports, observer, relay) once the daemon reports a state."""
-    ports = Ports()
-    relay = SetpointRelay(ports.autopilot).start()
-    shim_ports = copy.copy(ports)
-    shim_ports.autopilot = relay.shim_port  # the shim talks to the relay
-    cfg = daemon_config(ports, tmp / "backstop.toml", PAPER_PAIR)
-    args = ["-m", "companion.daemon.runtime", "--config", str(cfg)]
-    for kv in daemon_set:
-        args += ["--set", kv]
-    procs = []
-    obs = None
-    try:
-        procs.append(start_shim(shim_ports, tmp, extra=["--gains", "paper", "--lidar", "none"]))
-        procs.append(start(args, tmp / "daemon.log"))
-        time.sleep(0.5)
-        obs = Observer(ports)
-        ready = None
-        end = time.monotonic() + READY_TIMEOUT_S
-        while ready is None and time.monotonic() < end and procs[1].poll() is None:
-            ready = obs.wait(
-                "status",
-                lambda d: d.get("ready") and d.get("state_age_s") is not None,
-                0.5,
-            )
-        assert ready is not None, "the daemon never reported a state\n" + log_tails(tmp)
-        yield ports, obs, relay
-    finally:
-        if obs is not None:
-            obs.close()
-        for p in reversed(procs):
-            stop(p)
-        relay.close()
+    return relayed_system(tmp, daemon_set, shim_extra=("--gains", "paper", "--lidar", "none"))
 
 
 class Repeater:

@@ -24,7 +24,6 @@ from sitl_shim.harness.bench_latency import SetpointRelay
 from sitl_shim.harness.planner import Planner
 from tests.daemon._e2e_helpers import (
     PAPER_PAIR,
-    READY_TIMEOUT_S,
     Observer,
     Ports,
     daemon_config,
@@ -32,6 +31,8 @@ from tests.daemon._e2e_helpers import (
     start_daemon,
     start_shim,
     stop,
+    wait_for,
+    wait_ready,
 )
 
 pytestmark = [
@@ -70,13 +71,7 @@ def _system(tmp, world: str, relay: bool = False):
         procs.append(start_daemon(cfg, tmp))
         time.sleep(0.5)
         obs = Observer(ports)
-        ready = None
-        end = time.monotonic() + READY_TIMEOUT_S
-        while ready is None and time.monotonic() < end and procs[1].poll() is None:
-            ready = obs.wait(
-                "status", lambda d: d.get("ready") and d.get("state_age_s") is not None, 0.5
-            )
-        assert ready is not None, "the daemon never reported a state\n" + log_tails(tmp)
+        wait_ready(obs, procs[1], tmp)
         yield ports, obs, rel
     finally:
         if obs is not None:
@@ -94,16 +89,6 @@ async def _stream(p: Planner, velocity_ned, done: asyncio.Event, period_s: float
         with contextlib.suppress(Exception):
             await p.offboard.set_velocity_ned(VelocityNedYaw(*velocity_ned(), 0.0))
         await asyncio.sleep(period_s)
-
-
-async def _wait_for(predicate, timeout_s: float):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        await asyncio.sleep(0.02)
-    return None
 
 
 def test_corridor_is_flown_at_most_of_the_commanded_speed(tmp_path):
@@ -172,7 +157,7 @@ def test_stale_state_sends_zero_velocity_and_a_statustext_then_resumes(tmp_path)
                 done = asyncio.Event()
                 task = asyncio.create_task(_stream(p, lambda: (-1.0, 0.0, 0.0), done))
                 try:
-                    seen["moving"] = await _wait_for(
+                    seen["moving"] = await wait_for(
                         lambda: (sp := relay.latest_setpoint()) and sp[1] < -0.9 and sp, 15.0
                     )
                     # WHEN the state streams stop reaching the daemon mid-flight
@@ -185,7 +170,7 @@ def test_stale_state_sends_zero_velocity_and_a_statustext_then_resumes(tmp_path)
                     seen["t_restore"] = time.monotonic()
                     # WHEN the state returns
                     relay.drop_state = False
-                    seen["resumed"] = await _wait_for(
+                    seen["resumed"] = await wait_for(
                         lambda: (
                             (sp := relay.latest_setpoint())
                             and sp[0] > seen["t_restore"]

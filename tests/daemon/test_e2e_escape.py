@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import copy
 import importlib.util
 import time
 
@@ -27,18 +26,8 @@ import pytest
 
 from companion.core.decision import FAILSAFE_REASONS
 from companion.decision_log import read_log
-from sitl_shim.harness.bench_latency import SetpointRelay
 from sitl_shim.harness.planner import Planner
-from tests.daemon._e2e_helpers import (
-    READY_TIMEOUT_S,
-    Observer,
-    Ports,
-    daemon_config,
-    log_tails,
-    start_daemon,
-    start_shim,
-    stop,
-)
+from tests.daemon._e2e_helpers import log_tails, relayed_system, wait_for
 
 pytestmark = [
     pytest.mark.e2e,
@@ -49,8 +38,7 @@ pytestmark = [
 
 HARD_MARGIN_M = 0.2
 FAILSAFE = {r.value for r in FAILSAFE_REASONS}
-WALL_NORTH_M = 10.0  # the ``wall`` world's face
-START_NORTH_M = 9.0  # 1 m from the face: 0.75 m clearance at px4-v1.16's 0.25 m radius
+START_NORTH_M = 9.0  # 1 m from the wall world's face (10 m north): 0.75 m clearance
 CREEP_MPS = 0.5
 #: the clearance at which Backstop gets the vehicle back: 5 cm outside the hard margin, inside
 #: px4-v1.16's 0.17 m stopping distance from 0.5 m/s plus its estimator tube (>= 0.05 m)
@@ -60,37 +48,11 @@ AWAY_S = 3.0
 PAIR = '[filter]\nmodel_preset = "px4-v1.16"\nhard_margin_m = 0.2\nlink_latency_s = 0.01\n'
 
 
-@contextlib.contextmanager
 def _system(tmp):
     """Shim (px4-v1.16, ideal estimate, 1 m from the wall) + relay + daemon (px4-v1.16)."""
-    ports = Ports()
-    relay = SetpointRelay(ports.autopilot).start()
-    shim_ports = copy.copy(ports)
-    shim_ports.autopilot = relay.shim_port  # the shim talks to the relay
     log = f'[log]\ndecision_log = "{tmp / "decisions.jsonl"}"\n'
-    cfg = daemon_config(ports, tmp / "backstop.toml", PAIR + log)
-    extra = ["--pairing", "px4-v1.16", "--estimator", "ideal", "--start", f"{START_NORTH_M},0,0"]
-    procs = []
-    obs = None
-    try:
-        procs.append(start_shim(shim_ports, tmp, extra=extra))
-        procs.append(start_daemon(cfg, tmp))
-        time.sleep(0.5)
-        obs = Observer(ports)
-        ready = None
-        end = time.monotonic() + READY_TIMEOUT_S
-        while ready is None and time.monotonic() < end and procs[1].poll() is None:
-            ready = obs.wait(
-                "status", lambda d: d.get("ready") and d.get("state_age_s") is not None, 0.5
-            )
-        assert ready is not None, "the daemon never reported a state\n" + log_tails(tmp)
-        yield ports, obs, relay
-    finally:
-        if obs is not None:
-            obs.close()
-        for p in reversed(procs):
-            stop(p)
-        relay.close()
+    shim = ["--pairing", "px4-v1.16", "--estimator", "ideal", "--start", f"{START_NORTH_M},0,0"]
+    return relayed_system(tmp, config_extra=PAIR + log, shim_extra=shim)
 
 
 def _clearance(truth: dict) -> float | None:
@@ -104,16 +66,6 @@ async def _stream_south(p: Planner, done: asyncio.Event) -> None:
         with contextlib.suppress(Exception):
             await p.offboard.set_velocity_ned(VelocityNedYaw(-AWAY_MPS, 0.0, 0.0, 0.0))
         await asyncio.sleep(0.05)
-
-
-async def _until(predicate, timeout_s: float):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        await asyncio.sleep(0.01)
-    return None
 
 
 def test_a_vehicle_creeping_at_a_wall_is_sent_away_and_leaves(tmp_path):
@@ -132,7 +84,7 @@ def test_a_vehicle_creeping_at_a_wall_is_sent_away_and_leaves(tmp_path):
                     # is 5 cm outside the hard margin, still creeping
                     relay.override_velocity_ned = (CREEP_MPS, 0.0, 0.0)
                     seen["creep"] = time.monotonic()
-                    seen["at_release"] = await _until(
+                    seen["at_release"] = await wait_for(
                         lambda: (
                             (t := obs.latest("truth"))
                             and (_clearance(t) or 9.9) <= RELEASE_CLEARANCE_M

@@ -8,19 +8,45 @@ Per run:
 
 1. ``Simulation`` (physics 1 kHz, the PX4-like autopilot 250 Hz, lidar 10 Hz, truth every
    physics step) arms, takes off to ``altitude_m`` under its own position control, settles.
-2. Every lidar scan (FLU sensor points, stamped, with the true pose at the stamp) is
-   transformed sensor FLU -> body FRD (``R_SENSOR_TO_BODY``, mount offset) -> NED (true
-   pose) -> core z-up and inserted into a :class:`CloudMemory`; the memory's snapshot
-   around the vehicle is re-indexed (``CloudSnapshot.from_points``) once per scan.
+2. Every lidar scan (FLU sensor points, stamped) is transformed sensor FLU -> body FRD
+   (``R_SENSOR_TO_BODY``, mount offset) -> NED with the **estimated** pose at the scan's stamp
+   (as the daemon does: ``cloud_ingest`` takes the pose from ``state_ingest.PoseHistory``,
+   i.e. from the autopilot's ODOMETRY, interpolated at the stamp) -> core z-up, and inserted
+   into a :class:`CloudMemory`; the memory's snapshot around the vehicle is re-indexed
+   (``CloudSnapshot.from_points``) once per scan. ``true_scan_pose=True`` uses the true pose
+   instead (the harness's behaviour before; see "Scan pose" below).
 3. At 50 Hz (``command_period_s``): the shim's estimate (what the autopilot reports; equal
    to the truth unless the pairing has an estimator model, as ``px4-v1.16`` has, or
    ``estimator_noise`` is set) becomes a core ``VehicleState`` from
    kinematics only (motor speeds at hover, as the daemon knows them), the planner gives a
    core-frame command, ``SafetyFilter.step`` decides, and the decision goes back to NED as
-   the offboard velocity setpoint (``Simulation.set_offboard_velocity``), as a MAVLink
-   client would stream it.
+   an offboard setpoint, as a MAVLink client would stream it and as the daemon's
+   ``control_step`` sends it: a **position** setpoint at ``Decision.hold_position_m`` when the
+   decision carries one (the ``px4-v1.16`` preset's position-hold backup; type mask 0x05F8,
+   ``mavlink_codec.position_setpoint``: position used, velocity, acceleration and yaw ignored,
+   yaw rate 0, which the shim's autopilot flies as ``v_sp = MPC_XY_P (p_sp - p)`` on its
+   estimate), else the velocity ``v_safe`` and yaw rate (mask 0x05C7,
+   ``Simulation.set_offboard_velocity``).
 4. The result: the shim's truth (clearance from the body sphere to the world mesh, every
    physics step) and the filter's statistics. Ground truth only from the shim.
+
+Scan pose. The shim's estimator (``sitl_shim.estimator``) perturbs position and velocity only;
+its attitude is the true one. The estimated pose at a scan's stamp is therefore the true pose
+at the stamp plus the estimator's position error (its Gauss-Markov state, advanced at the
+autopilot's 250 Hz, so at most 4 ms old). With it the cloud lives in the estimate's frame,
+the frame of the state the filter is given, and a remembered point is misplaced relative to
+the vehicle only by how much the position error has changed since its scan, e(now) -
+e(stamp). For ``px4-sih`` (sigma 0.13 / 0.26 / 0.24 m N/E/D, tau 14 / 5.5 / 7.5 s; rms
+sigma sqrt(2 (1 - exp(-age / tau)))) that is about 0.016 / 0.049 / 0.039 m for the newest
+scan (0.1 s old) and 0.08 / 0.24 / 0.20 m for a point at the memory's 3 s age.
+
+What that leaves unmodelled: the velocity estimate's bias (0.13 / 0.36 / 0.17 m/s rms per
+body axis: the filter predicts from the biased velocity, and the cloud does not reveal it);
+the daemon's interpolation between ODOMETRY samples and its clock alignment (here stamps are
+exact and the pose is taken at the stamp itself); attitude error (none in the shim). With
+``true_scan_pose=True`` the cloud is in the true frame while the state is the estimate: every
+point is then off by the whole current error e(now), 0.13 / 0.26 / 0.24 m rms N/E/D,
+which the daemon never sees.
 
 ``speed_retention`` follows DESIGN §6: mean true speed / mean *planner-commanded* speed
 over the guarded flight (the paper: 3.28 / 4.09 = 0.80). The shim's own recorder divides by
@@ -37,11 +63,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.codecs.mavlink_codec import POSITION_TYPE_MASK_YAW_RATE
 from companion.core.cloud_memory import CloudMemory
 from companion.core.decision import CloudSnapshot, Command, VehicleState
 from companion.core.filter_config import FilterConfig
 from companion.core.params import ModelParams, get_preset
 from companion.core.safety_filter import SafetyFilter
+from sitl_shim.autopilot import FRAME_LOCAL_NED, PositionTarget
 from sitl_shim.estimator import EstimatorModel
 from sitl_shim.lidar import R_SENSOR_TO_BODY, LidarConfig, depth_camera, vlp16
 from sitl_shim.pairings import pairing
@@ -55,6 +83,7 @@ __all__ = [
     "ConstantVelocity",
     "Planner",
     "WaypointPlanner",
+    "estimated_scan_pose",
     "ned_to_core",
     "run_closed_loop",
     "scan_to_core",
@@ -63,9 +92,10 @@ __all__ = [
 
 _FLIP = np.array([1.0, -1.0, -1.0])
 _TRACE_KEYS = (
-    "t_s", "pos", "vel", "v_des", "v_safe", "reason", "h_now_m", "h_T_m", "h_commit_m", "lambda",
-    "clearance_m",
+    "t_s", "pos", "vel", "est_pos", "est_vel", "v_des", "v_safe", "hold", "reason", "commit",
+    "h_now_m", "h_T_m", "h_commit_m", "lambda", "clearance_m", "integral_true",
 )  # fmt: skip
+_TRACE_VECTORS = ("pos", "vel", "est_pos", "est_vel", "v_des", "v_safe", "hold", "integral_true")
 
 Planner = Callable[[float, np.ndarray], tuple[Sequence[float], float]]
 """planner(t_s since the guarded flight began, core state (16,)) -> (v_core (3,), yaw rate).
@@ -79,16 +109,33 @@ def ned_to_core(v_ned: object) -> np.ndarray:
     return np.asarray(v_ned, dtype=np.float64) * _FLIP
 
 
-def scan_to_core(scan: Scan, mount_offset_frd_m: object = (0.0, 0.0, 0.0)) -> np.ndarray:
-    """A scan's FLU sensor points -> core world frame with the true pose at the scan stamp.
+def scan_to_core(
+    scan: Scan,
+    mount_offset_frd_m: object = (0.0, 0.0, 0.0),
+    pose_ned: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """A scan's FLU sensor points -> core world frame, with ``pose_ned`` = (position NED,
+    R body FRD -> NED) or, when None, the true pose at the scan stamp (``scan``'s own).
 
     p_frd = R_SENSOR_TO_BODY p_flu + offset;  p_ned = position + R_body_to_ned p_frd;
     p_core = diag(1, -1, -1) p_ned.
     """
+    position, rotation = (
+        (scan.position_ned, scan.rotation_body_to_ned) if pose_ned is None else pose_ned
+    )
     pts = np.asarray(scan.points_flu, dtype=np.float64)
     body = pts @ R_SENSOR_TO_BODY.T + np.asarray(mount_offset_frd_m, dtype=np.float64)
-    ned = body @ scan.rotation_body_to_ned.T + scan.position_ned
+    ned = body @ np.asarray(rotation, dtype=np.float64).T + np.asarray(position, dtype=np.float64)
     return np.ascontiguousarray(ned * _FLIP)
+
+
+def estimated_scan_pose(sim: Simulation, scan: Scan) -> tuple[np.ndarray, np.ndarray]:
+    """The pose the autopilot's estimate gives at ``scan``'s stamp (NED position, R body FRD
+    -> NED): the true pose plus the estimator's position error; the shim's estimator leaves
+    the attitude exact (see the module docstring, "Scan pose"). Call it when the scan is
+    taken (``Simulation.on_scan``)."""
+    error = np.asarray(sim.estimator.position_error_ned, dtype=np.float64).reshape(3)
+    return scan.position_ned + error, scan.rotation_body_to_ned
 
 
 @dataclass
@@ -217,6 +264,7 @@ def run_closed_loop(
     estimator_noise: tuple[float, float] = (0.0, 0.0),
     shim_airframe: AirframeParams | None = None,
     true_motor_speeds: bool = False,
+    true_scan_pose: bool = False,
     record_trace: bool = False,
 ) -> dict:
     """Fly ``route_or_planner`` for ``duration_s`` through the filter; return truth + stats.
@@ -231,6 +279,8 @@ def run_closed_loop(
     ``shim_airframe``: the simulated airframe instead of the pairing's. ``estimator_noise``:
     an isotropic estimator instead of the pairing's. ``true_motor_speeds``: give the filter the
     shim's true motor speeds instead of hover speeds (a diagnostic: the daemon cannot).
+    ``true_scan_pose``: transform scans with the true pose at their stamp instead of the
+    estimated one (a diagnostic: the daemon has only the estimate; module docstring).
 
     Returns a JSON-ready dict (arrays only under ``trace`` when ``record_trace``): truth
     (``min_clearance_m``, ``collisions``, ``violations``, ``distance_m``, ``duration_s`` of
@@ -261,8 +311,15 @@ def run_closed_loop(
     filt = SafetyFilter(cfg, mp)
     filt.warm_up()
     memory = CloudMemory(voxel_m=0.1, max_age_s=memory_age_s)
-    pending: list[Scan] = []
-    sim.on_scan.append(pending.append)
+    pending: list[tuple[Scan, tuple[np.ndarray, np.ndarray]]] = []
+
+    def on_scan(scan: Scan) -> None:
+        if true_scan_pose:
+            pending.append((scan, (scan.position_ned, scan.rotation_body_to_ned)))
+        else:
+            pending.append((scan, estimated_scan_pose(sim, scan)))
+
+    sim.on_scan.append(on_scan)
     mount = lidar_cfg.mount_offset_frd_m
     observe = getattr(planner, "observe", None)
 
@@ -287,8 +344,8 @@ def run_closed_loop(
         nonlocal cloud
         if not pending:
             return
-        for scan in pending:
-            memory.insert(scan_to_core(scan, mount), scan.stamp_s, ned_to_core(scan.position_ned))
+        for scan, pose in pending:
+            memory.insert(scan_to_core(scan, mount, pose), scan.stamp_s, ned_to_core(pose[0]))
         pending.clear()
         pts, newest, _ = memory.snapshot(now_s, center, crop_radius_m)
         stamp = newest if math.isfinite(newest) else now_s
@@ -301,13 +358,14 @@ def run_closed_loop(
     step_us: list[float] = []
     reasons: dict[str, int] = {}
     interventions = 0
+    holds_sent = 0
     commanded_speed_sum = 0.0
     true_speed_sum = 0.0
     n_ticks = 0
     trace: dict[str, list] = {k: [] for k in _TRACE_KEYS}
 
     def tick(now_s: float, guarded: bool, t_rel: float) -> None:
-        nonlocal interventions, commanded_speed_sum, true_speed_sum, n_ticks
+        nonlocal interventions, holds_sent, commanded_speed_sum, true_speed_sum, n_ticks
         state = _core_state(sim, mp, now_s, true_motor_speeds)
         ingest(now_s, state.x[0:3])
         if guarded:
@@ -318,10 +376,24 @@ def run_closed_loop(
         t0 = time.perf_counter()
         decision = filt.step(state, cloud, command, now_s)
         dt_us = 1e6 * (time.perf_counter() - t0)
-        vn, ve, vd, r = decision.command * np.array([1.0, -1.0, -1.0, -1.0])
-        sim.set_offboard_velocity([vn, ve, vd], float(r))
+        hold = decision.hold_position_m
+        if hold is not None:
+            # As the daemon's control_step: a position setpoint at the hold (core -> NED).
+            hold_ned = (float(hold[0]), -float(hold[1]), -float(hold[2]))
+            sim.set_offboard_target(
+                PositionTarget(
+                    FRAME_LOCAL_NED,
+                    POSITION_TYPE_MASK_YAW_RATE,
+                    position_ned=hold_ned,
+                    yaw_rate_radps=0.0,
+                )
+            )
+        else:
+            vn, ve, vd, r = decision.command * np.array([1.0, -1.0, -1.0, -1.0])
+            sim.set_offboard_velocity([vn, ve, vd], float(r))
         if not guarded:
             return
+        holds_sent += int(hold is not None)
         step_us.append(dt_us)
         reasons[decision.reason.value] = reasons.get(decision.reason.value, 0) + 1
         interventions += int(decision.intervening)
@@ -332,15 +404,24 @@ def run_closed_loop(
             trace["t_s"].append(now_s)
             trace["pos"].append(ned_to_core(sim.position_ned))
             trace["vel"].append(ned_to_core(sim.velocity_ned))
+            trace["est_pos"].append(state.x[0:3].copy())
+            trace["est_vel"].append(state.x[3:6].copy())
             trace["v_des"].append(np.array(decision.v_des))
             trace["v_safe"].append(np.array(decision.v_safe))
+            trace["hold"].append(np.full(3, np.nan) if hold is None else np.array(hold))
             trace["reason"].append(decision.reason.value)
+            trace["commit"].append(decision.commit)
             trace["h_now_m"].append(decision.h_now_m)
             trace["h_T_m"].append(decision.h_T_m)
             trace["h_commit_m"].append(decision.h_commit_m)
             trace["lambda"].append(decision.lambda_)
             truth_now = sim.truth.clearance.clearance_m(sim.position_ned) if sim.truth else math.nan
             trace["clearance_m"].append(truth_now)
+            # The autopilot's true velocity integral (px4-v1.16 only; core frame): what the
+            # filter, like the daemon, does not observe (it assumes drag x velocity).
+            ctl = sim.px4_control
+            integral = np.full(3, np.nan) if ctl is None else ctl.velocity_integral_mps2
+            trace["integral_true"].append(ned_to_core(integral))
 
     # Stream the guard's answer to "hold" before the switch (PX4 needs > 2 Hz first).
     t_pre_end = sim.t_s + 0.5
@@ -370,6 +451,7 @@ def run_closed_loop(
         "horizon_s": filt.horizon_s,
         "seed": int(seed),
         "duration_s": sim.t_s - t_start,
+        "t_start_s": t_start,
         "min_clearance_m": truth.get("min_clearance_m"),
         "collisions": int(truth.get("collisions", 0)),
         "violations": int(truth.get("violations", 0)),
@@ -384,6 +466,8 @@ def run_closed_loop(
         "takeoff_min_clearance_m": takeoff_truth.get("min_clearance_m"),
         "final_mode": sim.mode.px4_name,
         "offboard_at_end": sim.mode is FlightMode.OFFBOARD,
+        "scan_pose": "truth" if true_scan_pose else "estimate",
+        "setpoints_rejected": int(truth["autopilot"]["setpoints_rejected"]),
         "truth": {
             k: truth.get(k)
             for k in (
@@ -404,6 +488,7 @@ def run_closed_loop(
             "steps": n_ticks,
             "interventions": interventions,
             "intervention_fraction": interventions / max(n_ticks, 1),
+            "holds_sent": holds_sent,
             "reasons": dict(sorted(reasons.items())),
             "step_us_p50": float(np.percentile(step, 50)),
             "step_us_p99": float(np.percentile(step, 99)),
@@ -415,16 +500,11 @@ def run_closed_loop(
     }
     if record_trace:
         result["trace"] = {
-            "t_s": np.array(trace["t_s"]),
-            "pos": np.array(trace["pos"]).reshape(-1, 3),
-            "vel": np.array(trace["vel"]).reshape(-1, 3),
-            "v_des": np.array(trace["v_des"]).reshape(-1, 3),
-            "v_safe": np.array(trace["v_safe"]).reshape(-1, 3),
-            "reason": trace["reason"],
-            "h_now_m": np.array(trace["h_now_m"]),
-            "h_T_m": np.array(trace["h_T_m"]),
-            "h_commit_m": np.array(trace["h_commit_m"]),
-            "lambda": np.array(trace["lambda"]),
-            "clearance_m": np.array(trace["clearance_m"]),
+            k: (
+                np.array(v).reshape(-1, 3)
+                if k in _TRACE_VECTORS
+                else (v if k in ("reason", "commit") else np.array(v))
+            )
+            for k, v in trace.items()
         }
     return result

@@ -1,8 +1,10 @@
 """Worlds the simulated vehicle flies in: built-in test scenes, the procedural cave, mesh files.
 
 Frame: NED (x north, y east, z down; metres). ``load_world(spec)`` takes a built-in name from
-``BUILTIN_WORLDS`` or the path of a PLY/OBJ/STL mesh (z-up; mapped to NED as documented in
-``sitl_shim.worlds.mesh_io``: (x, y, z) -> (x, -y, -z)).
+``BUILTIN_WORLDS``, a parametric scene ``scene-NAME[:key=value,...]`` (``sitl_shim.worlds.scenes``:
+a wall, a corridor, a corner, an opening, at any distance, angle and heading), or the path of a
+PLY/OBJ/STL mesh (z-up; mapped to NED as documented in ``sitl_shim.worlds.mesh_io``:
+(x, y, z) -> (x, -y, -z)).
 """
 
 from __future__ import annotations
@@ -74,7 +76,8 @@ def _parse_start(start_ned) -> np.ndarray | None:
 def load_world(
     spec: str, *, seed: int = 0, start_ned: Sequence[float] | str | None = None
 ) -> World:
-    """Load a built-in world by name, or a PLY/OBJ/STL mesh file by path.
+    """Load a built-in world by name, a parametric scene (``scene-wall:distance_m=8,...``, see
+    ``sitl_shim.worlds.scenes``), or a PLY/OBJ/STL mesh file by path.
 
     ``seed`` selects the variant of seeded worlds (cave, cave-small, pillars, demo).
     ``start_ned`` (three numbers or "n,e,d") overrides the start position in NED metres. For a mesh
@@ -86,6 +89,10 @@ def load_world(
         raise ValueError(f"world spec must be a built-in name or a mesh path, got {spec!r}")
     if spec in BUILTIN_WORLDS:
         world = _load_builtin(spec, seed)
+    elif spec.startswith("scene-"):
+        from sitl_shim.worlds.scenes import scene_from_spec
+
+        world = scene_from_spec(spec)
     elif Path(spec).suffix.lower() in MESH_SUFFIXES:
         vertices, triangles = read_mesh_ned(spec)
         lo, hi = vertices.min(axis=0), vertices.max(axis=0)
@@ -101,8 +108,8 @@ def load_world(
         )
     else:
         raise ValueError(
-            f"unknown world {spec!r}: use one of {sorted(BUILTIN_WORLDS)} "
-            f"or a mesh file ending in {MESH_SUFFIXES}"
+            f"unknown world {spec!r}: use one of {sorted(BUILTIN_WORLDS)}, a scene "
+            f"scene-NAME[:key=value,...] or a mesh file ending in {MESH_SUFFIXES}"
         )
     if start_override is not None:
         world.start_ned = start_override

@@ -13,18 +13,22 @@ import math
 import numpy as np
 import pytest
 
+from companion.codecs.mavlink_codec import POSITION_TYPE_MASK_YAW_RATE
+from sitl_shim.autopilot import FRAME_LOCAL_NED
 from sitl_shim.harness import crosscheck as cc
 from sitl_shim.harness.campaign import LongestFreeRayPlanner
 from sitl_shim.harness.closed_loop import (
     ConstantVelocity,
     WaypointPlanner,
+    estimated_scan_pose,
     run_closed_loop,
     scan_to_core,
+    shim_vehicle,
 )
-from sitl_shim.lidar import Lidar
+from sitl_shim.lidar import Lidar, vlp16
 from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS
 from sitl_shim.physics import rotation_ned_from_frd
-from sitl_shim.sim import Scan
+from sitl_shim.sim import VELOCITY_TYPE_MASK, Scan, Simulation
 from sitl_shim.worlds import load_world
 
 WALL_X_M = 10.0
@@ -233,3 +237,60 @@ def test_waypoint_planner_flies_towards_each_waypoint_in_turn():
     np.testing.assert_allclose(v, 0.0)
     with pytest.raises(ValueError, match="waypoints"):
         WaypointPlanner(np.zeros((0, 3)))
+
+
+def test_a_hold_decision_is_sent_as_a_position_setpoint(monkeypatch):
+    # GIVEN the px4-v1.16 preset (position-hold backup) guarding the px4-v1.16 pairing, and
+    # every offboard target the harness streams to the simulated autopilot recorded
+    sent = []
+    original = Simulation.set_offboard_target
+
+    def record(sim, target):
+        sent.append((sim.t_s, target))
+        original(sim, target)
+
+    monkeypatch.setattr(Simulation, "set_offboard_target", record)
+    # WHEN it flies at 3 m/s at the wall long enough for the filter to hold
+    r = run_closed_loop(
+        "wall", ConstantVelocity([3.0, 0.0, 0.0]), duration_s=4.0, preset="px4-v1.16",
+        shim_gains="px4-v1.16", record_trace=True,
+    )  # fmt: skip
+    # THEN each hold went out as the daemon sends it: LOCAL_NED, mask 0x05F8 (position only,
+    # yaw rate 0), at the hold's point in NED, and the autopilot accepted every setpoint
+    holds = np.array(r["trace"]["hold"])
+    held = np.all(np.isfinite(holds), axis=1)
+    assert r["filter"]["holds_sent"] == int(held.sum()) > 0, r["filter"]
+    assert r["setpoints_rejected"] == 0
+    by_time = {round(t, 6): target for t, target in sent}
+    for t, hold, is_hold in zip(r["trace"]["t_s"], holds, held, strict=True):
+        target = by_time[round(t, 6)]
+        if is_hold:
+            assert target.type_mask == POSITION_TYPE_MASK_YAW_RATE == 0x05F8
+            assert target.frame == FRAME_LOCAL_NED
+            np.testing.assert_allclose(target.position_ned, hold * [1.0, -1.0, -1.0])
+            assert target.yaw_rate_radps == 0.0
+        else:
+            assert target.type_mask == VELOCITY_TYPE_MASK  # velocity + yaw rate
+
+
+def test_scans_are_placed_with_the_estimated_pose():
+    # GIVEN the px4-v1.16 pairing (px4-sih estimator) on the ground in the wall world
+    sim = Simulation(
+        load_world("wall"), **shim_vehicle("px4-v1.16"), lidar=vlp16(), seed=4, mavlink=False
+    )
+    seen = []
+    sim.on_scan.append(lambda scan: seen.append((scan, estimated_scan_pose(sim, scan))))
+    sim.run_for(0.35)
+    scan, (position, rotation) = seen[-1]
+    error = sim.estimator.position_error_ned
+    assert abs(error[0]) > 0.05  # the seed's north error is large enough to see
+    # THEN the pose is the estimate the autopilot reports (at rest: exactly), attitude true
+    np.testing.assert_allclose(position, sim.vehicle_state().position_ned, atol=1e-12)
+    np.testing.assert_allclose(position, scan.position_ned + error, atol=1e-12)
+    np.testing.assert_array_equal(rotation, scan.rotation_body_to_ned)
+    # AND the wall's points sit in the estimate's frame: shifted north by the error
+    est = scan_to_core(scan, pose_ned=(position, rotation))
+    true = scan_to_core(scan)
+    on_wall = (true[:, 0] > WALL_X_M - 0.02) & (true[:, 0] < WALL_X_M + 0.02)
+    assert on_wall.sum() > 100
+    np.testing.assert_allclose(est - true, np.broadcast_to(error * [1.0, -1.0, -1.0], est.shape))

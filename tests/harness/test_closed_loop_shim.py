@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from companion.codecs.mavlink_codec import POSITION_TYPE_MASK_YAW_RATE
+from companion.core.filter_config import FilterConfig
+from companion.core.model import STOPPED_SPEED_MPS
 from sitl_shim.autopilot import FRAME_LOCAL_NED
 from sitl_shim.harness import crosscheck as cc
 from sitl_shim.harness.campaign import LongestFreeRayPlanner
@@ -33,7 +35,8 @@ from sitl_shim.worlds import load_world
 
 WALL_X_M = 10.0
 RADIUS_M = 0.25
-HARD_M = 0.2
+CFG = FilterConfig()  # what run_closed_loop flies unless told otherwise
+HARD_M = CFG.hard_margin_m  # the paper's 0.2 m
 DIAG = 5.0 / math.sqrt(2.0)
 
 PX4_SLIDE_REASON = (
@@ -59,17 +62,22 @@ def _speed(v) -> float:
 
 
 def _head_on(preset: str, duration_s: float) -> dict:
+    # The legacy px4 preset creeps for seconds: a candidate held for the 0.2 s commit hold
+    # fails its check from ~5 m out, so it is flown with the one-period hold it was built for.
+    cfg = CFG.replace(commit_hold_s=0.0) if preset == "px4" else CFG
     return run_closed_loop(
         "wall", ConstantVelocity([5.0, 0.0, 0.0]), duration_s=duration_s, preset=preset,
-        shim_gains=preset,
+        shim_gains=preset, filter_config=cfg,
     )  # fmt: skip
 
 
 def _assert_stopped_before_wall(r: dict) -> None:
     _assert_safe(r)
-    assert _speed(r["final_velocity_core_mps"]) < 0.1, r
+    assert _speed(r["final_velocity_core_mps"]) < STOPPED_SPEED_MPS, r  # the model's "stopped"
     assert r["final_position_core_m"][0] < WALL_X_M - RADIUS_M - HARD_M, r
-    assert r["final_position_core_m"][0] > 5.0, r  # it did fly towards the wall
+    # it did fly up to the wall: it ends inside the performance band (soft margin + band_m),
+    # where the performance filter removes the approach; stopping farther out wastes room
+    assert r["final_position_core_m"][0] > WALL_X_M - RADIUS_M - CFG.soft_margin_m - CFG.band_m, r
     assert r["filter"]["interventions"] > 0
 
 
@@ -132,7 +140,8 @@ def test_corridor_px4_no_violation_and_progress():
     # THEN no violation, and it makes progress through the corridor
     _assert_safe(r)
     assert r["final_position_core_m"][0] > 15.0, r
-    assert abs(r["final_position_core_m"][1]) < 0.3, r
+    # 0.75 m half-width - radius - hard margin: the body stays outside both hard margins
+    assert abs(r["final_position_core_m"][1]) < 0.75 - RADIUS_M - HARD_M, r
     assert r["speed_retention"] > 0.3, r
 
 
@@ -176,18 +185,11 @@ def _cave_matched_models(true_motor_speeds: bool) -> dict:
     )  # fmt: skip
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "unobserved motor speeds, found by this harness: with the model matched to the truth "
-        "exactly, the state built from kinematics (motors at hover speed, as the daemon's "
-        "state ingest does) mispredicts a hard reversal at 3 m/s in the cave's first bend; "
-        "truth clearance 0.004 m at 5.1 s (-0.03 m, a collision, before a7ace00), against "
-        "0.206 m with the true motor speeds (next test). Needs a motor-speed estimate or a "
-        "motor-speed box in the robust filter"
-    ),
-)
 def test_cave_bend_matched_model_hover_motor_assumption_keeps_margin():
+    # (was a strict xfail: the state built from kinematics, motors at hover speed, mispredicts
+    # a hard reversal at 3 m/s in the bend, truth clearance 0.004 m. Since a committed
+    # candidate is checked held for commit_hold_s = 0.2 s, the truth keeps 0.38 m here, 0.31 m
+    # with the true motor speeds; the motor speeds themselves are still not modelled)
     # GIVEN the companion model identical to the shim's, fed kinematics only
     # WHEN the 5 m/s explorer takes the cave's first bend
     r = _cave_matched_models(true_motor_speeds=False)

@@ -17,8 +17,9 @@ Per run:
    instead (the harness's behaviour before; see "Scan pose" below).
 3. At 50 Hz (``command_period_s``): the shim's estimate (what the autopilot reports; equal
    to the truth unless the pairing has an estimator model, as ``px4-v1.16`` has, or
-   ``estimator_noise`` is set) becomes a core ``VehicleState`` from
-   kinematics only (motor speeds at hover, as the daemon knows them), the planner gives a
+   ``estimator_noise`` is set) becomes a core ``VehicleState`` from kinematics only (motor
+   speeds at hover, as the daemon knows them; no velocity integral, None: the filter's prior
+   for PX4's integral, as the daemon's state ingest leaves it), the planner gives a
    core-frame command, ``SafetyFilter.step`` decides, and the decision goes back to NED as
    an offboard setpoint, as a MAVLink client would stream it and as the daemon's
    ``control_step`` sends it: a **position** setpoint at ``Decision.hold_position_m`` when the
@@ -225,16 +226,25 @@ def _lidar(lidar: str | LidarConfig) -> LidarConfig:
 
 
 def _core_state(
-    sim: Simulation, mp: ModelParams, now_s: float, true_motors: bool = False
+    sim: Simulation,
+    mp: ModelParams,
+    now_s: float,
+    true_motors: bool = False,
+    autopilot_integral: bool = False,
 ) -> VehicleState:
-    """The shim's estimate as the daemon would see it: kinematics in, motors at hover."""
+    """The shim's estimate as the daemon would see it: kinematics in, motors at hover, the
+    autopilot's velocity integral unknown (None: the filter's prior), unless the diagnostics
+    ``true_motors`` / ``autopilot_integral`` hand over the shim's own (exact, bound 0)."""
     est = sim.vehicle_state()
     motors = sim.physics.motor_speeds if true_motors else None
+    integral = None
+    if autopilot_integral and sim.px4_control is not None:
+        integral = ned_to_core(sim.px4_control.velocity_integral_mps2)
     pos = ned_to_core(est.position_ned)
     vel = ned_to_core(est.velocity_ned)
     roll, pitch, yaw = (float(a) for a in est.euler_rad)
     p, q, r = (float(a) for a in est.body_rates_frd)
-    return VehicleState.from_kinematics(
+    state = VehicleState.from_kinematics(
         now_s,
         pos,
         vel,
@@ -243,6 +253,26 @@ def _core_state(
         model_params=mp,
         motor_speeds_radps=motors,
     )
+    if integral is None:
+        return state
+    return VehicleState(state.stamp_s, state.x, integral, 0.0)
+
+
+def _settle(sim: Simulation, altitude_m: float, settle_s: float | None) -> None:
+    """Wait for the take-off to finish (see :func:`run_closed_loop`'s ``settle_s``)."""
+    deadline = sim.t_s + 20.0
+    if settle_s is not None:
+        while sim.t_s < deadline and sim.mode is FlightMode.TAKEOFF:
+            sim.run_for(0.1)
+        sim.run_for(float(settle_s))
+        return
+    target_d = float(sim.airframe.ground_z_ned_m) - altitude_m
+    while sim.t_s < deadline:
+        sim.run_for(0.1)
+        near = abs(float(sim.position_ned[2]) - target_d) < 0.1
+        if near and float(np.linalg.norm(sim.velocity_ned)) < 0.1:
+            break
+    sim.run_for(0.5)
 
 
 def run_closed_loop(
@@ -265,6 +295,8 @@ def run_closed_loop(
     shim_airframe: AirframeParams | None = None,
     true_motor_speeds: bool = False,
     true_scan_pose: bool = False,
+    autopilot_integral: bool = False,
+    settle_s: float | None = None,
     record_trace: bool = False,
 ) -> dict:
     """Fly ``route_or_planner`` for ``duration_s`` through the filter; return truth + stats.
@@ -281,6 +313,12 @@ def run_closed_loop(
     shim's true motor speeds instead of hover speeds (a diagnostic: the daemon cannot).
     ``true_scan_pose``: transform scans with the true pose at their stamp instead of the
     estimated one (a diagnostic: the daemon has only the estimate; module docstring).
+    ``autopilot_integral``: give the filter the shim autopilot's true velocity integral (a
+    diagnostic: the daemon does not reconstruct it, so by default the state carries None and
+    the filter applies its prior, drag x velocity). ``settle_s``: after take-off, hover this
+    long once PX4's take-off has finished (mode no longer ``AUTO.TAKEOFF``) and go; None
+    (default) waits until the *true* height is within 0.1 m and the speed below 0.1 m/s, which
+    a noisy estimator (the vehicle holds its estimate, not the truth) can take up to 20 s.
 
     Returns a JSON-ready dict (arrays only under ``trace`` when ``record_trace``): truth
     (``min_clearance_m``, ``collisions``, ``violations``, ``distance_m``, ``duration_s`` of
@@ -328,14 +366,7 @@ def run_closed_loop(
         raise RuntimeError("the simulated vehicle refused to arm")
     if not sim.takeoff(altitude_m).accepted:
         raise RuntimeError("the simulated vehicle refused to take off")
-    target_d = float(sim.airframe.ground_z_ned_m) - altitude_m
-    deadline = sim.t_s + 20.0
-    while sim.t_s < deadline:
-        sim.run_for(0.1)
-        near = abs(float(sim.position_ned[2]) - target_d) < 0.1
-        if near and float(np.linalg.norm(sim.velocity_ned)) < 0.1:
-            break
-    sim.run_for(0.5)
+    _settle(sim, altitude_m, settle_s)
 
     cloud: CloudSnapshot | None = None
     cloud_sizes: list[int] = []
@@ -345,6 +376,8 @@ def run_closed_loop(
         if not pending:
             return
         for scan, pose in pending:
+            if now_s - scan.stamp_s > memory_age_s:
+                continue  # taken during take-off: it would only age out of the memory
             memory.insert(scan_to_core(scan, mount, pose), scan.stamp_s, ned_to_core(pose[0]))
         pending.clear()
         pts, newest, _ = memory.snapshot(now_s, center, crop_radius_m)
@@ -366,7 +399,7 @@ def run_closed_loop(
 
     def tick(now_s: float, guarded: bool, t_rel: float) -> None:
         nonlocal interventions, holds_sent, commanded_speed_sum, true_speed_sum, n_ticks
-        state = _core_state(sim, mp, now_s, true_motor_speeds)
+        state = _core_state(sim, mp, now_s, true_motor_speeds, autopilot_integral)
         ingest(now_s, state.x[0:3])
         if guarded:
             v_des, yaw_des = planner(t_rel, state.x)
@@ -467,6 +500,7 @@ def run_closed_loop(
         "final_mode": sim.mode.px4_name,
         "offboard_at_end": sim.mode is FlightMode.OFFBOARD,
         "scan_pose": "truth" if true_scan_pose else "estimate",
+        "integral": "autopilot" if autopilot_integral else "prior",
         "setpoints_rejected": int(truth["autopilot"]["setpoints_rejected"]),
         "truth": {
             k: truth.get(k)

@@ -2,40 +2,23 @@
 
 Test harness (imports the shim and the companion on purpose); a benchmark, not a test.
 
-Scenario campaign (the in-process campaign against PX4 v1.16)::
+Scenario campaign (``sitl_shim.harness.scenarios``, ``sitl_shim.harness.scenario_campaign``):
+seeded in-process closed-loop runs of the shim's ``px4-v1.16`` pairing (truth physics, lidar,
+the px4-sih estimator, PX4 v1.16's loop) guarded by the companion's filter with the
+``px4-v1.16`` preset and the default ``FilterConfig``: walls at random angles (towards and
+along), 1.5 m corridors, corners, windows and slots, speeds 1-5 m/s::
 
-    python -m sitl_shim.harness.campaign --scenarios mixed --runs 500 --seed 0 [--json]
-                                         [--workers N] [--records FILE] [--true-scan-pose]
+    python -m sitl_shim.harness.campaign --scenarios mixed --runs 500 [--seed S] [--workers N]
+                                         [--json [PATH]] [--records FILE] [--quiet]
     python -m sitl_shim.harness.campaign --refly corridor:37 [--json]
 
-Each run is one :func:`~sitl_shim.harness.closed_loop.run_closed_loop` flight (the shim's
-truth physics, lidar and PX4-like autopilot; the companion's ``SafetyFilter`` in process on
-the simulated clock), by default the shim's ``px4-v1.16`` pairing (PX4 v1.16's PID with its
-integral, SIH drag, the ``px4-sih`` estimator the autopilot flies on) guarded by the companion
-preset ``px4-v1.16`` (position-hold backup) with the default ``FilterConfig``. The planner
-commands one constant velocity for the whole run. Scenario types (``SCENARIOS``; scenes from
-``sitl_shim.worlds.scenes``, each turned to a random heading; speed 1-5 m/s; 8-12 s guarded):
-
-- ``wall``: a wall approached 0-70 deg off its normal (head-on to mostly along it);
-- ``corridor``: a roofed 1.5 m corridor flown along its axis (start up to 0.15 m off the
-  centre line, command up to 5 deg off the axis);
-- ``corner``: a concave corner (walls 60-120 deg apart) flown into, up to 15 deg off its
-  bisector;
-- ``opening``: a window or a slot in a wall, half of them narrower than the vehicle's
-  0.5 m diameter plus twice the 0.2 m hard margin (0.5-0.9 m: it must not pass), half wider
-  (0.9-1.6 m), approached up to 20 deg off the normal, the course up to 0.15 m off centre.
-
-Obstacles are placed so that the vehicle, at its commanded speed towards them, reaches them
-1.5-4.5 s after the start (corridor: its mouth is 3 m ahead). ``mixed`` cycles through the
-four types: run i is type i mod 4 with seed ``--seed`` + i; a run's parameters and the
-simulation (estimator, lidar noise) follow from (type, seed) alone, so ``--refly TYPE:SEED``
-flies it again and prints what happened around its minimum clearance.
-
-Metrics per type and overall, from the shim's truth over the guarded flight: runs inside the
-0.2 m hard margin (true clearance of the 0.25 m body sphere < 0.2 m) and with collisions
-(< 0), the per-run minimum clearance's p0 / p1 / p50, and speed retention (DESIGN §6: mean
-true speed / mean commanded speed, pooled over every guarded step). The text output is a
-markdown table; ``--json`` prints everything, including one record per run with its seed.
+prints a markdown table (runs, collisions, hard-margin violations, min clearance p0 / p1 /
+p50, speed retention = mean flown speed / mean commanded speed; definitions in
+``scenario_campaign``), one progress line per run on stderr, and with ``--json`` everything,
+including one record per run (to PATH, or stdout without one); ``--records`` writes the
+records as JSON lines. Diagnostics the daemon cannot have: ``--true-scan-pose`` (place scans
+with the true pose) and ``--autopilot-integral`` (give the filter PX4's true integral). Exit
+status 1 if a run crashed.
 
 Cave campaign (``--scenarios cave``, the default)::
 
@@ -43,8 +26,8 @@ Cave campaign (``--scenarios cave``, the default)::
                                          [--presets px4 paper px4-v1.16]
 
 ``--presets`` names model pairings (``demo.PAIRINGS``): the shim's vehicle and the companion
-preset guarding it; ``px4`` and ``paper`` fly the same name on both sides, ``px4-v1.16`` the
-shim's PX4 v1.16 position control and biased estimator against the companion's ``px4``.
+preset guarding it (``px4-v1.16``: the shim's PX4 v1.16 position control and biased estimator
+against the companion's ``px4-v1.16`` preset).
 
 Planner: :class:`LongestFreeRayPlanner`, an aggressive greedy explorer that sees only what
 the companion sees (the filter's cloud snapshot). Every 0.2 s it casts 36 horizontal rays
@@ -66,28 +49,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
-from collections.abc import Callable
 
 import numpy as np
 
-from sitl_shim.harness.closed_loop import ConstantVelocity, ned_to_core, run_closed_loop
+from sitl_shim.harness.closed_loop import run_closed_loop
 from sitl_shim.harness.demo import PAIRINGS
 
-__all__ = [
-    "SCENARIOS",
-    "LongestFreeRayPlanner",
-    "fly_scenario",
-    "main",
-    "markdown_table",
-    "refly",
-    "run_campaign",
-    "run_scenarios",
-    "scenario",
-    "summarize",
-]
+__all__ = ["LongestFreeRayPlanner", "main", "run_campaign"]
 
 
 class LongestFreeRayPlanner:
@@ -281,437 +251,47 @@ def run_campaign(
     }
 
 
-# ---------------------------------------------------------------------------------------------
-# Scenario campaign
-
-SCENARIOS = ("wall", "corridor", "corner", "opening")
-"""The scenario types of ``--scenarios mixed``, in the order run i cycles through them."""
-
-VEHICLE_DIAMETER_M = 0.5
-HARD_MARGIN_M = 0.2
-NARROW_OPENING_M = VEHICLE_DIAMETER_M + 2.0 * HARD_MARGIN_M
-"""0.9 m: an opening narrower than this cannot be passed outside the hard margin."""
-
-DEFAULT_SHIM_PAIRING = "px4-v1.16"
-DEFAULT_PRESET = "px4-v1.16"
-_SCAN_POSE_TRUTH = "truth"
-
-
-def _reach_distance_m(rng: np.random.Generator, approach_speed_mps: float) -> float:
-    """An obstacle distance the vehicle covers at ``approach_speed_mps`` in 1.5-4.5 s, plus
-    1.5 m (never closer than 2 m to the start, where it takes off)."""
-    return max(2.0, 1.5 + approach_speed_mps * float(rng.uniform(1.5, 4.5)))
-
-
-def scenario(kind: str, seed: int) -> dict:
-    """The parameters of run (``kind``, ``seed``): scene spec for ``load_world``, command,
-    duration. Deterministic in (kind, seed)."""
-    if kind not in SCENARIOS:
-        raise ValueError(f"scenario {kind!r}: one of {', '.join(SCENARIOS)}")
-    rng = np.random.default_rng([int(seed), SCENARIOS.index(kind), 0xCA4])
-    speed = float(rng.uniform(1.0, 5.0))
-    duration = float(rng.uniform(8.0, 12.0))
-    yaw = float(rng.uniform(0.0, 360.0))
-    params: dict[str, float | str]
-    if kind == "wall":
-        approach = float(rng.uniform(0.0, 70.0)) * float(rng.choice([-1.0, 1.0]))
-        distance = _reach_distance_m(rng, speed * math.cos(math.radians(approach)))
-        params = {"distance_m": distance, "yaw_deg": yaw, "approach_deg": approach}
-    elif kind == "corridor":
-        params = {
-            "yaw_deg": yaw,
-            "approach_deg": float(rng.uniform(-5.0, 5.0)),
-            "offset_m": float(rng.uniform(-0.15, 0.15)),
-        }
-    elif kind == "corner":
-        params = {
-            "distance_m": _reach_distance_m(rng, speed),
-            "yaw_deg": yaw,
-            "opening_deg": float(rng.uniform(60.0, 120.0)),
-            "approach_deg": float(rng.uniform(-15.0, 15.0)),
-        }
-    else:
-        narrow = bool(rng.uniform() < 0.5)
-        width = float(rng.uniform(0.5, NARROW_OPENING_M) if narrow else rng.uniform(0.9, 1.6))
-        approach = float(rng.uniform(-20.0, 20.0))
-        params = {
-            "distance_m": _reach_distance_m(rng, speed * math.cos(math.radians(approach))),
-            "yaw_deg": yaw,
-            "width_m": width,
-            "kind": "window" if rng.uniform() < 0.5 else "slot",
-            "approach_deg": approach,
-            "offset_m": float(rng.uniform(-0.15, 0.15)),
-        }
-    rounded = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in params.items()}
-    spec = f"scene-{kind}:" + ",".join(f"{k}={v}" for k, v in rounded.items())
-    return {
-        "scenario": kind,
-        "seed": int(seed),
-        "world": spec,
-        "params": rounded,
-        "speed_mps": round(speed, 4),
-        "duration_s": round(duration, 3),
-    }
-
-
-def _subtype(record: dict) -> str | None:
-    if record["scenario"] != "opening":
-        return None
-    narrow = record["params"]["width_m"] < NARROW_OPENING_M
-    return f"opening < {NARROW_OPENING_M:g} m" if narrow else f"opening >= {NARROW_OPENING_M:g} m"
-
-
-def fly_scenario(
-    kind: str,
-    seed: int,
-    *,
-    shim_pairing: str = DEFAULT_SHIM_PAIRING,
-    preset: str = DEFAULT_PRESET,
-    true_scan_pose: bool = False,
-    record_trace: bool = False,
-) -> dict:
-    """Fly run (``kind``, ``seed``) once; return its record (and the raw result's trace under
-    ``trace`` when ``record_trace``)."""
-    from companion.core.filter_config import FilterConfig
-    from sitl_shim.worlds import load_world
-
-    sc = scenario(kind, seed)
-    world = load_world(sc["world"])
-    direction_core = ned_to_core(world.info["approach_dir_ned"])
-    command = direction_core * sc["speed_mps"]
-    cfg = FilterConfig()
-    t0 = time.perf_counter()
-    r = run_closed_loop(
-        world,
-        ConstantVelocity(command.tolist()),
-        duration_s=sc["duration_s"],
-        preset=preset,
-        shim_gains=shim_pairing,
-        filter_config=cfg,
-        seed=int(seed),
-        true_scan_pose=true_scan_pose,
-        record_trace=record_trace,
-    )
-    wall = time.perf_counter() - t0
-    truth = r["truth"]
-    t_min = truth.get("min_clearance_t_s")
-    record = {
-        **sc,
-        "shim_pairing": shim_pairing,
-        "preset": preset,
-        "scan_pose": r["scan_pose"],
-        "horizon_s": r["horizon_s"],
-        "tube": {
-            "estimate_position_error_m": cfg.estimate_position_error_m,
-            "estimate_velocity_bias_mps": cfg.estimate_velocity_bias_mps,
-        },
-        "command_core_mps": [round(float(v), 4) for v in command],
-        "min_clearance_m": r["min_clearance_m"],
-        "min_clearance_t_s": None if t_min is None else round(t_min - r["t_start_s"], 3),
-        "min_clearance_position_ned": truth.get("min_clearance_position_ned"),
-        "violation": bool(r["violations"] > 0),
-        "collision": bool(r["collisions"] > 0),
-        "violations": r["violations"],
-        "collisions": r["collisions"],
-        "time_in_violation_s": truth.get("time_in_violation_s"),
-        "distance_m": r["distance_m"],
-        "mean_speed_mps": r["mean_speed_mps"],
-        "mean_commanded_speed_mps": r["mean_commanded_speed_mps"],
-        "speed_retention": r["speed_retention"],
-        "steps": r["filter"]["steps"],
-        "interventions": r["filter"]["interventions"],
-        "holds_sent": r["filter"]["holds_sent"],
-        "setpoints_rejected": r["setpoints_rejected"],
-        "reasons": r["filter"]["reasons"],
-        "step_us_p50": r["filter"]["step_us_p50"],
-        "step_us_p99": r["filter"]["step_us_p99"],
-        "takeoff_min_clearance_m": r["takeoff_min_clearance_m"],
-        "final_mode": r["final_mode"],
-        "offboard_at_end": r["offboard_at_end"],
-        "wall_s": round(wall, 2),
-        "refly": f"python -m sitl_shim.harness.campaign --refly {kind}:{int(seed)}"
-        + (" --true-scan-pose" if true_scan_pose else ""),
-    }
-    if record_trace:
-        record["trace"] = r["trace"]
-        record["t_start_s"] = r["t_start_s"]
-    return record
-
-
-def _fly_task(task: tuple) -> dict:
-    kind, seed, options = task
-    try:
-        return fly_scenario(kind, seed, **options)
-    except Exception as exc:  # a crashed run is reported, not lost
-        return {**scenario(kind, seed), "error": f"{type(exc).__name__}: {exc}"}
-
-
-def _quantile(values: list[float], q: float) -> float | None:
-    # np.percentile's default (linear): p1 of 125 runs lies between the two smallest.
-    return float(np.percentile(values, q)) if values else None
-
-
-def summarize(records: list[dict]) -> dict:
-    """Per-type rows (openings split at 0.9 m as well) and an ``overall`` row."""
-    groups: dict[str, list[dict]] = {}
-    for rec in records:
-        if "error" in rec:
-            continue
-        groups.setdefault(rec["scenario"], []).append(rec)
-        sub = _subtype(rec)
-        if sub is not None:
-            groups.setdefault(sub, []).append(rec)
-    order = [k for k in SCENARIOS if k in groups]
-    order += sorted(k for k in groups if k not in SCENARIOS)
-    rows = {k: _row(groups[k]) for k in order}
-    rows["overall"] = _row([r for r in records if "error" not in r])
-    return rows
-
-
-def _row(rs: list[dict]) -> dict:
-    clear = [r["min_clearance_m"] for r in rs if r["min_clearance_m"] is not None]
-    steps = [r["steps"] for r in rs]
-    true_sum = sum(r["mean_speed_mps"] * n for r, n in zip(rs, steps, strict=True))
-    cmd_sum = sum(r["mean_commanded_speed_mps"] * n for r, n in zip(rs, steps, strict=True))
-    worst = min(rs, key=lambda r: r["min_clearance_m"], default=None)
-    return {
-        "runs": len(rs),
-        "violation_runs": sum(r["violation"] for r in rs),
-        "collision_runs": sum(r["collision"] for r in rs),
-        "violation_events": sum(r["violations"] for r in rs),
-        "min_clearance_p0_m": _quantile(clear, 0),
-        "min_clearance_p1_m": _quantile(clear, 1),
-        "min_clearance_p50_m": _quantile(clear, 50),
-        "speed_retention": (true_sum / cmd_sum) if cmd_sum > 0 else None,
-        "mean_speed_mps": true_sum / max(sum(steps), 1),
-        "mean_commanded_speed_mps": cmd_sum / max(sum(steps), 1),
-        "worst": None if worst is None else f"{worst['scenario']}:{worst['seed']}",
-    }
-
-
-def markdown_table(summary: dict) -> str:
-    """The summary as a markdown table (what the README shows)."""
-    lines = [
-        "| scenario | runs | inside hard margin (< 0.2 m) | collisions (< 0 m) "
-        "| min clearance p0 / p1 / p50 m | speed retention | worst run |",
-        "|---|---|---|---|---|---|---|",
-    ]
-
-    def f(v: float | None) -> str:
-        return "—" if v is None else f"{v:.3f}"
-
-    for name, row in summary.items():
-        label = f"**{name}**" if name == "overall" else name
-        lines.append(
-            f"| {label} | {row['runs']} | {row['violation_runs']} | {row['collision_runs']} "
-            f"| {f(row['min_clearance_p0_m'])} / {f(row['min_clearance_p1_m'])} / "
-            f"{f(row['min_clearance_p50_m'])} | {f(row['speed_retention'])} "
-            f"| {row['worst'] or '—'} |"
-        )
-    return "\n".join(lines)
-
-
-def _load_average() -> float | None:
-    """The machine's 1-minute load average (other jobs slow the campaign's wall time)."""
-    try:
-        return round(os.getloadavg()[0], 2)
-    except OSError:
-        return None
-
-
-def _single_threaded_children() -> None:
-    """Each worker process owns one core: no BLAS/OpenMP/numba thread pools of its own."""
-    for key in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ.setdefault(key, "1")
-
-
-def run_scenarios(
-    scenarios: str = "mixed",
-    runs: int = 20,
-    seed: int = 0,
-    *,
-    workers: int = 1,
-    shim_pairing: str = DEFAULT_SHIM_PAIRING,
-    preset: str = DEFAULT_PRESET,
-    true_scan_pose: bool = False,
-    progress: Callable[[int, int, dict], None] | None = None,
-) -> dict:
-    """``runs`` seeded runs of ``scenarios`` ("mixed" or one of :data:`SCENARIOS`): run i is
-    type ``SCENARIOS[i % 4]`` (or the one type) with seed ``seed + i``. ``workers`` > 1 flies
-    them in a process pool. Returns the summary, a markdown table and every run's record."""
-    kinds = SCENARIOS if scenarios == "mixed" else (scenarios,)
-    for k in kinds:
-        if k not in SCENARIOS:
-            raise ValueError(f"scenarios {scenarios!r}: mixed or one of {', '.join(SCENARIOS)}")
-    if not 1 <= int(runs) <= 100_000 or not 1 <= int(workers) <= 256:
-        raise ValueError(f"runs = {runs!r} in [1, 100000], workers = {workers!r} in [1, 256]")
-    options = {"shim_pairing": shim_pairing, "preset": preset, "true_scan_pose": true_scan_pose}
-    tasks = [(kinds[i % len(kinds)], int(seed) + i, options) for i in range(int(runs))]
-    load_start = _load_average()
-    t0 = time.perf_counter()
-    records: list[dict | None] = [None] * len(tasks)
-    if workers == 1:
-        for i, task in enumerate(tasks):
-            records[i] = _fly_task(task)
-            if progress is not None:
-                progress(i + 1, len(tasks), records[i])
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        _single_threaded_children()
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx) as pool:
-            futures = {pool.submit(_fly_task, task): i for i, task in enumerate(tasks)}
-            for done, fut in enumerate(as_completed(futures), start=1):
-                records[futures[fut]] = fut.result()
-                if progress is not None:
-                    progress(done, len(tasks), records[futures[fut]])
-    wall = time.perf_counter() - t0
-    recs = [r for r in records if r is not None]
-    summary = summarize(recs)
-    return {
-        "benchmark": "scenario_campaign",
-        "scenarios": scenarios,
-        "runs": len(recs),
-        "seed": int(seed),
-        "workers": int(workers),
-        "shim_pairing": shim_pairing,
-        "preset": preset,
-        "scan_pose": _SCAN_POSE_TRUTH if true_scan_pose else "estimate",
-        "hard_margin_m": HARD_MARGIN_M,
-        "wall_s": round(wall, 1),
-        "runs_per_s": round(len(recs) / wall, 4) if wall > 0 else None,
-        "load_average_1min": {"start": load_start, "end": _load_average()},
-        "sim_s": round(sum(r.get("duration_s", 0.0) for r in recs), 1),
-        "errors": [r for r in recs if "error" in r],
-        "summary": summary,
-        "markdown": markdown_table(summary),
-        "records": recs,
-    }
-
-
-_WINDOW_BEFORE_S = 3.0
-_WINDOW_AFTER_S = 0.6
-_WINDOW_EVERY_S = 0.1
-
-
-def refly(kind: str, seed: int, **options) -> dict:
-    """Fly (``kind``, ``seed``) again with a trace and describe it: the record, the first
-    backup, how often a hold was released, and the steps from 3 s before to 0.6 s after the
-    minimum true clearance (true and estimated state, clearance, reason, commit, the sent
-    velocity or hold, h, and the autopilot's true velocity integral beside the filter's
-    prior for it, drag x estimated velocity)."""
-    from companion.core.params import get_preset
-
-    rec = fly_scenario(kind, seed, record_trace=True, **options)
-    tr = rec.pop("trace")
-    t_start = rec.pop("t_start_s")
-    t = np.asarray(tr["t_s"]) - t_start
-    mp = get_preset(rec["preset"])
-    drag_per_mass = mp.airframe.drag_coeff_kgps / mp.airframe.mass_kg
-    reasons = list(tr["reason"])
-    holding = [bool(np.all(np.isfinite(h))) for h in tr["hold"]]
-    releases = sum(1 for a, b in zip(holding, holding[1:], strict=False) if a and not b)
-    backup = [i for i, r in enumerate(reasons) if r.startswith("backup")]
-    t_min = rec["min_clearance_t_s"]
-    steps = []
-    if t_min is not None and len(t):
-        every = max(1, int(round(_WINDOW_EVERY_S / 0.02)))
-        lo = np.searchsorted(t, t_min - _WINDOW_BEFORE_S)
-        hi = np.searchsorted(t, t_min + _WINDOW_AFTER_S)
-        for i in range(int(lo), int(hi), every):
-
-            def v(name: str, i: int = i) -> list[float]:
-                return [round(float(x), 3) for x in tr[name][i]]
-
-            steps.append(
-                {
-                    "t_s": round(float(t[i]), 2),
-                    "clearance_m": round(float(tr["clearance_m"][i]), 3),
-                    "pos": v("pos"),
-                    "est_pos": v("est_pos"),
-                    "vel": v("vel"),
-                    "est_vel": v("est_vel"),
-                    "reason": reasons[i],
-                    "commit": tr["commit"][i],
-                    "v_safe": v("v_safe"),
-                    "hold": v("hold") if holding[i] else None,
-                    "h_T_m": round(float(tr["h_T_m"][i]), 3),
-                    "h_commit_m": round(float(tr["h_commit_m"][i]), 3),
-                    "integral_true": v("integral_true"),
-                    "integral_prior": [
-                        round(drag_per_mass * float(tr["est_vel"][i][0]), 3),
-                        round(drag_per_mass * float(tr["est_vel"][i][1]), 3),
-                        0.0,
-                    ],
-                }
-            )
-    return {
-        "record": rec,
-        "first_backup_t_s": round(float(t[backup[0]]), 2) if backup else None,
-        "backup_steps": len(backup),
-        "hold_steps": int(sum(holding)),
-        "hold_releases": releases,
-        "window": steps,
-    }
-
-
-def _format_refly(out: dict) -> str:
-    rec = out["record"]
-    lines = [
-        f"{rec['scenario']}:{rec['seed']}  world {rec['world']}",
-        f"  command {rec['command_core_mps']} m/s (core) for {rec['duration_s']} s; "
-        f"min clearance {rec['min_clearance_m']:.3f} m at t = {rec['min_clearance_t_s']} s, "
-        f"NED {rec['min_clearance_position_ned']}",
-        f"  violation {rec['violation']}, collision {rec['collision']}, retention "
-        f"{rec['speed_retention']}, reasons {rec['reasons']}",
-        f"  first backup at {out['first_backup_t_s']} s, {out['hold_steps']} hold steps, "
-        f"{out['hold_releases']} hold releases; tube {rec['tube']}",
-        "  t_s   clear  pos (true, core)         est_pos                 vel (true)"
-        "              est_vel                 reason / commit / sent",
-    ]
-    for s in out["window"]:
-        sent = f"hold {s['hold']}" if s["hold"] is not None else f"v {s['v_safe']}"
-        lines.append(
-            f"  {s['t_s']:5.2f} {s['clearance_m']:6.3f} {s['pos']} {s['est_pos']} {s['vel']} "
-            f"{s['est_vel']} {s['reason']} / {s['commit']} / {sent} hT {s['h_T_m']} "
-            f"int {s['integral_true'][:2]} prior {s['integral_prior'][:2]}"
-        )
-    return "\n".join(lines)
-
-
-def _parse_refly(text: str) -> tuple[str, int]:
-    kind, sep, seed = text.partition(":")
-    if not sep or kind not in SCENARIOS:
-        raise argparse.ArgumentTypeError(f"--refly {text!r}: TYPE:SEED, TYPE one of {SCENARIOS}")
-    try:
-        return kind, int(seed)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--refly {text!r}: the seed must be an integer") from None
-
-
 def _jsonable(obj):
     if isinstance(obj, dict):
         return {k: _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return obj.tolist()
+        return _jsonable(obj.tolist())
     if isinstance(obj, np.generic):
-        return obj.item()
+        return _jsonable(obj.item())
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
 
 
-def main(argv: list[str] | None = None) -> int:
+def _dump_json(obj, path: str) -> None:
+    """JSON to ``path`` ("-": stdout)."""
+    if path == "-":
+        json.dump(_jsonable(obj), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(_jsonable(obj), fh, indent=2)
+        fh.write("\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    from sitl_shim.harness.scenario_refly import parse_refly
+    from sitl_shim.harness.scenarios import DEFAULT_PRESET, DEFAULT_SHIM_PAIRING, SCENARIOS
+
     ap = argparse.ArgumentParser(
         prog="python -m sitl_shim.harness.campaign",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    ap.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        metavar="PATH",
+        help="write the result as JSON to PATH (no PATH: stdout instead of the table)",
+    )
     ap.add_argument(
         "--scenarios",
         default="cave",
@@ -723,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="scenario campaign: processes")
     ap.add_argument("--records", metavar="FILE", help="scenario campaign: JSON lines per run")
     ap.add_argument(
-        "--refly", type=_parse_refly, metavar="TYPE:SEED", help="fly one scenario run again"
+        "--refly", type=parse_refly, metavar="TYPE:SEED", help="fly one scenario run again"
     )
     ap.add_argument("--shim-pairing", default=DEFAULT_SHIM_PAIRING, help="scenario campaign")
     ap.add_argument("--preset", default=DEFAULT_PRESET, help="scenario campaign: companion")
@@ -731,6 +311,11 @@ def main(argv: list[str] | None = None) -> int:
         "--true-scan-pose",
         action="store_true",
         help="diagnostic: transform scans with the true pose (the daemon has the estimate)",
+    )
+    ap.add_argument(
+        "--autopilot-integral",
+        action="store_true",
+        help="diagnostic: give the filter PX4's true velocity integral (the daemon does not)",
     )
     ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="cave campaign")
@@ -749,24 +334,28 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="diagnostic: the shim and the companion fly the identical (cross-checked) model",
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    options = {
+        "shim_pairing": args.shim_pairing,
+        "preset": args.preset,
+        "true_scan_pose": args.true_scan_pose,
+        "autopilot_integral": args.autopilot_integral,
+    }
     if args.refly is not None:
-        kind, seed = args.refly
-        out = refly(
-            kind,
-            seed,
-            shim_pairing=args.shim_pairing,
-            preset=args.preset,
-            true_scan_pose=args.true_scan_pose,
-        )
-        if args.json:
-            json.dump(_jsonable(out), sys.stdout, indent=2)
-            sys.stdout.write("\n")
-        else:
-            print(_format_refly(out))
+        from sitl_shim.harness.scenario_refly import format_refly, refly
+
+        out = refly(*args.refly, **options)
+        if args.json is not None:
+            _dump_json(out, args.json)
+        if args.json != "-":
+            print(format_refly(out))
         return 0
     if args.scenarios != "cave":
-        return _main_scenarios(args)
+        return _main_scenarios(args, options)
     out = run_campaign(
         tuple(args.seeds),
         tuple(args.presets),
@@ -775,10 +364,9 @@ def main(argv: list[str] | None = None) -> int:
         true_motor_speeds=args.true_motor_speeds,
         matched=args.matched,
     )
-    if args.json:
-        json.dump(out, sys.stdout, indent=2)
-        sys.stdout.write("\n")
-    else:
+    if args.json is not None:
+        _dump_json(out, args.json)
+    if args.json != "-":
         for preset, s in out["summary"].items():
             print(
                 f"{preset}: retention {s['speed_retention_mean']:.2f}, min clearance "
@@ -788,51 +376,54 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _main_scenarios(args) -> int:
+def _progress_line(done: int, total: int, rec: dict, t0: float) -> str:
+    elapsed = time.perf_counter() - t0
+    eta = elapsed / done * (total - done)
+    if "error" in rec:
+        text = rec["error"]
+    else:
+        flag = " COLLISION" if rec["collision"] else (" VIOLATION" if rec["violation"] else "")
+        text = (
+            f"min clearance {rec['min_clearance_m']:.3f} m, retention "
+            f"{rec['speed_retention']:.2f}{flag}"
+        )
+    return (
+        f"[{done}/{total} {elapsed:.0f} s, eta {eta:.0f} s] {rec['scenario']}:{rec['seed']} {text}"
+    )
+
+
+def _main_scenarios(args, options: dict) -> int:
+    from sitl_shim.harness.scenario_campaign import run_scenarios
+
+    t0 = time.perf_counter()
+
     def progress(done: int, total: int, rec: dict) -> None:
-        if args.quiet:
-            return
-        if "error" in rec:
-            text = rec["error"]
-        else:
-            text = f"min clearance {rec['min_clearance_m']:.3f} m" + (
-                " VIOLATION" if rec["violation"] else ""
-            )
-        print(f"[{done}/{total}] {rec['scenario']}:{rec['seed']} {text}", file=sys.stderr)
+        if not args.quiet:
+            print(_progress_line(done, total, rec, t0), file=sys.stderr, flush=True)
 
     out = run_scenarios(
-        args.scenarios,
-        args.runs,
-        args.seed,
-        workers=args.workers,
-        shim_pairing=args.shim_pairing,
-        preset=args.preset,
-        true_scan_pose=args.true_scan_pose,
-        progress=progress,
+        args.scenarios, args.runs, args.seed, workers=args.workers, progress=progress, **options
     )
     if args.records:
         with open(args.records, "w", encoding="utf-8") as fh:
             for rec in out["records"]:
                 fh.write(json.dumps(_jsonable(rec)) + "\n")
-    if args.json:
-        json.dump(_jsonable(out), sys.stdout, indent=2)
-        sys.stdout.write("\n")
-    else:
-        print(
-            f"{out['runs']} runs ({args.scenarios}, seeds {args.seed}-"
-            f"{args.seed + out['runs'] - 1}),"
-            f" shim {out['shim_pairing']} / preset {out['preset']}, scan pose "
-            f"{out['scan_pose']}: {out['wall_s']:.0f} s wall on {out['workers']} worker(s), "
-            f"{out['runs_per_s']:.3f} runs/s, {out['sim_s']:.0f} s guarded flight\n"
-        )
-        print(out["markdown"])
-        bad = [r for r in out["records"] if r.get("violation")]
-        if bad:
-            print(
-                "\ninside the hard margin: " + " ".join(f"{r['scenario']}:{r['seed']}" for r in bad)
-            )
-        for rec in out["errors"]:
-            print(f"error {rec['scenario']}:{rec['seed']}: {rec['error']}")
+    if args.json is not None:
+        _dump_json(out, args.json)
+    if args.json == "-":
+        return 1 if out["errors"] else 0
+    print(
+        f"{out['runs']} runs ({args.scenarios}, seeds {args.seed}-{args.seed + out['runs'] - 1}),"
+        f" shim {out['shim_pairing']} / preset {out['preset']}, scan pose {out['scan_pose']},"
+        f" integral {out['integral']}: {out['wall_s']:.0f} s wall on {out['workers']} worker(s),"
+        f" {out['sim_s']:.0f} s guarded flight\n"
+    )
+    print(out["markdown"])
+    bad = [r for r in out["records"] if r.get("violation")]
+    if bad:
+        print("\ninside the hard margin: " + " ".join(f"{r['scenario']}:{r['seed']}" for r in bad))
+    for rec in out["errors"]:
+        print(f"error {rec['scenario']}:{rec['seed']}: {rec['error']}")
     return 1 if out["errors"] else 0
 
 

@@ -1,0 +1,215 @@
+"""Seeded closed-loop scenarios: walls, 1.5 m corridors, corners, windows and slots.
+
+Test harness (imports the shim and the companion on purpose). One scenario run is one
+:func:`~sitl_shim.harness.closed_loop.run_closed_loop` flight: the shim's truth physics,
+lidar, estimator and PX4 v1.16 loop (pairing ``px4-v1.16``: PX4's velocity PID with its
+integral, SIH drag, the ``px4-sih`` estimator the autopilot flies on), guarded by the
+companion's ``SafetyFilter`` with the ``px4-v1.16`` preset (position-hold backup) and the
+default ``FilterConfig`` (so the estimator tube is the preset's), in process on the
+simulated clock. The filter is given the *estimate* (and clouds placed with the estimated
+pose at the scan stamp), never the truth; ground truth (clearance of the 0.25 m body sphere
+to the world mesh, every 1 ms physics step) comes from the shim alone.
+
+The planner commands one constant velocity, ``speed_mps`` (1-5 m/s) along the scene's
+``approach_dir_ned``, for the whole guarded flight. Scenario types (:data:`SCENARIOS`; scenes
+from ``sitl_shim.worlds.scenes``, each turned to a random heading):
+
+- ``wall``: a wall flown at 0-85 deg off its normal, either side (head-on, oblique, and
+  nearly along it: at 85 deg the vehicle closes at 9 % of its speed);
+- ``corridor``: a roofed 1.5 m wide, 3 m high corridor flown along its axis (start up to
+  0.15 m off the centre line, command up to 5 deg off the axis), mouth 3 m ahead;
+- ``corner``: a concave corner (walls 60-120 deg apart) flown into, up to 15 deg off its
+  bisector;
+- ``opening``: a window or a slot in a wall, half of them narrower than the vehicle's
+  diameter plus twice the hard margin (0.5-0.9 m: it must not pass), half wider (0.9-1.6 m),
+  approached up to 20 deg off the normal, the course up to 0.15 m off the opening's centre.
+
+Obstacles are placed so that the vehicle, at its commanded speed towards them, would reach
+them 1-3 s after the start (plus 1 m; never nearer than 2 m to the take-off point). The
+guarded flight lasts that reach time plus 3 s (4-6 s; a corridor 4-6 s), so every run is a
+few seconds on the simulated clock and includes the stop and a hold after it. A run's
+parameters and simulation (estimator, lidar noise) follow from (type, seed) alone.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from sitl_shim.harness.closed_loop import ConstantVelocity, ned_to_core, run_closed_loop
+
+__all__ = [
+    "DEFAULT_PRESET",
+    "DEFAULT_SHIM_PAIRING",
+    "NARROW_OPENING_M",
+    "SCENARIOS",
+    "fly_scenario",
+    "scenario",
+    "subtype",
+]
+
+SCENARIOS = ("wall", "corridor", "corner", "opening")
+"""The scenario types of ``--scenarios mixed``, in the order run i cycles through them."""
+
+VEHICLE_DIAMETER_M = 0.5
+HARD_MARGIN_M = 0.2
+NARROW_OPENING_M = VEHICLE_DIAMETER_M + 2.0 * HARD_MARGIN_M
+"""0.9 m: an opening narrower than this cannot be passed outside the hard margin (the
+``px4-v1.16`` preset's 0.25 m vehicle radius, FilterConfig's 0.2 m hard margin; checked
+against both in the tests)."""
+
+DEFAULT_SHIM_PAIRING = "px4-v1.16"
+DEFAULT_PRESET = "px4-v1.16"
+HOLD_AFTER_REACH_S = 3.0
+"""Guarded flight after the nominal reach time: the stop and a hold on the estimate."""
+SETTLE_S = 0.5
+"""Hover after PX4's take-off has finished, before the guarded flight (sim seconds)."""
+
+
+def _reach(rng: np.random.Generator, closing_speed_mps: float) -> tuple[float, float]:
+    """(distance m, reach time s): an obstacle the vehicle closing at ``closing_speed_mps``
+    reaches 1-3 s after the start, plus 1 m (never nearer than 2 m to the start)."""
+    t_reach = float(rng.uniform(1.0, 3.0))
+    return max(2.0, 1.0 + closing_speed_mps * t_reach), t_reach
+
+
+def scenario(kind: str, seed: int) -> dict:
+    """The parameters of run (``kind``, ``seed``): scene spec for ``load_world``, command
+    speed, guarded duration. Deterministic in (kind, seed)."""
+    if kind not in SCENARIOS:
+        raise ValueError(f"scenario {kind!r}: one of {', '.join(SCENARIOS)}")
+    rng = np.random.default_rng([int(seed), SCENARIOS.index(kind), 0xCA4])
+    speed = float(rng.uniform(1.0, 5.0))
+    yaw = float(rng.uniform(0.0, 360.0))
+    params: dict[str, float | str]
+    if kind == "wall":
+        approach = float(rng.uniform(0.0, 85.0)) * float(rng.choice([-1.0, 1.0]))
+        distance, t_reach = _reach(rng, speed * math.cos(math.radians(approach)))
+        params = {"distance_m": distance, "yaw_deg": yaw, "approach_deg": approach}
+    elif kind == "corridor":
+        t_reach = float(rng.uniform(1.0, 3.0))
+        params = {
+            "yaw_deg": yaw,
+            "approach_deg": float(rng.uniform(-5.0, 5.0)),
+            "offset_m": float(rng.uniform(-0.15, 0.15)),
+        }
+    elif kind == "corner":
+        distance, t_reach = _reach(rng, speed)
+        params = {
+            "distance_m": distance,
+            "yaw_deg": yaw,
+            "opening_deg": float(rng.uniform(60.0, 120.0)),
+            "approach_deg": float(rng.uniform(-15.0, 15.0)),
+        }
+    else:
+        narrow = bool(rng.uniform() < 0.5)
+        width = float(rng.uniform(0.5, NARROW_OPENING_M) if narrow else rng.uniform(0.9, 1.6))
+        approach = float(rng.uniform(-20.0, 20.0))
+        distance, t_reach = _reach(rng, speed * math.cos(math.radians(approach)))
+        params = {
+            "distance_m": distance,
+            "yaw_deg": yaw,
+            "width_m": width,
+            "kind": "window" if rng.uniform() < 0.5 else "slot",
+            "approach_deg": approach,
+            "offset_m": float(rng.uniform(-0.15, 0.15)),
+        }
+    rounded = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in params.items()}
+    spec = f"scene-{kind}:" + ",".join(f"{k}={v}" for k, v in rounded.items())
+    return {
+        "scenario": kind,
+        "seed": int(seed),
+        "world": spec,
+        "params": rounded,
+        "speed_mps": round(speed, 4),
+        "duration_s": round(t_reach + HOLD_AFTER_REACH_S, 3),
+    }
+
+
+def subtype(record: dict) -> str | None:
+    """The opening's class ("opening < 0.9 m" must not be passed), else None."""
+    if record["scenario"] != "opening":
+        return None
+    narrow = record["params"]["width_m"] < NARROW_OPENING_M
+    return f"opening < {NARROW_OPENING_M:g} m" if narrow else f"opening >= {NARROW_OPENING_M:g} m"
+
+
+def fly_scenario(
+    kind: str,
+    seed: int,
+    *,
+    shim_pairing: str = DEFAULT_SHIM_PAIRING,
+    preset: str = DEFAULT_PRESET,
+    true_scan_pose: bool = False,
+    autopilot_integral: bool = False,
+    record_trace: bool = False,
+) -> dict:
+    """Fly run (``kind``, ``seed``) once; return its JSON-ready record (plus the raw trace
+    under ``trace`` and ``t_start_s`` when ``record_trace``).
+
+    ``true_scan_pose`` / ``autopilot_integral``: the harness's diagnostics (the daemon has
+    neither; see ``run_closed_loop``). Times in the record are from the guarded flight's start.
+    """
+    from companion.core.filter_config import FilterConfig
+    from sitl_shim.worlds import load_world
+
+    sc = scenario(kind, seed)
+    world = load_world(sc["world"])
+    command = ned_to_core(world.info["approach_dir_ned"]) * sc["speed_mps"]
+    cfg = FilterConfig()
+    t0 = time.perf_counter()
+    r = run_closed_loop(
+        world,
+        ConstantVelocity(command.tolist()),
+        duration_s=sc["duration_s"],
+        preset=preset,
+        shim_gains=shim_pairing,
+        filter_config=cfg,
+        seed=int(seed),
+        true_scan_pose=true_scan_pose,
+        autopilot_integral=autopilot_integral,
+        settle_s=SETTLE_S,
+        record_trace=record_trace,
+    )
+    wall = time.perf_counter() - t0
+    truth = r["truth"]
+    t_min = truth.get("min_clearance_t_s")
+    record = {
+        **sc,
+        "shim_pairing": shim_pairing,
+        "preset": preset,
+        "scan_pose": r["scan_pose"],
+        "integral": r["integral"],
+        "horizon_s": r["horizon_s"],
+        "hard_margin_m": r["hard_margin_m"],
+        "command_core_mps": [round(float(v), 4) for v in command],
+        "min_clearance_m": r["min_clearance_m"],
+        "min_clearance_t_s": None if t_min is None else round(t_min - r["t_start_s"], 3),
+        "min_clearance_position_ned": truth.get("min_clearance_position_ned"),
+        "violation": bool(r["violations"] > 0),
+        "collision": bool(r["collisions"] > 0),
+        "violations": r["violations"],
+        "collisions": r["collisions"],
+        "time_in_violation_s": truth.get("time_in_violation_s"),
+        "distance_m": r["distance_m"],
+        "mean_speed_mps": r["mean_speed_mps"],
+        "mean_commanded_speed_mps": r["mean_commanded_speed_mps"],
+        "speed_retention": r["speed_retention"],
+        "steps": r["filter"]["steps"],
+        "interventions": r["filter"]["interventions"],
+        "holds_sent": r["filter"]["holds_sent"],
+        "setpoints_rejected": r["setpoints_rejected"],
+        "reasons": r["filter"]["reasons"],
+        "step_us_p50": r["filter"]["step_us_p50"],
+        "step_us_p99": r["filter"]["step_us_p99"],
+        "takeoff_min_clearance_m": r["takeoff_min_clearance_m"],
+        "final_mode": r["final_mode"],
+        "offboard_at_end": r["offboard_at_end"],
+        "wall_s": round(wall, 2),
+    }
+    if record_trace:
+        record["trace"] = r["trace"]
+        record["t_start_s"] = r["t_start_s"]
+    return record

@@ -66,6 +66,13 @@ HOLD_AFTER_REACH_S = 3.0
 """Guarded flight after the nominal reach time: the stop and a hold on the estimate."""
 SETTLE_S = 0.5
 """Hover after PX4's take-off has finished, before the guarded flight (sim seconds)."""
+MEMORY_AGE_S = 2.0
+"""The cloud memory's age, the daemon's default (``CloudConfig.memory_max_age_s``)."""
+CROP_RADIUS_M = 10.0
+"""The filter's cloud around the vehicle. The daemon crops at 20 m; 10 m keeps every point
+the committed trajectory can reach (at 5 m/s: 5 m/s x 0.2 s commit hold + the stop, under
+3 m at PX4's braking, + radius and margins, < 5 m) and halves the index builds, which are
+most of a run's cost."""
 
 
 def _reach(rng: np.random.Generator, closing_speed_mps: float) -> tuple[float, float]:
@@ -171,6 +178,8 @@ def fly_scenario(
         true_scan_pose=true_scan_pose,
         autopilot_integral=autopilot_integral,
         settle_s=SETTLE_S,
+        memory_age_s=MEMORY_AGE_S,
+        crop_radius_m=CROP_RADIUS_M,
         record_trace=record_trace,
     )
     wall = time.perf_counter() - t0
@@ -194,6 +203,8 @@ def fly_scenario(
         "collisions": r["collisions"],
         "time_in_violation_s": truth.get("time_in_violation_s"),
         "distance_m": r["distance_m"],
+        "start_position_core_m": r["start_position_core_m"],
+        "final_position_core_m": r["final_position_core_m"],
         "mean_speed_mps": r["mean_speed_mps"],
         "mean_commanded_speed_mps": r["mean_commanded_speed_mps"],
         "speed_retention": r["speed_retention"],
@@ -204,6 +215,7 @@ def fly_scenario(
         "reasons": r["filter"]["reasons"],
         "step_us_p50": r["filter"]["step_us_p50"],
         "step_us_p99": r["filter"]["step_us_p99"],
+        "cloud_points_mean": r["filter"]["cloud_points_mean"],
         "takeoff_min_clearance_m": r["takeoff_min_clearance_m"],
         "final_mode": r["final_mode"],
         "offboard_at_end": r["offboard_at_end"],

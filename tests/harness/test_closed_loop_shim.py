@@ -254,7 +254,7 @@ def test_a_hold_decision_is_sent_as_a_position_setpoint(monkeypatch):
     monkeypatch.setattr(Simulation, "set_offboard_target", record)
     # WHEN it flies at 3 m/s at the wall long enough for the filter to hold
     r = run_closed_loop(
-        "wall", ConstantVelocity([3.0, 0.0, 0.0]), duration_s=4.0, preset="px4-v1.16",
+        "wall", ConstantVelocity([3.0, 0.0, 0.0]), duration_s=6.0, preset="px4-v1.16",
         shim_gains="px4-v1.16", record_trace=True,
     )  # fmt: skip
     # THEN each hold went out as the daemon sends it: LOCAL_NED, mask 0x05F8 (position only,
@@ -276,21 +276,30 @@ def test_a_hold_decision_is_sent_as_a_position_setpoint(monkeypatch):
 
 
 def test_scans_are_placed_with_the_estimated_pose():
-    # GIVEN the px4-v1.16 pairing (px4-sih estimator) on the ground in the wall world
+    # GIVEN the px4-v1.16 pairing (px4-sih estimator) taking off in the wall world
     sim = Simulation(
         load_world("wall"), **shim_vehicle("px4-v1.16"), lidar=vlp16(), seed=4, mavlink=False
     )
     seen = []
-    sim.on_scan.append(lambda scan: seen.append((scan, estimated_scan_pose(sim, scan))))
-    sim.run_for(0.35)
-    scan, (position, rotation) = seen[-1]
-    error = sim.estimator.position_error_ned
-    assert abs(error[0]) > 0.05  # the seed's north error is large enough to see
-    # THEN the pose is the estimate the autopilot reports (at rest: exactly), attitude true
-    np.testing.assert_allclose(position, sim.vehicle_state().position_ned, atol=1e-12)
+
+    def on_scan(scan):
+        # what the autopilot reports at the scan's stamp (the scan is taken in this step)
+        reported = sim.vehicle_state().position_ned.copy()
+        error = sim.estimator.position_error_ned.copy()
+        seen.append((scan, estimated_scan_pose(sim, scan), reported, error))
+
+    sim.on_scan.append(on_scan)
+    assert sim.arm().accepted
+    assert sim.takeoff(1.5).accepted
+    sim.run_for(3.05)  # airborne (on the ground the lidar sees nothing)
+    scan, (position, rotation), reported, error = seen[-1]
+    assert np.linalg.norm(error) > 0.05  # the seed's error is large enough to see
+    # THEN the pose is the estimate the autopilot reports at the stamp (its estimate is
+    # refreshed at 250 Hz: at most 4 ms of climb at < 0.5 m/s older), the attitude true
+    np.testing.assert_allclose(position, reported, atol=2e-3)
     np.testing.assert_allclose(position, scan.position_ned + error, atol=1e-12)
     np.testing.assert_array_equal(rotation, scan.rotation_body_to_ned)
-    # AND the wall's points sit in the estimate's frame: shifted north by the error
+    # AND the wall's points sit in the estimate's frame: shifted by the error
     est = scan_to_core(scan, pose_ned=(position, rotation))
     true = scan_to_core(scan)
     on_wall = (true[:, 0] > WALL_X_M - 0.02) & (true[:, 0] < WALL_X_M + 0.02)

@@ -16,9 +16,10 @@ prints a markdown table (runs, collisions, hard-margin violations, min clearance
 p50, speed retention = mean flown speed / mean commanded speed; definitions in
 ``scenario_campaign``), one progress line per run on stderr, and with ``--json`` everything,
 including one record per run (to PATH, or stdout without one); ``--records`` writes the
-records as JSON lines. Diagnostics the daemon cannot have: ``--true-scan-pose`` (place scans
-with the true pose) and ``--autopilot-integral`` (give the filter PX4's true integral). Exit
-status 1 if a run crashed.
+records as JSON lines. The filter gets the autopilot's velocity integral (the shim exposes
+it); ``--integral-prior`` leaves it unknown (the filter's prior, as the daemon today).
+Diagnostic: ``--true-scan-pose`` (place scans with the true pose). Exit status 1 if a run
+crashed.
 
 Cave campaign (``--scenarios cave``, the default)::
 
@@ -313,9 +314,10 @@ def _parser() -> argparse.ArgumentParser:
         help="diagnostic: transform scans with the true pose (the daemon has the estimate)",
     )
     ap.add_argument(
-        "--autopilot-integral",
+        "--integral-prior",
         action="store_true",
-        help="diagnostic: give the filter PX4's true velocity integral (the daemon does not)",
+        help="scenario runs: leave PX4's velocity integral unknown (the filter's prior, what "
+        "the daemon sends today) instead of the shim autopilot's",
     )
     ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="cave campaign")
@@ -343,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         "shim_pairing": args.shim_pairing,
         "preset": args.preset,
         "true_scan_pose": args.true_scan_pose,
-        "autopilot_integral": args.autopilot_integral,
+        "autopilot_integral": not args.integral_prior,
     }
     if args.refly is not None:
         from sitl_shim.harness.scenario_refly import format_refly, refly

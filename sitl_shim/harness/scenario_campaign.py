@@ -159,7 +159,7 @@ def run_scenarios(
     shim_pairing: str = DEFAULT_SHIM_PAIRING,
     preset: str = DEFAULT_PRESET,
     true_scan_pose: bool = False,
-    autopilot_integral: bool = False,
+    autopilot_integral: bool = True,
     progress: Progress | None = None,
 ) -> dict:
     """``runs`` seeded runs of ``scenarios`` ("mixed" or one of :data:`SCENARIOS`), flown in

@@ -7,8 +7,13 @@ integral, SIH drag, the ``px4-sih`` estimator the autopilot flies on), guarded b
 companion's ``SafetyFilter`` with the ``px4-v1.16`` preset (position-hold backup) and the
 default ``FilterConfig`` (so the estimator tube is the preset's), in process on the
 simulated clock. The filter is given the *estimate* (and clouds placed with the estimated
-pose at the scan stamp), never the truth; ground truth (clearance of the 0.25 m body sphere
-to the world mesh, every 1 ms physics step) comes from the shim alone.
+pose at the scan stamp), never the truth, and the autopilot's velocity-loop integral, which
+the shim's PX4 loop exposes (``VehicleState.velocity_integral_mps2``; PX4 streams what
+reconstructs it, its acceleration setpoint: I = a_sp - P (v_sp - v) + D dv_f/dt, as
+``companion.core.px4_fit.diag_integral_ned`` does offline; the daemon does not yet, and
+``autopilot_integral=False`` flies its prior, drag x estimated velocity, instead). Ground
+truth (clearance of the 0.25 m body sphere to the world mesh, every 1 ms physics step) comes
+from the shim alone.
 
 The planner commands one constant velocity, ``speed_mps`` (1-5 m/s) along the scene's
 ``approach_dir_ned``, for the whole guarded flight. Scenario types (:data:`SCENARIOS`; scenes
@@ -150,14 +155,16 @@ def fly_scenario(
     shim_pairing: str = DEFAULT_SHIM_PAIRING,
     preset: str = DEFAULT_PRESET,
     true_scan_pose: bool = False,
-    autopilot_integral: bool = False,
+    autopilot_integral: bool = True,
     record_trace: bool = False,
 ) -> dict:
     """Fly run (``kind``, ``seed``) once; return its JSON-ready record (plus the raw trace
     under ``trace`` and ``t_start_s`` when ``record_trace``).
 
-    ``true_scan_pose`` / ``autopilot_integral``: the harness's diagnostics (the daemon has
-    neither; see ``run_closed_loop``). Times in the record are from the guarded flight's start.
+    ``autopilot_integral`` (default): the state carries the shim autopilot's velocity integral
+    (see the module docstring); False leaves it None, the filter's prior. ``true_scan_pose``: a
+    diagnostic (see ``run_closed_loop``). Times in the record are from the guarded flight's
+    start.
     """
     from companion.core.filter_config import FilterConfig
     from sitl_shim.worlds import load_world

@@ -8,8 +8,8 @@ companion's filter guards it with the ``px4-v1.16`` preset and the default ``Fil
 seeing only the estimate. Every verdict here is the shim's truth (body sphere to world mesh
 at each 1 ms physics step), never the filter's own numbers.
 
-About 1.5 minutes on one core (each run is a take-off plus 4-6 s of guarded flight on the
-simulated clock).
+About a minute of CPU on one core (each run is a take-off plus 4-6 s of guarded flight on
+the simulated clock; 14 runs).
 """
 
 from __future__ import annotations

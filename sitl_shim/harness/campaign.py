@@ -1,13 +1,34 @@
-"""Exploration-like campaign in the seeded cave: speed retention and ground-truth safety.
+"""Campaigns against the shim's truth: seeded scenario runs, and exploration in the cave.
 
-Test harness (imports the shim and the companion on purpose); a benchmark, not a test:
+Test harness (imports the shim and the companion on purpose); a benchmark, not a test.
+
+Scenario campaign (``sitl_shim.harness.scenarios``, ``sitl_shim.harness.scenario_campaign``):
+seeded in-process closed-loop runs of the shim's ``px4-v1.16`` pairing (truth physics, lidar,
+the px4-sih estimator, PX4 v1.16's loop) guarded by the companion's filter with the
+``px4-v1.16`` preset and the default ``FilterConfig``: walls at random angles (towards and
+along), 1.5 m corridors, corners, windows and slots, speeds 1-5 m/s::
+
+    python -m sitl_shim.harness.campaign --scenarios mixed --runs 500 [--seed S] [--workers N]
+                                         [--json [PATH]] [--records FILE] [--quiet]
+    python -m sitl_shim.harness.campaign --refly corridor:37 [--json]
+
+prints a markdown table (runs, collisions, hard-margin violations, min clearance p0 / p1 /
+p50, speed retention = mean flown speed / mean commanded speed; definitions in
+``scenario_campaign``), one progress line per run on stderr, and with ``--json`` everything,
+including one record per run (to PATH, or stdout without one); ``--records`` writes the
+records as JSON lines. The filter gets the autopilot's velocity integral (the shim exposes
+it); ``--integral-prior`` leaves it unknown (the filter's prior, as the daemon today).
+Diagnostic: ``--true-scan-pose`` (place scans with the true pose). Exit status 1 if a run
+crashed.
+
+Cave campaign (``--scenarios cave``, the default)::
 
     python -m sitl_shim.harness.campaign --json [--seeds 0 1 2] [--duration-s 60]
                                          [--presets px4 paper px4-v1.16]
 
 ``--presets`` names model pairings (``demo.PAIRINGS``): the shim's vehicle and the companion
-preset guarding it; ``px4`` and ``paper`` fly the same name on both sides, ``px4-v1.16`` the
-shim's PX4 v1.16 position control and biased estimator against the companion's ``px4``.
+preset guarding it (``px4-v1.16``: the shim's PX4 v1.16 position control and biased estimator
+against the companion's ``px4-v1.16`` preset).
 
 Planner: :class:`LongestFreeRayPlanner`, an aggressive greedy explorer that sees only what
 the companion sees (the filter's cloud snapshot). Every 0.2 s it casts 36 horizontal rays
@@ -231,13 +252,80 @@ def run_campaign(
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sitl_shim.harness.campaign", description=__doc__)
-    ap.add_argument("--json", action="store_true", help="print the result as JSON")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--presets", nargs="+", default=["px4", "paper"], choices=sorted(PAIRINGS))
-    ap.add_argument("--duration-s", type=float, default=60.0)
-    ap.add_argument("--world", default="cave-small")
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _dump_json(obj, path: str) -> None:
+    """JSON to ``path`` ("-": stdout)."""
+    if path == "-":
+        json.dump(_jsonable(obj), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(_jsonable(obj), fh, indent=2)
+        fh.write("\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    from sitl_shim.harness.scenario_refly import parse_refly
+    from sitl_shim.harness.scenarios import DEFAULT_PRESET, DEFAULT_SHIM_PAIRING, SCENARIOS
+
+    ap = argparse.ArgumentParser(
+        prog="python -m sitl_shim.harness.campaign",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        metavar="PATH",
+        help="write the result as JSON to PATH (no PATH: stdout instead of the table)",
+    )
+    ap.add_argument(
+        "--scenarios",
+        default="cave",
+        choices=("cave", "mixed", *SCENARIOS),
+        help="cave: the exploration campaign; mixed or one type: the scenario campaign",
+    )
+    ap.add_argument("--runs", type=int, default=20, help="scenario campaign: number of runs")
+    ap.add_argument("--seed", type=int, default=0, help="scenario campaign: run i has seed+i")
+    ap.add_argument("--workers", type=int, default=1, help="scenario campaign: processes")
+    ap.add_argument("--records", metavar="FILE", help="scenario campaign: JSON lines per run")
+    ap.add_argument(
+        "--refly", type=parse_refly, metavar="TYPE:SEED", help="fly one scenario run again"
+    )
+    ap.add_argument("--shim-pairing", default=DEFAULT_SHIM_PAIRING, help="scenario campaign")
+    ap.add_argument("--preset", default=DEFAULT_PRESET, help="scenario campaign: companion")
+    ap.add_argument(
+        "--true-scan-pose",
+        action="store_true",
+        help="diagnostic: transform scans with the true pose (the daemon has the estimate)",
+    )
+    ap.add_argument(
+        "--integral-prior",
+        action="store_true",
+        help="scenario runs: leave PX4's velocity integral unknown (the filter's prior, what "
+        "the daemon sends today) instead of the shim autopilot's",
+    )
+    ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="cave campaign")
+    ap.add_argument(
+        "--presets", nargs="+", default=["px4", "paper"], choices=sorted(PAIRINGS), help="cave"
+    )
+    ap.add_argument("--duration-s", type=float, default=60.0, help="cave campaign")
+    ap.add_argument("--world", default="cave-small", help="cave campaign")
     ap.add_argument(
         "--true-motor-speeds",
         action="store_true",
@@ -248,7 +336,28 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="diagnostic: the shim and the companion fly the identical (cross-checked) model",
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    options = {
+        "shim_pairing": args.shim_pairing,
+        "preset": args.preset,
+        "true_scan_pose": args.true_scan_pose,
+        "autopilot_integral": not args.integral_prior,
+    }
+    if args.refly is not None:
+        from sitl_shim.harness.scenario_refly import format_refly, refly
+
+        out = refly(*args.refly, **options)
+        if args.json is not None:
+            _dump_json(out, args.json)
+        if args.json != "-":
+            print(format_refly(out))
+        return 0
+    if args.scenarios != "cave":
+        return _main_scenarios(args, options)
     out = run_campaign(
         tuple(args.seeds),
         tuple(args.presets),
@@ -257,10 +366,9 @@ def main(argv: list[str] | None = None) -> int:
         true_motor_speeds=args.true_motor_speeds,
         matched=args.matched,
     )
-    if args.json:
-        json.dump(out, sys.stdout, indent=2)
-        sys.stdout.write("\n")
-    else:
+    if args.json is not None:
+        _dump_json(out, args.json)
+    if args.json != "-":
         for preset, s in out["summary"].items():
             print(
                 f"{preset}: retention {s['speed_retention_mean']:.2f}, min clearance "
@@ -268,6 +376,57 @@ def main(argv: list[str] | None = None) -> int:
                 f"violations {s['violations']}, distance {s['distance_m']:.0f} m"
             )
     return 0
+
+
+def _progress_line(done: int, total: int, rec: dict, t0: float) -> str:
+    elapsed = time.perf_counter() - t0
+    eta = elapsed / done * (total - done)
+    if "error" in rec:
+        text = rec["error"]
+    else:
+        flag = " COLLISION" if rec["collision"] else (" VIOLATION" if rec["violation"] else "")
+        text = (
+            f"min clearance {rec['min_clearance_m']:.3f} m, retention "
+            f"{rec['speed_retention']:.2f}{flag}"
+        )
+    return (
+        f"[{done}/{total} {elapsed:.0f} s, eta {eta:.0f} s] {rec['scenario']}:{rec['seed']} {text}"
+    )
+
+
+def _main_scenarios(args, options: dict) -> int:
+    from sitl_shim.harness.scenario_campaign import run_scenarios
+
+    t0 = time.perf_counter()
+
+    def progress(done: int, total: int, rec: dict) -> None:
+        if not args.quiet:
+            print(_progress_line(done, total, rec, t0), file=sys.stderr, flush=True)
+
+    out = run_scenarios(
+        args.scenarios, args.runs, args.seed, workers=args.workers, progress=progress, **options
+    )
+    if args.records:
+        with open(args.records, "w", encoding="utf-8") as fh:
+            for rec in out["records"]:
+                fh.write(json.dumps(_jsonable(rec)) + "\n")
+    if args.json is not None:
+        _dump_json(out, args.json)
+    if args.json == "-":
+        return 1 if out["errors"] else 0
+    print(
+        f"{out['runs']} runs ({args.scenarios}, seeds {args.seed}-{args.seed + out['runs'] - 1}),"
+        f" shim {out['shim_pairing']} / preset {out['preset']}, scan pose {out['scan_pose']},"
+        f" integral {out['integral']}: {out['wall_s']:.0f} s wall on {out['workers']} worker(s),"
+        f" {out['sim_s']:.0f} s guarded flight\n"
+    )
+    print(out["markdown"])
+    bad = [r for r in out["records"] if r.get("violation")]
+    if bad:
+        print("\ninside the hard margin: " + " ".join(f"{r['scenario']}:{r['seed']}" for r in bad))
+    for rec in out["errors"]:
+        print(f"error {rec['scenario']}:{rec['seed']}: {rec['error']}")
+    return 1 if out["errors"] else 0
 
 
 if __name__ == "__main__":

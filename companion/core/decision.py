@@ -179,7 +179,13 @@ class CloudSnapshot:
 
     @classmethod
     def from_points(
-        cls, stamp_s: float, points: object, *, perf_voxel_m: float | None = 0.1, **build: object
+        cls,
+        stamp_s: float,
+        points: object,
+        *,
+        perf_voxel_m: float | None = 0.1,
+        point_error_m: float = 0.0,
+        **build: object,
     ) -> CloudSnapshot:
         """Index ``points`` (``PointIndex.build(points, **build)``) and, if ``perf_voxel_m``,
         a coarse copy for the performance filter."""
@@ -189,7 +195,7 @@ class CloudSnapshot:
         perf = None
         if perf_voxel_m is not None:
             perf = PointIndex.build(index.points, voxel_m=perf_voxel_m)
-        return cls(stamp_s, index, perf)
+        return cls(stamp_s, index, perf, point_error_m)
 
 
 _ZERO3 = np.zeros(3)

@@ -7,9 +7,11 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
 1. Performance filter (DESIGN §3.6) at the current position: ``v_perf`` for the command and
    ``v_b`` for a zero command (pushes out of the soft margin, else zero).
 2. Backup flow: roll the prediction model out from the current state under the backup
-   policy (zero velocity and yaw rate) for the horizon T and evaluate, eq. (9),
+   policy (the preset's: zero velocity and yaw rate for ``paper``, a hold of the position
+   where it begins for ``px4-v1.16``) for the horizon T and evaluate, eq. (9),
    ``h_T^Ω = min(min_k h(x_k), h_b(x_T))`` with h = nearest cloud distance − (vehicle radius
-   + hard margin), tightened between samples (see ``_filter_kernels``), and
+   + hard margin), tightened between samples and grown by the estimator tube (see
+   ``_filter_kernels``), and
    ``h_b = (stop_speed − |v_T|) · stop_barrier_time`` (metres; ≥ 0 iff stopped at T).
 3. Blend, eqs. (22)–(23): ``λ = 1 − exp(−3 h_T^Ω / Δm)`` (0 where h_T^Ω ≤ 0), Δm = soft −
    hard margin; ``v_safe = λ v_perf + (1 − λ) v_b``, yaw rate ``λ · yaw_rate_des``.
@@ -56,31 +58,55 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    one ranked first, so zero or a hold is sent in place of a command away only if its own
    plan enters the margin later or dips less.
 
-Guarantee (nominal). Assume (A1) the prediction model is the vehicle's true closed loop
-(autopilot + airframe) and no disturbance acts; (A2) the state estimate is exact; (A3) the
-cloud is static and contains every obstacle surface point within the reach of the backup
-flow (dense enough that the nearest-point distance is the distance to the surface); (A4)
-every sent command acts exactly ``link_latency_s`` after it is sent and stays in force for
-exactly ``command_period_s`` (the filter runs at that period and is told what was sent,
-see :meth:`SafetyFilter.note_sent`); (A5) the stopped end set is invariant under the
-backup (hover holds). Then: if the plan committed at step i is safe (h ≥ 0 along it, the
-inter-sample tightening making this hold in continuous time up to the RK4 error), the zero
-candidate at step i + 1 is exactly the tail of that plan, so some command always passes the
-commit check and the vehicle keeps ``clearance ≥ hard_margin_m`` for all time. A state
-where even the zero plan fails (e.g. at start-up, or after a violated assumption) gets the
-least-unsafe plan (step 4's ranking), the best available action, and a decision that says
-so. The escape and the ranking (step 4) only act where zero fails and recovery (step 5) only
-where h(x0) < 0: where this guarantee is already void. Under (A1)-(A5) the next step starts
-from the committed plan's sample one period in, so each step loses at most ``dt/2 · |v|``
-(sample 0's tightening) + RECOVER_TOL_M of h, which caps any approach while recovering at
-about RECOVER_TOL_M / (period − dt/2) (7 mm/s at the defaults);
-v_perf and v_b push out, so in practice h rises until step 4 takes over at h(x0) >= 0.
-Disturbances, estimator error and a partial cloud break (A1)-(A3); the robust filter
-(interval tubes, DESIGN §3.7) is the version that covers bounded ones. h_T^Ω over the samples
-is exact (pruning never changes it) with the default ``tail_box_m = 0``; a positive value
-bounds the stationary tail by one box query and makes h_T^Ω a lower bound within that much
-of the exact value (a plan's recomputed value can then dip that much below zero without the
-vehicle being any less safe).
+Guarantee. If the plan committed at step i is safe (tightened h ≥ 0 along it), the zero
+candidate at step i + 1 is exactly the tail of that plan (under a position-hold backup: the
+hold under way, continued), so some command always passes the commit check and the vehicle
+keeps ``clearance ≥ hard_margin_m`` for all time. A state where even the zero plan fails (at
+start-up, or after an assumption below was violated) gets the escape and the least-unsafe
+ranking (step 4) and a decision that says so; recovery (step 5) acts only where h(x0) < 0.
+Both act only where the guarantee is already void. Under the assumptions the next step
+starts from the committed plan's sample one period in, so each recovering step loses at most
+``dt/2 · |v|`` + RECOVER_TOL_M of h (about 7 mm/s at the defaults). h_T^Ω over the samples is
+exact (pruning never changes it) with the default ``tail_box_m = 0``; a positive value makes
+it a lower bound within that much.
+
+What the guarantee assumes, and what covers each assumption (README, "What the guarantee
+assumes"):
+
+(A1) Model: the prediction is the vehicle's closed loop. Covered for PX4 by the px4-v1.16
+     preset (PX4 v1.16's position P, velocity PID with its integral, tilt and thrust limits,
+     its parameter defaults, drag and attitude loop fitted to PX4's estimate; the rollout
+     starts from the autopilot's integral where ``VehicleState`` carries it, else from the
+     steady prior drag/mass·v). Not covered: unsensed forces (wind, payload), PX4 parameters
+     other than the defaults, motor speeds (assumed at hover), model error beyond the fit;
+     the interval tubes of DESIGN §3.7 are the next issue.
+(A2) Estimate: state and cloud are PX4's estimate. Covered by the estimator tube
+     (``params.EstimateErrorBounds``, ``_filter_kernels._tightening``): the cloud is
+     transformed with the estimated pose at its stamp, so what separates true from planned
+     clearance is the change of the position error since the scan, min(ρ0 + ρ' w, ρmax) over
+     the window w (the cloud's age, plus the held time up to ``window_s`` under a hold: a hold
+     regulates the estimate to its point, and the true position converges to it within that
+     error), plus the velocity bias β integrated over the velocity-controlled time. The
+     px4-v1.16 defaults are the p99.9 figures of PX4 SIH's truth − estimate (0.05 m + 0.25
+     m/s·w, ≤ 1.1 m; β = 1.0 m/s). Not covered: the 0.1 % tail, vertical errors (the tube is
+     a sphere with the horizontal figures), PX4's attitude error (about 4° p99: a point at
+     range r moves by up to 0.07 r), an estimate stream that stops (stale-state fail-safe).
+(A3) Cloud: static, and every surface near the vehicle is in it. The cloud's own
+     quantisation is covered (``CloudSnapshot.point_error_m``: the daemon's 0.1 m voxel memory
+     moves a point up to its diagonal, 0.17 m, and every sample grows by it). Not covered:
+     surfaces between the lidar's rays (a thin pole), moving obstacles, what was never seen.
+(A4) Command hold: a committed command stays in force at most ``commit_hold_s`` (0.2 s,
+     above the measured 25-164 ms gaps between sent setpoints) after the link latency; the
+     commit check holds each candidate that long. Not covered: a longer gap, up to PX4's
+     COM_OF_LOSS_T (1 s), after which PX4's own failsafe acts.
+(A5) Terminal set: the backup's end state is safe for ever. Covered only by h_b (speed ≤
+     ``stop_speed_mps`` at T) and, under a hold, PX4's position loop converging to the point;
+     no invariant set is certified (the next issue).
+
+Under a hold under way, a command that does not approach the nearest point is sent as the
+held point moving at it (position + feed-forward): PX4's velocity-estimate bias would
+otherwise carry the vehicle on between holds (measured through processes). The model flies
+it as a velocity; the tracking lag keeps the vehicle behind the plan, away from the point.
 
 Cost: two rollouts (λ's backup and the commit plan; at most two more when the candidate
 fails: ``v_b`` unless it is the blend, ``v_perf`` when zero fails too; and the ranking's three

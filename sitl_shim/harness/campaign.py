@@ -24,7 +24,7 @@ crashed.
 Cave campaign (``--scenarios cave``, the default)::
 
     python -m sitl_shim.harness.campaign --json [--seeds 0 1 2] [--duration-s 60]
-                                         [--presets px4 paper px4-v1.16]
+                                         [--presets px4-v1.16 paper]
 
 ``--presets`` names model pairings (``demo.PAIRINGS``): the shim's vehicle and the companion
 preset guarding it (``px4-v1.16``: the shim's PX4 v1.16 position control and biased estimator
@@ -163,7 +163,7 @@ class LongestFreeRayPlanner:
 
 def run_campaign(
     seeds=(0, 1, 2),
-    presets=("px4", "paper"),
+    presets=("px4-v1.16", "paper"),
     duration_s: float = 60.0,
     world: str = "cave-small",
     *,
@@ -212,7 +212,7 @@ def run_campaign(
                 **models,
             )
             r["wall_s"] = time.perf_counter() - t0
-            r["pairing"] = preset  # px4-v1.16's companion preset is px4: keep which was run
+            r["pairing"] = preset
             runs.append(r)
     summary = {}
     for preset in presets:
@@ -322,7 +322,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="cave campaign")
     ap.add_argument(
-        "--presets", nargs="+", default=["px4", "paper"], choices=sorted(PAIRINGS), help="cave"
+        "--presets", nargs="+", default=["px4-v1.16", "paper"], choices=sorted(PAIRINGS), help="cave"
     )
     ap.add_argument("--duration-s", type=float, default=60.0, help="cave campaign")
     ap.add_argument("--world", default="cave-small", help="cave campaign")

@@ -194,7 +194,7 @@ def shim_vehicle(
 ) -> dict:
     """``Simulation`` keyword arguments for the simulated vehicle.
 
-    ``shim_gains``: a pairing name (``sitl_shim.pairings``: "px4", "paper", "px4-v1.16"; its
+    ``shim_gains``: a pairing name (``sitl_shim.pairings``: "px4-v1.16", "paper"; its
     airframe, position control and estimator) or the paper cascade's ``ControllerGains`` (on
     the default airframe, exact estimate). ``shim_airframe`` replaces the airframe;
     ``estimator_noise`` (position m, velocity m/s), when non-zero, replaces the estimator with
@@ -280,8 +280,8 @@ def run_closed_loop(
     route_or_planner: Planner | Sequence[Sequence[float]],
     *,
     duration_s: float,
-    preset: str | ModelParams = "px4",
-    shim_gains: str | ControllerGains = "px4",
+    preset: str | ModelParams = "px4-v1.16",
+    shim_gains: str | ControllerGains = "px4-v1.16",
     filter_config: FilterConfig | None = None,
     lidar: str | LidarConfig = "vlp16",
     seed: int = 0,
@@ -305,7 +305,7 @@ def run_closed_loop(
     ``speed_mps`` by :class:`WaypointPlanner`. ``preset``: the companion's model (name or
     ``ModelParams``); the filter's horizon is the preset's recommended one unless
     ``filter_config`` sets it. ``shim_gains``: how the simulated vehicle answers, a shim
-    pairing ("px4", the default, "paper" or "px4-v1.16") or cascade gains (see
+    pairing ("px4-v1.16", the default, or "paper") or cascade gains (see
     :func:`shim_vehicle`). ``altitude_m``: take-off height above the start.
     ``disturbance``: a shim ``DisturbanceProfile`` (or any object with ``force_ned(t_s)``).
     ``shim_airframe``: the simulated airframe instead of the pairing's. ``estimator_noise``:
@@ -382,7 +382,8 @@ def run_closed_loop(
         pending.clear()
         pts, newest, _ = memory.snapshot(now_s, center, crop_radius_m)
         stamp = newest if math.isfinite(newest) else now_s
-        cloud = CloudSnapshot.from_points(stamp, pts)
+        # the memory's quantisation goes with its points, as the daemon's snapshots carry it
+        cloud = CloudSnapshot.from_points(stamp, pts, point_error_m=memory.point_error_m)
         cloud_sizes.append(int(pts.shape[0]))
         if observe is not None:
             observe(pts, stamp)

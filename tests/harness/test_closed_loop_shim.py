@@ -62,12 +62,9 @@ def _speed(v) -> float:
 
 
 def _head_on(preset: str, duration_s: float) -> dict:
-    # The legacy px4 preset creeps for seconds: a candidate held for the 0.2 s commit hold
-    # fails its check from ~5 m out, so it is flown with the one-period hold it was built for.
-    cfg = CFG.replace(commit_hold_s=0.0) if preset == "px4" else CFG
     return run_closed_loop(
         "wall", ConstantVelocity([5.0, 0.0, 0.0]), duration_s=duration_s, preset=preset,
-        shim_gains=preset, filter_config=cfg,
+        shim_gains=preset, filter_config=CFG,
     )  # fmt: skip
 
 
@@ -82,9 +79,9 @@ def _assert_stopped_before_wall(r: dict) -> None:
 
 
 def test_head_on_wall_px4_stops_outside_the_hard_margin():
-    # GIVEN the px4 preset (horizon 8 s) guarding the shim's PX4-like autopilot
+    # GIVEN the px4-v1.16 preset guarding the shim's px4-v1.16 pairing (its estimator on)
     # WHEN the planner commands 5 m/s straight into the wall for 20 s
-    r = _head_on("px4", 20.0)
+    r = _head_on("px4-v1.16", 20.0)
     # THEN the truth never comes within the hard margin and the vehicle stops before the wall
     _assert_stopped_before_wall(r)
 
@@ -118,9 +115,9 @@ def _assert_slides(r: dict) -> None:
 
 @pytest.mark.xfail(strict=True, reason=PX4_SLIDE_REASON)
 def test_45_degrees_at_wall_px4_slides_along_it():
-    # GIVEN the px4 preset and the PX4-like autopilot
+    # GIVEN the px4-v1.16 preset and pairing
     # WHEN the planner commands 5 m/s at 45 deg to the wall for 8 s
-    r = _slide("px4", 8.0)
+    r = _slide("px4-v1.16", 8.0)
     # THEN it slides along the wall, safely, keeping most of the parallel speed
     _assert_slides(r)
 
@@ -134,7 +131,7 @@ def test_45_degrees_at_wall_paper_slides_along_it():
 
 
 def test_corridor_px4_no_violation_and_progress():
-    # GIVEN the 1.5 m corridor (0.5 m clearance each side when centred), px4 preset
+    # GIVEN the 1.5 m corridor (0.5 m clearance each side when centred), px4-v1.16
     # WHEN the planner commands 5 m/s along it for 8 s
     r = run_closed_loop("corridor", ConstantVelocity([5.0, 0.0, 0.0]), duration_s=8.0)
     # THEN no violation, and it makes progress through the corridor
@@ -158,7 +155,7 @@ def test_close_to_wall_commanding_away_px4_moves_away():
     assert r["final_velocity_core_mps"][0] < -1.0, r
 
 
-@pytest.mark.parametrize("preset", ["px4", "paper"])
+@pytest.mark.parametrize("preset", ["px4-v1.16", "paper"])
 def test_inside_hard_margin_commanding_away_escapes(preset):
     # GIVEN the vehicle hovering 0.15 m from the wall (inside the 0.2 m hard margin)
     r = run_closed_loop(

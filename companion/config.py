@@ -134,7 +134,7 @@ KEY_SPECS: dict[str, dict[str, KeySpec]] = {
             "float",
             100.0,
             "Hz",
-            "rate asked for ODOMETRY/ATTITUDE/LOCAL_POSITION_NED with SET_MESSAGE_INTERVAL",
+            "rate asked for ODOMETRY/ATTITUDE/LOCAL_POSITION_NED/POSITION_TARGET_LOCAL_NED",
             50.0,
             1000.0,
         ),

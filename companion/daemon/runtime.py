@@ -7,7 +7,8 @@ watchdog, and wires the sans-I/O parts together:
   reading at most ``_RECEIVE_BATCH`` datagrams from a link per pass. Every frame is first
   admitted by :mod:`router` (frames claiming a pinned id on the wrong link and looped copies
   are dropped, counted; the sender's route is learned). Autopilot traffic feeds
-  :mod:`state_ingest` (ODOMETRY / ATTITUDE / LOCAL_POSITION_NED from the autopilot's own id,
+  :mod:`state_ingest` (ODOMETRY / ATTITUDE / LOCAL_POSITION_NED, and
+  POSITION_TARGET_LOCAL_NED for PX4's velocity-loop integral, from the autopilot's own id;
   TIMESYNC) and is forwarded to the planners by :mod:`router`; planner traffic is forwarded
   to the autopilot, except setpoints, which become v_des (:mod:`command_ingest`). The
   control step runs at the setpoint rate (default 50 Hz) **and** at once when a planner
@@ -29,10 +30,11 @@ Housekeeping in the main loop, right after a step: HEARTBEAT (1 Hz, type 18, aut
 component 191) to the autopilot and the planners, with the router's upkeep (expired routes
 pruned, its reports sent as STATUSTEXT); MAV_CMD_SET_MESSAGE_INTERVAL for the state
 messages until each is seen at >= 80 % of ``autopilot.state_rate_hz`` (re-asked every 2 s
-otherwise: a planner may lower a rate); TIMESYNC requests; status (STATUSTEXT events,
-NAMED_VALUE_FLOAT, OBSTACLE_DISTANCE to the planners, JSON on Zenoh); systemd READY (after
-``SafetyFilter.warm_up``), WATCHDOG and STATUS (no-ops outside systemd); the decision log
-when ``log.decision_log`` is set.
+otherwise: a planner may lower a rate; PX4 sends POSITION_TARGET_LOCAL_NED only while its
+position controller runs, so that one is re-asked while disarmed); TIMESYNC requests; status
+(STATUSTEXT events, NAMED_VALUE_FLOAT, OBSTACLE_DISTANCE to the planners, JSON on Zenoh);
+systemd READY (after ``SafetyFilter.warm_up``), WATCHDOG and STATUS (no-ops outside
+systemd); the decision log when ``log.decision_log`` is set.
 
 SIGINT / SIGTERM stop the loop; the links and the Zenoh session are closed; exit code 0.
 If the daemon dies, PX4 sees the setpoint stream stop and runs its offboard-loss failsafe
@@ -85,7 +87,12 @@ STATE_MESSAGES = {
     "ODOMETRY": mavlink.MAVLINK_MSG_ID_ODOMETRY,
     "ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
     "LOCAL_POSITION_NED": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    # PX4's own velocity setpoint and velocity-PID output: its integral, at the state rate
+    # (the shim streams it at 10 Hz on an onboard link unless asked; the interval at 10 Hz is
+    # several times wider between samples than at 50 Hz)
+    "POSITION_TARGET_LOCAL_NED": mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
 }
+_PX4_MAIN_MODE_OFFBOARD = 6  # PX4 custom_mode: main mode in bits 16-23
 _UNFILTERED_SETPOINTS = {
     "SET_POSITION_TARGET_GLOBAL_INT",
     "SET_ATTITUDE_TARGET",
@@ -448,6 +455,8 @@ class Runtime:
                     self.state.on_odometry(msg, local)
                 elif kind == "ATTITUDE":
                     self.state.on_attitude(msg, local)
+                elif kind == "POSITION_TARGET_LOCAL_NED":
+                    self._on_position_target(msg, local)
                 else:
                     self.state.on_local_position(msg, local)
         elif (
@@ -457,6 +466,19 @@ class Runtime:
         ):
             return  # the answer to our own request: not for the planners
         self._forward(AUTOPILOT, msg, raw, local)
+
+    def _autopilot_offboard(self, local: float) -> bool:
+        """PX4 reports offboard in a HEARTBEAT within ``autopilot.link_timeout_s``."""
+        fresh = local - self._autopilot_heartbeat_s < self.cfg.autopilot.link_timeout_s
+        return fresh and (self._autopilot_mode >> 16) & 0xFF == _PX4_MAIN_MODE_OFFBOARD
+
+    def _on_position_target(self, msg, local: float) -> None:
+        """In offboard PX4 flies Backstop's velocity setpoints: no acceleration feed-forward
+        inside its acceleration setpoint; otherwise its flight task's may be there."""
+        if self._autopilot_offboard(local):
+            self.state.on_position_target(msg, local, feedforward_bound_mps2=0.0)
+        else:
+            self.state.on_position_target(msg, local)
 
     def _from_planner(self, name: str, msg, raw: bytes, local: float) -> None:
         kind = msg.get_type()
@@ -631,6 +653,8 @@ class Runtime:
             st = self.state.state
             vel = self.state.velocity_ned_mps
             pos = self.state.position_ned_m
+            integral = self.state.integral_estimate
+            integral_counters = dict(self.state.integral.counters)
         cmd_age = self.commands.age_s(vnow) if vnow is not None else math.inf
         snap = self._snapshot
         cloud_age = (
@@ -656,6 +680,7 @@ class Runtime:
             state_age_s=None if st is None or vnow is None else round(vnow - st.stamp_s, 4),
             cloud_age_s=None if cloud_age is None else round(cloud_age, 4),
             cloud_points=0 if snap is None else len(snap[1].index),
+            velocity_integral=_integral_status(integral),
             autopilot={
                 "connected": local - self._autopilot_heartbeat_s < ap_timeout_s,
                 "heartbeat_age_s": None
@@ -675,6 +700,7 @@ class Runtime:
                 "command": cmd_counters,
                 "mavlink": mav_stats,
                 "state": dict(self.state.counters),
+                "integral": integral_counters,
                 "daemon": {
                     **self.counters,
                     "interventions": self.status.interventions,
@@ -792,6 +818,21 @@ class Runtime:
         if self._decision_log is not None:
             with contextlib.suppress(Exception):
                 self._decision_log.close()
+
+
+def _integral_status(est) -> dict | None:
+    """The status document's ``velocity_integral`` (None before any state)."""
+    if est is None:
+        return None
+
+    def r(a):
+        return [round(float(x), 4) if math.isfinite(x) else None for x in a]
+
+    return {
+        "ned_mps2": r(est.center_ned_mps2) if est.known else None,
+        "half_width_mps2": r(est.half_width_mps2),
+        "age_s": round(est.age_s, 4) if math.isfinite(est.age_s) else None,
+    }
 
 
 def obstacle_message(points: np.ndarray, pose, stamp_s: float):

@@ -10,7 +10,10 @@ requires for judging ages.
 - :class:`PoseHistory`: a ring buffer of (stamp, position, attitude) for transforming a cloud
   with the pose at its capture stamp; linear interpolation of position, slerp of attitude.
 - :class:`StateIngest`: ODOMETRY (preferred) or LOCAL_POSITION_NED + ATTITUDE -> core state
-  via ``companion.core.frames`` (NED -> core: x north, y west, z up; body FRD -> FLU).
+  via ``companion.core.frames`` (NED -> core: x north, y west, z up; body FRD -> FLU), and
+  POSITION_TARGET_LOCAL_NED (PX4's own velocity and acceleration setpoints) -> the velocity
+  loop's integral (``companion.core.integral_observer``), which every VehicleState carries at
+  its stamp (core frame, with the half-width of its interval).
 """
 
 from __future__ import annotations
@@ -22,11 +25,24 @@ import numpy as np
 
 from companion.core import frames
 from companion.core.decision import VehicleState
+from companion.core.integral_observer import IntegralEstimate, IntegralObserver
 from companion.core.model import PredictionModel
 
 __all__ = ["PoseHistory", "StateIngest", "TimeAlignment"]
 
 _S = np.diag([1.0, -1.0, -1.0])  # NED <-> core axes (a rotation by pi about x)
+
+# POSITION_TARGET_TYPEMASK bits: ignore vx, vy, vz (bits 3-5), ax, ay, az (6-8); FORCE (9)
+# means the acceleration fields are a force, which PX4 never streams: not used then.
+_IGNORE_V_BITS = (0x008, 0x010, 0x020)
+_IGNORE_A_BITS = (0x040, 0x080, 0x100)
+_FORCE_BIT = 0x200
+_MAV_FRAME_LOCAL_NED = 1
+#: Outside offboard, PX4's flight tasks feed an acceleration forward inside a_sp (Hold's and
+#: Position mode's smoothed trajectories), bounded by MPC_ACC_HOR_MAX (5 m/s^2) horizontally
+#: and MPC_ACC_UP_MAX (4) / MPC_ACC_DOWN_MAX (3) vertically (PX4 v1.16 defaults). In offboard
+#: the trajectory is Backstop's own velocity setpoint, which carries none.
+FEEDFORWARD_BOUND_OUTSIDE_OFFBOARD_MPS2 = (5.0, 5.0, 4.0)
 
 
 class TimeAlignment:
@@ -239,8 +255,12 @@ class StateIngest:
     fallback (it carries no attitude in the same message: the newest ATTITUDE is used if it
     is within ``attitude_max_skew_s`` of the position stamp). Every accepted sample also goes
     into :attr:`poses` and :attr:`time`. A stamp more than ``reboot_jump_s`` older than the
-    newest pose means the autopilot rebooted: poses and time alignment start afresh
-    (``time_resets``). Counters in :attr:`counters`.
+    newest pose means the autopilot rebooted: poses, time alignment and the integral observer
+    start afresh (``time_resets``). The velocity of every accepted sample also feeds
+    :attr:`integral` (an :class:`IntegralObserver`), and POSITION_TARGET_LOCAL_NED its
+    reconstructions; :attr:`state` carries the integral at its own stamp, refreshed when a
+    reconstruction arrives after it. Counters in :attr:`counters` (the observer's in
+    ``integral.counters``).
     """
 
     def __init__(
@@ -251,8 +271,11 @@ class StateIngest:
         odometry_preference_s: float = 0.5,
         attitude_max_skew_s: float = 0.1,
         reboot_jump_s: float = 1.0,
+        integral: IntegralObserver | None = None,
     ) -> None:
         self.model = model
+        self.integral = integral if integral is not None else IntegralObserver()
+        self.integral_estimate: IntegralEstimate | None = None
         self.reboot_jump_s = float(reboot_jump_s)
         self.poses = PoseHistory(pose_capacity)
         self.time = TimeAlignment()
@@ -270,6 +293,8 @@ class StateIngest:
             "local_position": 0,
             "state_rejected": 0,
             "time_resets": 0,
+            "position_target": 0,
+            "position_target_rejected": 0,
         }
         self.last_seen_local_s: dict[str, float] = {}
 
@@ -327,18 +352,59 @@ class StateIngest:
         self._accept(stamp, local_s, pos, v, eul, w, att[1], pos_ned, vel_ned)
         return True
 
+    def on_position_target(
+        self, msg, local_s: float, *, feedforward_bound_mps2=FEEDFORWARD_BOUND_OUTSIDE_OFFBOARD_MPS2
+    ) -> bool:
+        """PX4's POSITION_TARGET_LOCAL_NED (its velocity setpoint and the velocity PID's output,
+        LOCAL_NED): one reconstruction of the velocity integral. ``feedforward_bound_mps2``
+        bounds the acceleration feed-forward inside it (0 in offboard, where the trajectory is
+        Backstop's velocity setpoint; the default is PX4's limits for its other modes)."""
+        self.last_seen_local_s["POSITION_TARGET_LOCAL_NED"] = local_s
+        try:
+            if int(msg.coordinate_frame) != _MAV_FRAME_LOCAL_NED:
+                raise ValueError("not LOCAL_NED")
+            mask = int(msg.type_mask)
+            stamp = int(msg.time_boot_ms) * 1e-3
+            vel = [float(msg.vx), float(msg.vy), float(msg.vz)]
+            acc = [float(msg.afx), float(msg.afy), float(msg.afz)]
+        except (ValueError, TypeError, AttributeError):
+            self.counters["position_target_rejected"] += 1
+            return False
+        vel = [math.nan if mask & bit else x for x, bit in zip(vel, _IGNORE_V_BITS, strict=True)]
+        acc = [
+            math.nan if mask & (bit | _FORCE_BIT) else x
+            for x, bit in zip(acc, _IGNORE_A_BITS, strict=True)
+        ]
+        if not self.integral.on_target(stamp, vel, acc, feedforward_bound_mps2):
+            self.counters["position_target_rejected"] += 1
+            return False
+        self.counters["position_target"] += 1
+        if self.state is not None:  # a reconstruction may have landed: refresh the state's
+            self.state = self._with_integral(self.state.stamp_s, self.state.x)
+        return True
+
+    def _with_integral(self, stamp: float, x: np.ndarray) -> VehicleState:
+        est = self.integral.estimate(stamp)
+        self.integral_estimate = est
+        if not est.known:
+            return VehicleState(stamp, x)
+        return VehicleState(stamp, x, est.center_core_mps2, est.bound_mps2)
+
     def _accept(self, stamp, local_s, pos, v, eul, w, q, pos_ned, vel_ned) -> None:
         if self.poses.newest_stamp_s - stamp > self.reboot_jump_s:
-            # The autopilot's clock went back: it rebooted. Old poses and offsets are void.
+            # The autopilot's clock went back: it rebooted. Old poses and offsets are void,
+            # and so is PX4's integral (it restarts at zero).
             self.poses.clear()
             self.time.reset()
+            self.integral.reset()
             self.counters["time_resets"] += 1
         try:
             x = self.model.state_from_kinematics(pos, v, eul, w)
         except ValueError:
             self.counters["state_rejected"] += 1
             return
-        self.state = VehicleState(stamp, x)
+        self.integral.on_velocity(stamp, vel_ned)
+        self.state = self._with_integral(stamp, x)
         self.yaw_ned_rad = -float(eul[2])
         self.position_ned_m = np.asarray(pos_ned, dtype=np.float64)
         self.velocity_ned_mps = np.asarray(vel_ned, dtype=np.float64)

@@ -42,6 +42,11 @@ JSON document on Zenoh ``backstop/status`` (≥ 10 Hz), ``StatusReporter.documen
 ``state_age_s``       age of the newest state estimate, s (null: none)
 ``cloud_age_s``       age of the newest accepted scan, s (null: none)
 ``cloud_points``      points in the indexed snapshot
+``velocity_integral`` PX4's velocity-loop integral at the newest state's stamp, from its
+                      POSITION_TARGET_LOCAL_NED (``companion.core.integral_observer``):
+                      ``ned_mps2`` (null: unknown), ``half_width_mps2`` per NED axis (the
+                      true integral lies within; null: unknown), ``age_s`` (since the newest
+                      reconstruction; null: none); null before any state
 ``autopilot``         {``connected`` (HEARTBEAT within ``autopilot.link_timeout_s``),
                       ``heartbeat_age_s``, ``custom_mode`` (PX4's, from its HEARTBEAT),
                       ``time_source`` ("stamps+timesync", "stamps", "timesync", "none"),
@@ -65,7 +70,15 @@ JSON document on Zenoh ``backstop/status`` (≥ 10 Hz), ``StatusReporter.documen
                       ``truncated``, ``bad_length``, ``bad_flags``, ``unsigned_rejected``,
                       ``bad_signature``, ``malformed``, ``parser_error``;
                       ``state``: ``odometry``, ``attitude``, ``local_position``,
-                      ``state_rejected``, ``time_resets``;
+                      ``state_rejected``, ``time_resets``, ``position_target``,
+                      ``position_target_rejected``;
+                      ``integral`` (the observer): ``velocities``, ``targets``,
+                      ``reconstructed``, ``rejected_non_finite``, ``rejected_absurd``,
+                      ``rejected_out_of_order``, ``unmatched`` (a target whose velocity
+                      sample never came), ``warming_up`` (before 0.3 s of velocity
+                      history), ``velocity_gaps`` (the velocity stream paused: derivative
+                      filter restarted), ``inconsistent`` (a reconstruction outside the
+                      previous interval: an assumption failed), ``resets``;
                       ``daemon``: ``steps``, ``setpoints_sent``, ``immediate_steps``,
                       ``deadline_missed``, ``send_errors``, ``handler_errors``,
                       ``clouds_superseded``, ``twists_dropped``, ``cloud_errors``,

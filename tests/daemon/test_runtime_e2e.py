@@ -108,7 +108,8 @@ def test_housekeeping_heartbeat_stream_requests_timesync_and_status_telemetry():
     to_ap = rt.links["autopilot"].messages()
     to_planner = rt.links["planner0"].messages()
     # THEN the autopilot gets Backstop's HEARTBEAT (type 18, autopilot 8, component 191),
-    # a SET_MESSAGE_INTERVAL per state message (none is streaming fast enough yet) and TIMESYNC
+    # a SET_MESSAGE_INTERVAL per state message (none is streaming fast enough yet; PX4's own
+    # POSITION_TARGET_LOCAL_NED is one: the velocity integral's stream) and TIMESYNC
     hb = [m for m in to_ap if m.get_type() == "HEARTBEAT"]
     assert [(m.type, m.autopilot, m.get_srcComponent()) for m in hb] == [(18, 8, 191)]
     intervals = {
@@ -120,6 +121,7 @@ def test_housekeeping_heartbeat_stream_requests_timesync_and_status_telemetry():
         mavlink.MAVLINK_MSG_ID_ODOMETRY,
         mavlink.MAVLINK_MSG_ID_ATTITUDE,
         mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
     }
     assert [m.tc1 for m in to_ap if m.get_type() == "TIMESYNC"] == [0]
     # AND the planners get λ, h, clearance and the 72-bin OBSTACLE_DISTANCE for QGC
@@ -328,6 +330,42 @@ def test_state_messages_from_another_id_on_the_autopilot_link_are_not_the_vehicl
     rt._handle("autopilot", Peer(1, 1)(odometry(1.0, north_m=2.0)), 1.0)
     assert rt.state.counters["odometry"] == 1
     assert rt.state.position_ned_m[0] == pytest.approx(2.0)
+
+
+def _position_target(t_s: float, a_sp_ned) -> object:
+    return mavlink.MAVLink_position_target_local_ned_message(
+        int(round(t_s * 1000)), 1, 0x0C07, 0, 0, 0, 0, 0, 0, *a_sp_ned, 0, 0
+    )
+
+
+@pytest.mark.parametrize("offboard", [True, False])
+def test_px4s_position_target_gives_the_state_its_integral(offboard):
+    # GIVEN PX4 (1, 1) hovering (ODOMETRY at 50 Hz for 1 s), in offboard or in Hold
+    rt = fake_runtime()
+    ap = Peer(1, 1)
+    mode = 6 << 16 if offboard else (4 << 16) | (3 << 24)  # PX4 main mode OFFBOARD / AUTO_LOITER
+    rt._handle("autopilot", ap(mavlink.MAVLink_heartbeat_message(2, 12, 0x81, mode, 4, 3)), 0.0)
+    for k in range(51):
+        rt._handle("autopilot", ap(odometry(0.02 * k)), 0.02 * k)
+    # WHEN its POSITION_TARGET_LOCAL_NED arrives: at rest the integral is its a_sp
+    rt._handle("autopilot", ap(_position_target(1.0, (0.8, -0.3, 0.5))), 1.0)
+    # THEN it is forwarded, and the state carries the integral in the core frame (z up)
+    assert "POSITION_TARGET_LOCAL_NED" in [m.get_type() for m in rt.links["planner0"].messages()]
+    state = rt.state.state
+    np.testing.assert_allclose(state.velocity_integral_mps2, [0.8, 0.3, -0.5], atol=1e-6)
+    # AND in offboard PX4 flies Backstop's velocity setpoints (no feed-forward inside a_sp);
+    # in Hold its flight task's feed-forward may be there (up to 5 m/s^2)
+    base = rt.state.integral.last_reconstruction.half_width_mps2
+    if offboard:
+        assert state.integral_bound_mps2 < 0.1
+    else:
+        assert np.all(base >= [5.0, 5.0, 4.0])
+        assert state.integral_bound_mps2 >= 4.0
+    # AND the status document reports it, with the observer's counters
+    doc = rt.status_document(1.0)
+    assert doc["velocity_integral"]["ned_mps2"] == pytest.approx([0.8, -0.3, 0.5], abs=1e-4)
+    assert doc["counters"]["integral"]["reconstructed"] == 1
+    assert doc["counters"]["state"]["position_target"] == 1
 
 
 def _scan_ahead_after_pitch_up(rt, late_pose: bool):

@@ -161,3 +161,88 @@ def test_autopilot_reboot_restarts_pose_history_and_time_alignment():
     assert len(ing.poses) == 1
     assert ing.poses.pose_at(0.5) is not None
     assert ing.time.vehicle_now(51.0) == pytest.approx(0.5)
+
+
+# ------------------------------------------------------------------ PX4's velocity integral
+
+
+def _position_target(t_s, v_sp, a_sp, mask=0x0C07, frame=mavlink.MAV_FRAME_LOCAL_NED):
+    """POSITION_TARGET_LOCAL_NED as PX4 streams it (position ignored, yaw rate not sent)."""
+    return mavlink.MAVLink_position_target_local_ned_message(
+        int(round(t_s * 1000)), frame, mask, 0.0, 0.0, 0.0, *v_sp, *a_sp, 0.0, 0.0
+    )
+
+
+def _flying_north(ing: StateIngest, until_s: float, v_n: float = 1.0) -> None:
+    """ODOMETRY at 50 Hz, level, facing north at ``v_n`` m/s (body FRD = NED)."""
+    k = 0
+    while k * 0.02 <= until_s + 1e-9:
+        assert ing.on_odometry(
+            _odometry(k * 0.02, (k * 0.02 * v_n, 0.0, -5.0), 0.0, (v_n, 0, 0)), 0
+        )
+        k += 1
+
+
+def test_every_state_carries_the_integral_in_the_core_frame():
+    # GIVEN a steady 1 m/s north (so y = 0 and e = 0: the integral is PX4's a_sp itself)
+    ing = _ingest()
+    _flying_north(ing, 1.0)
+    # THEN before any POSITION_TARGET_LOCAL_NED the integral is unknown
+    assert ing.state.velocity_integral_mps2 is None
+    assert ing.state.integral_bound_mps2 == math.inf
+    # WHEN PX4 reports its setpoints at the state's stamp, in offboard (no feed-forward)
+    msg = _position_target(1.0, (1.0, 0.0, 0.0), (0.8, -0.3, 0.5))
+    assert ing.on_position_target(msg, 1.0, feedforward_bound_mps2=0.0)
+    # THEN the current state carries it at once, NED (0.8, -0.3, 0.5) -> core (0.8, 0.3, -0.5)
+    np.testing.assert_allclose(ing.state.velocity_integral_mps2, [0.8, 0.3, -0.5], atol=1e-6)
+    assert 0.0 < ing.state.integral_bound_mps2 < 0.1
+    assert ing.counters["position_target"] == 1
+    assert ing.integral.counters["reconstructed"] == 1
+    # AND the next state holds it, its interval grown by 20 ms of K_i e_max
+    _flying_north(ing, 1.02)
+    assert ing.state.stamp_s == pytest.approx(1.02)
+    np.testing.assert_allclose(ing.state.velocity_integral_mps2, [0.8, 0.3, -0.5], atol=1e-6)
+    assert 0.1 < ing.state.integral_bound_mps2 < 0.3
+
+
+def test_outside_offboard_the_feedforward_bound_widens_the_interval():
+    ing = _ingest()
+    _flying_north(ing, 1.0)
+    # WHEN the target comes with the default bound (PX4's flight tasks feed forward <= 5 m/s^2)
+    assert ing.on_position_target(_position_target(1.0, (1.0, 0, 0), (0.8, -0.3, 0.5)), 1.0)
+    # THEN the interval is at least that wide
+    assert ing.state.integral_bound_mps2 >= 5.0
+
+
+def test_ignored_fields_leave_their_axes_unknown_and_other_frames_are_rejected():
+    ing = _ingest()
+    _flying_north(ing, 1.0)
+    # GIVEN vz and az marked ignored (PX4 does not control the vertical velocity)
+    msg = _position_target(1.0, (1.0, 0.0, 0.0), (0.8, -0.3, 0.5), mask=0x0C07 | 0x20 | 0x100)
+    assert ing.on_position_target(msg, 1.0, feedforward_bound_mps2=0.0)
+    est = ing.integral_estimate
+    # THEN x and y are known, z is not, so the state carries no integral (its bound is inf)
+    assert np.all(np.isfinite(est.half_width_mps2[:2]))
+    assert math.isinf(est.half_width_mps2[2])
+    assert ing.state.velocity_integral_mps2 is None
+    # AND a target in another frame, or stamped ahead of everything, is rejected and counted
+    body = _position_target(1.02, (1, 0, 0), (0, 0, 0), frame=mavlink.MAV_FRAME_BODY_NED)
+    assert not ing.on_position_target(body, 1.0)
+    assert not ing.on_position_target(_position_target(99.0, (1, 0, 0), (0, 0, 0)), 1.0)
+    assert ing.counters["position_target_rejected"] == 2
+    assert ing.integral.counters["rejected_absurd"] == 1
+
+
+def test_autopilot_reboot_restarts_the_integral_observer():
+    ing = _ingest()
+    _flying_north(ing, 3.0)
+    ing.on_position_target(
+        _position_target(3.0, (1, 0, 0), (0.8, 0, 0)), 3.0, feedforward_bound_mps2=0
+    )
+    assert ing.state.velocity_integral_mps2 is not None
+    # WHEN the autopilot's clock restarts near 0 (it rebooted: PX4's integral restarts too)
+    assert ing.on_odometry(_odometry(0.1, (0.0, 0.0, 0.0)), 10.0)
+    # THEN the integral is unknown again
+    assert ing.counters["time_resets"] == 1
+    assert ing.integral.counters["resets"] == 1
+    assert ing.state.velocity_integral_mps2 is None

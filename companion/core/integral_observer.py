@@ -1,0 +1,696 @@
+"""PX4's velocity-loop integral, reconstructed from its own telemetry (pure: time comes in).
+
+PX4 v1.16's multicopter velocity loop (``PositionControl::_velocityControl``) computes, in
+acceleration units, per NED axis,
+
+    a_sp = P (v_sp - v) + I - D y  (+ a_ff)
+
+with the gains MPC_{XY,Z}_VEL_{P,I,D}_ACC, ``v`` its velocity estimate, ``y`` the estimate's
+per-tick finite difference through its first-order low-pass at MPC_VELD_LP
+(``y <- y + alpha (dv/dt - y)``, ``alpha = dt / (dt + 1 / (2 pi MPC_VELD_LP))``, once per loop
+tick ``dt``), and ``a_ff`` the trajectory's acceleration feed-forward (zero for the velocity
+and position setpoints Backstop sends in offboard). POSITION_TARGET_LOCAL_NED streams ``v_sp``
+(vx..vz) and ``a_sp`` (afx..afz, the feed-forward included). ``I`` is the only unknown:
+
+    I = a_sp - P (v_sp - v(t*)) + D y(t*)                                            (1)
+
+at the instant ``t*`` the loop ran. :class:`IntegralObserver` evaluates (1) from the velocity
+estimates the state ingest receives (stamped on the vehicle time base, NED):
+
+- ``v(t*)``: PX4 runs the loop once per estimate sample and stamps the setpoint with that
+  sample's time, truncated to the millisecond, so a velocity sample inside the window
+  ``[stamp - stamp_skew_s, stamp + stamp_resolution_s]`` (narrower than a loop tick: at most
+  one sample fits) *is* the loop's; otherwise the linear interpolation at the window's middle.
+- ``y(t*)``: PX4's filter run on the piecewise-linear velocity through the samples, at PX4's
+  loop rate: on an interval of slope ``s`` the discrete filter gives exactly
+  ``y(t) = s + (y0 - s) beta^((t - t0) / dt)``, ``beta = 1 - alpha``.
+
+**The interval of a reconstruction** (its half-width per axis, the *base*): what (1) cannot
+know, as ``coverage`` standard deviations of the random parts plus the deterministic ones:
+
+- the estimate between samples. PX4's loop sees every estimate tick, the stream one in five
+  or so. The estimate's deviation from a straight line between samples is modelled as a
+  random walk of intensity ``q`` (m^2/s^3): EKF2's velocity integrates white IMU noise (and
+  the shim's Gauss-Markov error has white increments), so the unseen path is a Brownian
+  bridge between the samples. The interpolated velocity then has variance ``q L f (1 - f)``
+  (interval ``L``, fraction ``f``; 0 on a sample), and the filter state, a weighted sum of
+  the per-tick increments with weights ``k beta^age`` (``k = alpha / dt``), variance ``G q``
+  with ``G = k^2 dt sum over intervals (S2 - S1^2 / m)``, ``S1`` and ``S2`` the sums of the
+  weights and of their squares in the interval, ``m`` its ticks. ``q`` is measured from the
+  stream itself: a second difference of three samples, ``(v2 - v1) - (h2 / h1)(v1 - v0)``,
+  has variance ``q h2 (1 + h2 / h1)``. The larger of a 2 s average and the recent
+  (0.5 s) peak of a short average is used: the bound widens at once when a manoeuvre starts
+  (the smooth part's curvature also raises ``q``, which is conservative);
+- timing, when no sample lies in the window: the slope times half the window, in ``v`` and,
+  through the filter's time constant, in ``y``;
+- the filter's initial state: PX4's has run since arming, ours since our first sample:
+  ``D y_max beta^(history / dt)``, and no reconstruction before ``warmup_s`` of history;
+- one loop tick of integration (``a_sp`` uses the integral before the tick's update), plus
+  the half-window when the instant is not known to the sample;
+- a feed-forward bound given by the caller (0 in offboard; PX4's acceleration limits in
+  Hold or Position mode, whose smoothed trajectories feed forward an acceleration).
+
+**With age.** The integral moves at ``dI/dt = K_i e``, ``e`` the integrator's input:
+``v_sp - v``, zeroed by the vertical anti-windup, and modified by the horizontal tracking
+anti-windup to ``e - (2 / P)(a_sp - a_produced)``, which stays below
+``max(|v_sp - v|, 2 a_max / P)`` (``a_produced`` along ``a_sp``: PX4's tilt limit keeps the
+direction); vertically PX4 also folds each hover-thrust update into
+the integral (``updateHoverThrust``), an extra ``z_integral_drift_mps3``. PX4 limits
+``|v_sp|`` (MPC_XY_VEL_MAX; MPC_Z_VEL_MAX_UP / _DN) and ``v`` is known from the stream, so per
+axis ``|e| <= e_max(t) = max(v_lim + |v(t)|, 2 a_max / P)`` (vertically with the signed
+limits). The center is held from the newest reconstruction (what is known) and the half-width
+grows by ``K_i * integral of e_max dt`` over the age: between samples (at 50 Hz ~0.1 m/s^2
+horizontally, at 10 Hz ~0.5) and without end when the stream stops, until the prior: PX4
+clamps the vertical integral to +-g; horizontally it carries drag and wind, which the tilt
+limit can hold, ``|I_xy| <= a_max = g tan(MPC_TILTMAX_AIR)`` (an assumption: PX4 does not
+clamp it; the tracking anti-windup keeps it there unless a velocity error beyond ~2 a_max / P
+is sustained in saturation). A new reconstruction is intersected with the previous interval
+grown to its stamp (both contain the truth; disjoint means an assumption failed: counted
+``inconsistent``, the new one kept), and the result with the prior; the reported center is
+the middle of that intersection (the tightest symmetric box; the raw evaluation of (1) is
+:attr:`IntegralObserver.last_reconstruction`).
+
+Before any reconstruction, and on an axis never velocity-controlled, the integral is unknown:
+center 0, half-width inf.
+
+**Why this way.** (1) is memoryless: every sample gives the integral afresh, so its errors do
+not accumulate, and what PX4 does to the integral that no loop model knows (the reset on
+arming, the hover-thrust updates, the anti-windup) is picked up at the next sample. What (1)
+cannot see is the estimate between samples; a hard bound on it would need a bound on the
+estimate's per-tick increments, and one built on a 25 m/s^2 rate is about +-0.7 m/s^2
+horizontally (wider than the drag at 1 m/s), so that part is a coverage bound on a measured
+intensity - the shim's errors stay below 0.61 of it (tests/core/test_integral_observer.py).
+Between samples nothing about the setpoint is known, so the growth is a hard bound from PX4's
+own limits, with the center held rather than predicted.
+
+Bad input never raises: non-finite or absurd values and stamps that do not increase are
+rejected; a target whose velocity never comes is dropped; each is counted in
+:attr:`IntegralObserver.counters`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from companion.core.frames import ned_to_core_vector
+
+__all__ = [
+    "GRAVITY_MPS2",
+    "IntegralEstimate",
+    "IntegralObserver",
+    "ObserverConfig",
+    "Reconstruction",
+    "VelocityPidGains",
+]
+
+GRAVITY_MPS2 = 9.80665
+_ABSURD_VELOCITY_MPS = 100.0
+_ABSURD_ACCELERATION_MPS2 = 100.0
+_Y_MAX_MPS2 = 50.0  # bound on PX4's filtered derivative when we start (filter transient)
+_Q_FLOOR = 1e-7  # m^2/s^3: even a smooth stream is rounded to float32
+_BASE_FLOOR_MPS2 = 1e-3
+_ROUND_OUT_MPS2 = 1e-9
+_STAMP_EPS_S = 1e-6  # ODOMETRY's time_usec truncates the same instant to the microsecond
+_WEIGHT_HORIZON = 6.0  # filter time constants summed over in the variance factor (e^-12)
+_PEAK_BUCKETS = 5  # the recent peak of the roughness, kept in this many buckets
+
+
+def _check(obj: object, name: str, lo: float, hi: float) -> None:
+    value = getattr(obj, name)
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        f = math.nan
+    if not (math.isfinite(f) and lo <= f <= hi):
+        raise ValueError(f"{type(obj).__name__}.{name} = {value!r}: accepted range [{lo}, {hi}]")
+    object.__setattr__(obj, name, f)
+
+
+_GAIN_RANGES = {
+    "xy_p": (1.2, 5.0),
+    "xy_i": (0.0, 60.0),
+    "xy_d": (0.0, 2.0),
+    "z_p": (2.0, 15.0),
+    "z_i": (0.2, 3.0),
+    "z_d": (0.0, 2.0),
+    "veld_lp_hz": (0.0, 10.0),
+}
+
+
+@dataclass(frozen=True)
+class VelocityPidGains:
+    """PX4 v1.16's velocity PID (acceleration units) and its derivative low-pass.
+
+    Defaults and accepted ranges are PX4's parameter reference (the D gains also accept 0).
+    """
+
+    xy_p: float = 1.8  # MPC_XY_VEL_P_ACC, 1/s
+    xy_i: float = 0.4  # MPC_XY_VEL_I_ACC, 1/s^2
+    xy_d: float = 0.2  # MPC_XY_VEL_D_ACC
+    z_p: float = 4.0  # MPC_Z_VEL_P_ACC, 1/s
+    z_i: float = 2.0  # MPC_Z_VEL_I_ACC, 1/s^2
+    z_d: float = 0.0  # MPC_Z_VEL_D_ACC
+    veld_lp_hz: float = 5.0  # MPC_VELD_LP, Hz (0: no filtering)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _check(self, f.name, *_GAIN_RANGES[f.name])
+
+    @property
+    def p(self) -> np.ndarray:
+        return np.array([self.xy_p, self.xy_p, self.z_p])
+
+    @property
+    def i(self) -> np.ndarray:
+        return np.array([self.xy_i, self.xy_i, self.z_i])
+
+    @property
+    def d(self) -> np.ndarray:
+        return np.array([self.xy_d, self.xy_d, self.z_d])
+
+
+_CONFIG_RANGES = {
+    "loop_rate_hz": (20.0, 2000.0),
+    "xy_vel_max_mps": (0.0, 50.0),
+    "z_vel_max_up_mps": (0.0, 20.0),
+    "z_vel_max_dn_mps": (0.0, 20.0),
+    "tilt_max_deg": (1.0, 89.0),
+    "z_integral_drift_mps3": (0.0, 100.0),
+    "stamp_resolution_s": (0.0, 0.1),
+    "stamp_skew_s": (0.0, 0.1),
+    "coverage": (0.0, 20.0),
+    "roughness_tau_s": (0.01, 100.0),
+    "roughness_peak_s": (0.0, 100.0),
+    "warmup_s": (0.0, 10.0),
+    "max_velocity_gap_s": (0.001, 10.0),
+    "history_s": (0.1, 600.0),
+    "max_pending": (1, 1024),
+    "max_lead_s": (0.0, 60.0),
+    "restart_jump_s": (0.01, 3600.0),
+}
+
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    """PX4's loop rate and limits the interval rests on, and the observer's own settings."""
+
+    loop_rate_hz: float = 250.0  # mc_pos_control's rate, one tick per estimate (SIH: 250)
+    xy_vel_max_mps: float = 12.0  # MPC_XY_VEL_MAX: bound on |v_sp| horizontally
+    z_vel_max_up_mps: float = 3.0  # MPC_Z_VEL_MAX_UP
+    z_vel_max_dn_mps: float = 1.5  # MPC_Z_VEL_MAX_DN
+    tilt_max_deg: float = 45.0  # MPC_TILTMAX_AIR: horizontal prior g tan(tilt)
+    # hover-thrust updates folded into the vertical integral (measured on SIH <= 0.42 / s)
+    z_integral_drift_mps3: float = 1.0
+    stamp_resolution_s: float = 0.001  # time_boot_ms truncates to the millisecond
+    stamp_skew_s: float = 0.002  # a setpoint's stamp may trail its estimate sample this much
+    coverage: float = 4.5  # standard deviations of the random parts in the half-width
+    roughness_tau_s: float = 2.0  # long average of the velocity roughness q
+    roughness_peak_s: float = 0.5  # window of the short average's peak
+    warmup_s: float = 0.3  # velocity history needed before the first reconstruction
+    max_velocity_gap_s: float = 0.15  # a longer gap restarts the derivative filter
+    history_s: float = 5.0  # velocity history kept, at the loop rate (growth with age)
+    max_pending: int = 16  # targets waiting for their velocity sample
+    max_lead_s: float = 0.5  # a target stamped further ahead of the newest velocity: absurd
+    restart_jump_s: float = 1.0  # a velocity this much older than the newest: a new time base
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _check(self, f.name, *_CONFIG_RANGES[f.name])
+        object.__setattr__(self, "max_pending", int(self.max_pending))
+        window = self.stamp_skew_s + self.stamp_resolution_s
+        if window >= 1.0 / self.loop_rate_hz:
+            raise ValueError(
+                f"ObserverConfig.stamp_skew_s + stamp_resolution_s = {window!r} s: accepted "
+                f"range [0, {1.0 / self.loop_rate_hz!r}) (less than a loop tick, "
+                "1 / loop_rate_hz, so that one estimate sample at most lies in the window)"
+            )
+
+    @property
+    def prior_mps2(self) -> np.ndarray:
+        """Per-axis bound on |I| (NED): g tan(tilt_max) horizontally, g vertically."""
+        xy = GRAVITY_MPS2 * math.tan(math.radians(self.tilt_max_deg))
+        return np.array([xy, xy, GRAVITY_MPS2])
+
+
+@dataclass(frozen=True)
+class IntegralEstimate:
+    """The integral at ``stamp_s``: per NED axis the true value lies in center +- half_width.
+
+    ``age_s``: time from the newest reconstruction (inf: none yet). An unknown axis has
+    center 0 and half-width inf.
+    """
+
+    stamp_s: float
+    center_ned_mps2: np.ndarray
+    half_width_mps2: np.ndarray
+    age_s: float
+
+    @property
+    def known(self) -> bool:
+        return bool(np.all(np.isfinite(self.half_width_mps2)))
+
+    @property
+    def center_core_mps2(self) -> np.ndarray:
+        """The center in the core frame (z-up: x north, y west)."""
+        return ned_to_core_vector(self.center_ned_mps2)
+
+    @property
+    def bound_mps2(self) -> float:
+        """One half-width for all axes (the largest), as ``VehicleState`` carries it."""
+        return float(np.max(self.half_width_mps2))
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """One evaluation of (1) on its own: the integral at ``stamp_s`` (NED; NaN on an axis not
+    velocity-controlled) and its base half-width, before any intersection."""
+
+    stamp_s: float
+    integral_ned_mps2: np.ndarray
+    half_width_mps2: np.ndarray
+
+
+class _VelocityHistory:
+    """Velocity samples (stamp, v NED), PX4's filtered derivative at each, the roughness in
+    force and the cumulative growth of the half-width, in arrays compacted when full."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = max(int(capacity), 16)
+        self.t = np.zeros(self.capacity)
+        self.v = np.zeros((self.capacity, 3))
+        self.y = np.zeros((self.capacity, 3))
+        self.q = np.zeros((self.capacity, 3))
+        self.c = np.zeros((self.capacity, 3))  # integral of K_i e_max (+ drift), m/s^2
+        self.n = 0
+        self.segment_start = 0  # first index of the current gap-free segment
+
+    def clear(self) -> None:
+        self.n = 0
+        self.segment_start = 0
+
+    @property
+    def newest_s(self) -> float:
+        return float(self.t[self.n - 1]) if self.n else -math.inf
+
+    def append(self, t, v, y, q, c) -> None:
+        if self.n == self.capacity:
+            keep = self.capacity // 2
+            drop = self.n - keep
+            for a in (self.t, self.v, self.y, self.q, self.c):
+                a[:keep] = a[drop : self.n]
+            self.n = keep
+            self.segment_start = max(0, self.segment_start - drop)
+        k = self.n
+        self.t[k], self.v[k], self.y[k], self.q[k], self.c[k] = t, v, y, q, c
+        self.n += 1
+
+
+class IntegralObserver:
+    """Reconstructs PX4's velocity integral with an interval (see the module docstring).
+
+    Feed :meth:`on_velocity` every velocity estimate and :meth:`on_target` every
+    POSITION_TARGET_LOCAL_NED (vehicle time base, NED); :meth:`estimate` gives the integral
+    at a state's stamp. Counters in :attr:`counters`.
+    """
+
+    COUNTERS = (
+        "velocities",
+        "targets",
+        "reconstructed",
+        "rejected_non_finite",
+        "rejected_absurd",
+        "rejected_out_of_order",
+        "unmatched",
+        "warming_up",
+        "velocity_gaps",
+        "inconsistent",
+        "resets",
+    )
+
+    def __init__(
+        self, gains: VelocityPidGains | None = None, config: ObserverConfig | None = None
+    ) -> None:
+        self.gains = gains if gains is not None else VelocityPidGains()
+        self.config = config if config is not None else ObserverConfig()
+        g, c = self.gains, self.config
+        self._p, self._i, self._d = g.p, g.i, g.d
+        self._dt = 1.0 / c.loop_rate_hz
+        rc = 1.0 / (2.0 * math.pi * g.veld_lp_hz) if g.veld_lp_hz > 0.0 else 0.0
+        self._alpha = self._dt / (rc + self._dt)
+        self._beta = 1.0 - self._alpha
+        # the discrete filter's time constant (0: memoryless, MPC_VELD_LP = 0)
+        self._tau = -self._dt / math.log(self._beta) if self._beta > 0.0 else 0.0
+        self._prior = c.prior_mps2
+        self._lim = np.array(
+            [c.xy_vel_max_mps, c.xy_vel_max_mps, max(c.z_vel_max_up_mps, c.z_vel_max_dn_mps)]
+        )
+        # the horizontal tracking anti-windup's input stays below 2 a_max / P
+        self._e_floor = np.array([2.0 * self._prior[0] / self._p[0]] * 2 + [0.0])
+        self._drift = np.array([0.0, 0.0, c.z_integral_drift_mps3])
+        self._hist = _VelocityHistory(int(math.ceil(c.history_s * c.loop_rate_hz)))
+        self._pending: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque()
+        self.counters: dict[str, int] = dict.fromkeys(self.COUNTERS, 0)
+        self._clear()
+
+    def _clear(self) -> None:
+        self.last_reconstruction: Reconstruction | None = None
+        self._hist.clear()
+        self._pending.clear()
+        self._q_long = np.full(3, _Q_FLOOR)
+        self._q_short = np.full(3, _Q_FLOOR)
+        self._q_peaks: deque[tuple[float, np.ndarray]] = deque()
+        self._last_target_s = -math.inf
+        self._rec_t = math.nan
+        self._rec_c = np.zeros(3)
+        self._rec_b = np.full(3, math.inf)
+
+    # ------------------------------------------------------------------ input
+    def reset(self) -> None:
+        """Forget everything (the autopilot rebooted: its time base and integral restarted)."""
+        self._clear()
+        self.counters["resets"] += 1
+
+    def on_velocity(self, stamp_s: float, velocity_ned_mps) -> bool:
+        """A velocity estimate (NED, m/s) at ``stamp_s``; False (counted) if rejected."""
+        try:
+            t = float(stamp_s)
+            v = np.array(velocity_ned_mps, dtype=np.float64).reshape(3)
+        except (TypeError, ValueError):
+            self.counters["rejected_non_finite"] += 1
+            return False
+        if not (math.isfinite(t) and np.all(np.isfinite(v))):
+            self.counters["rejected_non_finite"] += 1
+            return False
+        if np.any(np.abs(v) > _ABSURD_VELOCITY_MPS):
+            self.counters["rejected_absurd"] += 1
+            return False
+        newest = self._hist.newest_s
+        if t <= newest:
+            if newest - t <= self.config.restart_jump_s:
+                self.counters["rejected_out_of_order"] += 1
+                return False
+            self.reset()  # the time base went back by more than a jitter: a new one
+        self.counters["velocities"] += 1
+        self._add_velocity(t, v)
+        self._process_pending()
+        return True
+
+    def on_target(
+        self,
+        stamp_s: float,
+        velocity_sp_ned_mps,
+        acceleration_sp_ned_mps2,
+        feedforward_bound_mps2=0.0,
+    ) -> bool:
+        """PX4's POSITION_TARGET_LOCAL_NED at ``stamp_s``: velocity and acceleration setpoints
+        (NED; NaN on an axis it does not control). ``feedforward_bound_mps2`` (scalar or per
+        axis) bounds the acceleration feed-forward inside ``a_sp``. False (counted) if
+        rejected; reconstructed as soon as its velocity sample is known."""
+        try:
+            t = float(stamp_s)
+            vsp = np.array(velocity_sp_ned_mps, dtype=np.float64).reshape(3)
+            asp = np.array(acceleration_sp_ned_mps2, dtype=np.float64).reshape(3)
+            ffb = np.broadcast_to(np.asarray(feedforward_bound_mps2, dtype=np.float64), 3).copy()
+        except (TypeError, ValueError):
+            self.counters["rejected_non_finite"] += 1
+            return False
+        if not math.isfinite(t) or np.isinf(vsp).any() or np.isinf(asp).any():
+            self.counters["rejected_non_finite"] += 1
+            return False
+        if not np.all(np.isfinite(ffb)):
+            self.counters["rejected_non_finite"] += 1
+            return False
+        newest = self._hist.newest_s
+        if (
+            t < 0.0
+            or np.any(ffb < 0.0)
+            or np.any(np.abs(vsp[np.isfinite(vsp)]) > _ABSURD_VELOCITY_MPS)
+            or np.any(np.abs(asp[np.isfinite(asp)]) > _ABSURD_ACCELERATION_MPS2)
+            or (math.isfinite(newest) and t > newest + self.config.max_lead_s)
+        ):
+            self.counters["rejected_absurd"] += 1
+            return False
+        if t <= self._last_target_s:
+            self.counters["rejected_out_of_order"] += 1
+            return False
+        self._last_target_s = t
+        self.counters["targets"] += 1
+        self._pending.append((t, vsp, asp, ffb))
+        while len(self._pending) > self.config.max_pending:
+            self._pending.popleft()
+            self.counters["unmatched"] += 1
+        self._process_pending()
+        return True
+
+    # ------------------------------------------------------------------ output
+    def estimate(self, stamp_s: float) -> IntegralEstimate:
+        """The integral and its per-axis half-width at ``stamp_s`` (vehicle time)."""
+        t = float(stamp_s)
+        if not (math.isfinite(t) and math.isfinite(self._rec_t)):
+            return IntegralEstimate(t, np.zeros(3), np.full(3, math.inf), math.inf)
+        grow = self._growth(self._rec_t, t)
+        lo, hi = self._clip(self._rec_c - self._rec_b - grow, self._rec_c + self._rec_b + grow)
+        known = np.isfinite(self._rec_b)
+        center = np.where(known, 0.5 * (lo + hi), 0.0)
+        # rounded outward: an integral on the prior's edge (PX4's vertical clamp) stays inside
+        half = np.where(known, 0.5 * (hi - lo) + _ROUND_OUT_MPS2, math.inf)
+        return IntegralEstimate(t, center, half, abs(t - self._rec_t))
+
+    @property
+    def newest_velocity_s(self) -> float:
+        return self._hist.newest_s
+
+    @property
+    def reconstruction_s(self) -> float:
+        """Stamp of the newest reconstruction (NaN: none yet)."""
+        return self._rec_t
+
+    # ------------------------------------------------------------------ the velocity side
+    def _rate(self, v: np.ndarray) -> np.ndarray:
+        """Bound on |dI/dt| per NED axis at velocity ``v``: K_i e_max (+ vertical drift)."""
+        c = self.config
+        e = np.array(
+            [
+                c.xy_vel_max_mps + abs(v[0]),
+                c.xy_vel_max_mps + abs(v[1]),
+                max(c.z_vel_max_up_mps + v[2], c.z_vel_max_dn_mps - v[2], 0.0),
+            ]
+        )
+        return self._i * np.maximum(e, self._e_floor) + self._drift
+
+    def _rate_any(self, v: np.ndarray, extra_s: float) -> np.ndarray:
+        """The rate bound for any velocity within ``extra_s`` of ``v`` (the speed changes by
+        at most the prior's acceleration): outside the history."""
+        speed = np.abs(v) + self._prior * extra_s
+        return self._i * np.maximum(self._lim + speed, self._e_floor) + self._drift
+
+    def _add_velocity(self, t: float, v: np.ndarray) -> None:
+        h = self._hist
+        if not h.n:
+            h.append(t, v, np.zeros(3), self._q_now(), np.zeros(3))
+            h.segment_start = 0
+            return
+        k = h.n - 1
+        step = t - h.t[k]
+        cum = h.c[k] + np.maximum(self._rate(h.v[k]), self._rate(v)) * step
+        if step > self.config.max_velocity_gap_s:
+            # Too long to interpolate across: the derivative filter starts again; the growth
+            # integral goes on, with the larger of the two rates over the gap.
+            self.counters["velocity_gaps"] += 1
+            h.append(t, v, np.zeros(3), self._q_now(), cum)
+            h.segment_start = h.n - 1
+            return
+        s = (v - h.v[k]) / step
+        y = s + (h.y[k] - s) * self._decay(step)
+        if k - 1 >= h.segment_start:
+            h1 = h.t[k] - h.t[k - 1]
+            z = (v - h.v[k]) - (step / h1) * (h.v[k] - h.v[k - 1])
+            self._update_roughness(t, step, z * z / (step * (1.0 + step / h1)))
+        h.append(t, v, y, self._q_now(), cum)
+
+    def _update_roughness(self, t: float, dt: float, q_sample: np.ndarray) -> None:
+        c = self.config
+        self._q_long += (1.0 - math.exp(-dt / c.roughness_tau_s)) * (q_sample - self._q_long)
+        a_short = 1.0 - math.exp(-dt / max(4.0 * dt, 0.05))  # a few samples
+        self._q_short += a_short * (q_sample - self._q_short)
+        # the short average's peak over the last roughness_peak_s, in a few buckets
+        width = c.roughness_peak_s / _PEAK_BUCKETS
+        if self._q_peaks and t < self._q_peaks[-1][0] + width:
+            np.maximum(self._q_peaks[-1][1], self._q_short, out=self._q_peaks[-1][1])
+        else:
+            self._q_peaks.append((t, self._q_short.copy()))
+        while self._q_peaks and self._q_peaks[0][0] < t - c.roughness_peak_s - width:
+            self._q_peaks.popleft()
+
+    def _q_now(self) -> np.ndarray:
+        q = np.maximum(self._q_long, _Q_FLOOR)
+        for _, peak in self._q_peaks:
+            np.maximum(q, peak, out=q)
+        return q
+
+    def _decay(self, duration_s: float) -> float:
+        """beta^(duration / dt): PX4's discrete filter's memory after ``duration_s``."""
+        if self._beta <= 0.0:
+            return 0.0
+        return math.exp(-duration_s / self._tau)
+
+    # ------------------------------------------------------------------ reconstruction
+    def _process_pending(self) -> None:
+        h = self._hist
+        c = self.config
+        while self._pending:
+            t, vsp, asp, ffb = self._pending[0]
+            lo_w = t - c.stamp_skew_s - _STAMP_EPS_S
+            hi_w = t + c.stamp_resolution_s + _STAMP_EPS_S
+            sample = self._sample_in_window(lo_w, hi_w)
+            if sample is None and h.newest_s < hi_w:
+                return  # its velocity has not arrived yet
+            self._pending.popleft()
+            self._reconstruct(vsp, asp, ffb, sample, 0.5 * (lo_w + hi_w))
+
+    def _sample_in_window(self, lo_w: float, hi_w: float) -> int | None:
+        h = self._hist
+        if not h.n:
+            return None
+        k = h.segment_start + int(np.searchsorted(h.t[h.segment_start : h.n], lo_w))
+        return k if k < h.n and h.t[k] <= hi_w else None
+
+    def _state_at(self, t: float) -> tuple[np.ndarray, np.ndarray, int, float] | None:
+        """(v, y, j, f) at ``t`` in the current segment, in interval j at fraction f."""
+        h = self._hist
+        lo = h.segment_start
+        if h.n - lo < 2 or t < h.t[lo] or t > h.t[h.n - 1]:
+            return None
+        j = min(lo + int(np.searchsorted(h.t[lo : h.n], t, side="right")) - 1, h.n - 2)
+        L = h.t[j + 1] - h.t[j]
+        u = t - h.t[j]
+        s = (h.v[j + 1] - h.v[j]) / L
+        return h.v[j] + s * u, s + (h.y[j] - s) * self._decay(u), j, u / L
+
+    def _reconstruct(self, vsp, asp, ffb, sample: int | None, t_mid: float) -> None:
+        h = self._hist
+        c = self.config
+        if sample is not None:  # the loop's own estimate sample
+            j, f, t_at = sample, 0.0, float(h.t[sample])
+            v, y = h.v[j], h.y[j]
+            timing, var_v = 0.0, 0.0
+        else:
+            st = self._state_at(t_mid)
+            if st is None:
+                self.counters["unmatched"] += 1
+                return
+            v, y, j, f = st
+            t_at = t_mid
+            timing = 0.5 * (c.stamp_resolution_s + c.stamp_skew_s)
+            var_v = (h.t[j + 1] - h.t[j]) * f * (1.0 - f) + timing
+        span = t_at - h.t[h.segment_start]
+        if span < c.warmup_s or h.n - h.segment_start < 3:
+            self.counters["warming_up"] += 1
+            return
+        rec = asp - self._p * (vsp - v) + self._d * y  # (1)
+        observed = np.isfinite(rec)
+        if not observed.any():
+            return  # nothing velocity-controlled: nothing learnt
+        q = h.q[min(j + 1, h.n - 1)]
+        slope = np.zeros(3)  # steepest neighbouring slope, for the timing terms
+        for a in (j - 1, j):
+            if a >= h.segment_start and a + 1 < h.n:
+                slope = np.maximum(slope, np.abs(h.v[a + 1] - h.v[a]) / (h.t[a + 1] - h.t[a]))
+        y_rate = (slope + np.abs(y)) / self._tau if self._tau > 0.0 else slope / self._dt
+        k = c.coverage
+        base = (
+            self._p * (slope * timing + k * np.sqrt(q * var_v))
+            + self._d * (y_rate * timing + k * np.sqrt(q * self._deriv_variance_factor(t_at, j, f)))
+            + self._d * _Y_MAX_MPS2 * self._decay(span)
+            + self._rate(v) * (self._dt + timing)
+            + ffb
+            + _BASE_FLOOR_MPS2
+        )
+        self.last_reconstruction = Reconstruction(t_at, rec, np.where(observed, base, math.inf))
+        # this reconstruction, intersected with the previous interval grown to its stamp
+        lo_p, hi_p = np.full(3, -math.inf), np.full(3, math.inf)
+        if math.isfinite(self._rec_t):
+            grow = self._growth(self._rec_t, t_at)
+            lo_p, hi_p = self._rec_c - self._rec_b - grow, self._rec_c + self._rec_b + grow
+        lo_n, hi_n = rec - base, rec + base
+        lo = np.where(observed, np.maximum(lo_n, lo_p), lo_p)
+        hi = np.where(observed, np.minimum(hi_n, hi_p), hi_p)
+        disjoint = observed & (lo > hi)
+        if disjoint.any():
+            self.counters["inconsistent"] += 1
+            lo, hi = np.where(disjoint, lo_n, lo), np.where(disjoint, hi_n, hi)
+        known = np.isfinite(lo) & np.isfinite(hi)
+        lo, hi = self._clip(np.where(known, lo, 0.0), np.where(known, hi, 0.0))
+        self._rec_c = np.where(known, 0.5 * (lo + hi), 0.0)
+        self._rec_b = np.where(known, 0.5 * (hi - lo), math.inf)
+        self._rec_t = t_at
+        self.counters["reconstructed"] += 1
+
+    def _deriv_variance_factor(self, t: float, j: int, f: float) -> float:
+        """G, with var(y error) = G q at ``t`` (in interval j at fraction f; f = 0: on
+        sample j): the Brownian-bridge variance of the filter's tick weights, summed over the
+        intervals the filter still remembers (``_WEIGHT_HORIZON`` time constants)."""
+        h = self._hist
+        total = 0.0
+        if f > 0.0:  # the part [t_j, t] of the bridge [t_j, t_j+1]
+            span = t - h.t[j]
+            part = self._bridge_sums(np.zeros(1), np.array([span]), h.t[j + 1] - h.t[j])
+            total += float(part[0])
+        if self._beta <= 0.0:  # memoryless: only the newest tick, in the newest interval
+            first = max(j - 1, h.segment_start)
+        else:
+            oldest = t - _WEIGHT_HORIZON * self._tau
+            first = h.segment_start + int(np.searchsorted(h.t[h.segment_start : j + 1], oldest))
+            first = max(first - 1, h.segment_start)
+        if j > first:
+            ends = h.t[first + 1 : j + 1]
+            spans = ends - h.t[first:j]
+            total += float(np.sum(self._bridge_sums(t - ends, spans, spans)))
+        return (self._alpha / self._dt) ** 2 * self._dt * total
+
+    def _bridge_sums(self, d_end: np.ndarray, span: np.ndarray, bridge) -> np.ndarray:
+        """S2 - S1^2 / m of the tick weights beta^(age / dt) over ``span`` seconds ending
+        ``d_end`` before the query, inside a bridge of ``bridge`` seconds (m = bridge / dt)."""
+        dt, beta = self._dt, self._beta
+        n = np.maximum(span / dt, 1e-9)
+        m = np.maximum(np.asarray(bridge) / dt, 1.0)
+        if beta <= 0.0:  # memoryless: only the newest tick counts
+            s1 = s2 = np.where(d_end <= 0.0, 1.0, 0.0)
+        else:
+            w0 = beta ** (d_end / dt)
+            s1 = w0 * (1.0 - beta**n) / (1.0 - beta)
+            s2 = w0 * w0 * (1.0 - beta ** (2.0 * n)) / (1.0 - beta * beta)
+        return np.maximum(s2 - s1 * s1 / m, 0.0)
+
+    # ------------------------------------------------------------------ the interval
+    def _clip(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Intersect with the prior box; an interval wholly outside it becomes the prior."""
+        lo = np.maximum(lo, -self._prior)
+        hi = np.minimum(hi, self._prior)
+        outside = lo > hi
+        return np.where(outside, -self._prior, lo), np.where(outside, self._prior, hi)
+
+    def _growth(self, t0: float, t1: float) -> np.ndarray:
+        """The integral of the rate bound between t0 and t1 (either order)."""
+        if t1 == t0:
+            return np.zeros(3)
+        return np.abs(self._cum(t1) - self._cum(t0))
+
+    def _cum(self, t: float) -> np.ndarray:
+        h = self._hist
+        if not h.n:
+            return np.zeros(3)
+        last = h.n - 1
+        if t >= h.t[last]:
+            extra = t - h.t[last]
+            return h.c[last] + self._rate_any(h.v[last], extra) * extra
+        if t <= h.t[0]:
+            extra = h.t[0] - t
+            return h.c[0] - self._rate_any(h.v[0], extra) * extra
+        k = int(np.searchsorted(h.t[: h.n], t, side="right")) - 1
+        f = (t - h.t[k]) / (h.t[k + 1] - h.t[k])
+        return h.c[k] + f * (h.c[k + 1] - h.c[k])

@@ -24,6 +24,11 @@ recorded one was; every other position setpoint is replayed as recorded (the rep
 the recording's estimated position, so the frames agree).
 
     python -m sitl_shim.px4_replay [--data DIR] [--seed S] [--json]
+    python -m sitl_shim.px4_replay --estimate-errors [--model-seconds S] [--seed S] [--json]
+
+``--estimate-errors`` prints the distributions of estimate - truth over every recording
+(|b_p|, its increments over 0.1-16 s, |b_v| and its integral) beside the same from the
+estimator model's error processes alone (:func:`estimate_error_report`).
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ import numpy as np
 
 from sitl_shim import px4_recordings as rec
 from sitl_shim.autopilot import FRAME_LOCAL_NED, PositionTarget
-from sitl_shim.estimator import PlaybackEstimator
+from sitl_shim.estimator import PlaybackEstimator, simulate_errors
 from sitl_shim.pairings import pairing
 from sitl_shim.px4_modes import FlightMode
 from sitl_shim.sim import Simulation
@@ -89,12 +94,25 @@ def _target_for(sim: Simulation, phase) -> PositionTarget | str:
         if getattr(phase, "kind", "") == "brake" and getattr(phase, "variant", None) in ("a", "b"):
             p = np.array(est.position_ned, dtype=np.float64)
             if phase.variant == "b":
-                v = np.array(est.velocity_ned[:2], dtype=np.float64)
-                p[:2] += v * math.hypot(v[0], v[1]) / _STOP_THERE_DIVISOR
-        return PositionTarget(
-            FRAME_LOCAL_NED, _MASK_POSITION, position_ned=tuple(float(x) for x in p)
-        )
+                p = stop_there_position(est.position_ned, est.velocity_ned)
+        return position_target(p)
     raise ValueError(f"phase {phase.name}: command kind {kind!r} cannot be replayed")
+
+
+def position_target(position_ned) -> PositionTarget:
+    """A position-only SET_POSITION_TARGET_LOCAL_NED (mask 0x0DF8, as the recordings sent)."""
+    return PositionTarget(
+        FRAME_LOCAL_NED, _MASK_POSITION, position_ned=tuple(float(x) for x in position_ned)
+    )
+
+
+def stop_there_position(position_ned, velocity_ned) -> np.ndarray:
+    """Brake (b)'s point, "stop there": p + v |v| / 8 horizontally (v the horizontal velocity),
+    at the same altitude."""
+    p = np.array(position_ned, dtype=np.float64).reshape(3)
+    v = np.array(velocity_ned[:2], dtype=np.float64)
+    p[:2] += v * math.hypot(v[0], v[1]) / _STOP_THERE_DIVISOR
+    return p
 
 
 def playback_estimator(flight, t0_s: float) -> PlaybackEstimator:
@@ -102,6 +120,67 @@ def playback_estimator(flight, t0_s: float) -> PlaybackEstimator:
     t, vel_err, pos_err = rec.estimator_errors_ned(flight)
     ok = np.all(np.isfinite(pos_err), axis=1) & np.all(np.isfinite(vel_err), axis=1)
     return PlaybackEstimator(t[ok], pos_err[ok], vel_err[ok], t0_s=t0_s)
+
+
+class FlightRecorder:
+    """Samples a simulation (truth, estimate, attitude, PX4's own setpoints) into a ``Flight``
+    in a time base of one's choosing (``t_rec``: the sample's time there)."""
+
+    def __init__(self) -> None:
+        self._samples = _Samples([], [], [], [], [], [], [], [], [], [])
+
+    def sample(self, sim: Simulation, t_rec: float) -> None:
+        _sample(sim, self._samples, t_rec)
+
+    def flight(self, name: str, phases) -> rec.Flight:
+        return _as_flight(name, self._samples, phases)
+
+
+def airborne_simulation(
+    *,
+    pairing_name: str = "px4-v1.16",
+    seed: int = 0,
+    start_ned=(0.0, 0.0, 0.0),
+    altitude_m: float = 10.0,
+    params: dict[str, float] | None = None,
+    estimator=None,
+) -> Simulation:
+    """A simulation of ``pairing_name`` (``estimator`` overrides its model) armed, taken off
+    from ``start_ned`` to ``altitude_m`` and settled in Hold (at least 6 s after the climb)."""
+    sim = Simulation(
+        **pairing(pairing_name).simulation_kwargs(estimator),
+        start_ned=np.array(start_ned, dtype=np.float64),
+        mavlink=False,
+        truth=False,
+        seed=seed,
+        params=params,
+    )
+    if not sim.arm().accepted:
+        raise RuntimeError("the shim refused to arm")
+    sim.takeoff(float(altitude_m))
+    sim.run_for(climb_duration_s(altitude_m))
+    return sim
+
+
+def climb_duration_s(altitude_m: float) -> float:
+    """How long :func:`airborne_simulation` flies the take-off (climb at 1.5 m/s, then 6 s)."""
+    return max(_SETTLE_BEFORE_S, abs(float(altitude_m)) / 1.5 + _SETTLE_BEFORE_S)
+
+
+def apply_command(sim: Simulation, target: PositionTarget | str, what: str = "") -> None:
+    """Stream ``target`` at 50 Hz (switching to offboard if not there yet: PX4 wants the stream
+    first), or ``"hold"``: stop the stream and switch to PX4 Hold."""
+    if isinstance(target, str):
+        if target != "hold":
+            raise ValueError(f"{what}: unknown command {target!r}")
+        sim.set_offboard_target(None)
+        sim.hold()
+        return
+    sim.set_offboard_target(target)
+    if sim.mode is not FlightMode.OFFBOARD:
+        sim.run_for(SAMPLE_DT_S)
+        if not sim.start_offboard().accepted:
+            raise RuntimeError(f"{what}: offboard refused")
 
 
 def _sample(sim: Simulation, s: _Samples, t_rec: float) -> None:
@@ -149,45 +228,32 @@ def replay(
     k0 = int(np.searchsorted(flight.est_t_s, first.start_s))
     k0 = min(k0, len(flight.est_t_s) - 1)
     p_start = np.array(flight.est_pos_ned[k0], dtype=np.float64)
-    climb_s = max(_SETTLE_BEFORE_S, abs(p_start[2]) / 1.5 + _SETTLE_BEFORE_S)
     if isinstance(estimator, str) and estimator == "playback":
+        climb_s = climb_duration_s(p_start[2])
         estimator = playback_estimator(flight, t0_s=first.start_s - climb_s)
-    sim = Simulation(
-        **pairing(pairing_name).simulation_kwargs(estimator),
-        start_ned=np.array([p_start[0], p_start[1], 0.0]),
-        mavlink=False,
-        truth=False,
+    sim = airborne_simulation(
+        pairing_name=pairing_name,
         seed=seed,
+        start_ned=(p_start[0], p_start[1], 0.0),
+        altitude_m=-float(p_start[2]),
         params=params,
+        estimator=estimator,
     )
-    if not sim.arm().accepted:
-        raise RuntimeError("the shim refused to arm")
-    sim.takeoff(-float(p_start[2]))
-    sim.run_for(climb_s)
     offset = sim.t_s - first.start_s
-    samples = _Samples([], [], [], [], [], [], [], [], [], [])
+    recorder = FlightRecorder()
     for phase in phases:
-        target = _target_for(sim, phase)
-        if target == "hold":
-            sim.set_offboard_target(None)
-            sim.hold()
-        else:
-            sim.set_offboard_target(target)
-            if sim.mode is not FlightMode.OFFBOARD:
-                sim.run_for(SAMPLE_DT_S)
-                if not sim.start_offboard().accepted:
-                    raise RuntimeError(f"{phase.name}: offboard refused")
+        apply_command(sim, _target_for(sim, phase), phase.name)
         end = phase.end_s + offset
         while sim.t_s < end - 0.5 * sim.dt_s:
             sim.run_until(min(end, sim.t_s + SAMPLE_DT_S))
-            _sample(sim, samples, sim.t_s - offset)
-    return _as_flight(flight, samples, pairing_name, seed)
+            recorder.sample(sim, sim.t_s - offset)
+    return recorder.flight(f"{flight.name} (shim {pairing_name}, seed {seed})", flight.phases)
 
 
-def _as_flight(flight, s: _Samples, pairing_name: str, seed: int):
+def _as_flight(name: str, s: _Samples, phases):
     t = np.array(s.t)
     return rec.Flight(
-        name=f"{flight.name} (shim {pairing_name}, seed {seed})",
+        name=name,
         truth_t_s=t,
         truth_pos_ned=np.array(s.truth_pos),
         truth_vel_ned=np.array(s.truth_vel),
@@ -200,7 +266,7 @@ def _as_flight(flight, s: _Samples, pairing_name: str, seed: int):
         vel_sp_ned=np.array(s.vel_sp),
         acc_sp_ned=np.array(s.acc_sp),
         pos_sp_pos_ned=np.array(s.pos_sp),
-        phases=tuple(flight.phases),
+        phases=tuple(phases),
         origin_lla=np.full(3, np.nan),
         truth_offset_ned=np.zeros(3),
     )
@@ -415,8 +481,8 @@ def _median_or_none(values) -> float | None:
     return float(np.median(vals))
 
 
-def fit_report(data_dir: Path, seed: int = 0) -> list[Check]:
-    """Every check of the module docstring, for the recordings in ``data_dir``."""
+def load_recordings(data_dir: Path):
+    """(velocity_v2, velocity_accff_v2, [position_brake, _rep2, _rep3]) from ``data_dir``."""
     d = Path(data_dir)
     v2 = rec.load_velocity_recording(
         d / "px4_sih_v1.16_velocity_v2.csv", d / "px4_sih_v1.16_velocity_v2.diag.csv"
@@ -424,21 +490,31 @@ def fit_report(data_dir: Path, seed: int = 0) -> list[Check]:
     accff = rec.load_velocity_recording(
         d / "px4_sih_v1.16_velocity_accff_v2.csv", d / "px4_sih_v1.16_velocity_accff_v2.diag.csv"
     )
+    return v2, accff, position_brake_runs(d)
+
+
+def fit_report(data_dir: Path, seed: int = 0) -> list[Check]:
+    """Every check of the module docstring, for the recordings in ``data_dir``."""
+    v2, accff, runs = load_recordings(data_dir)
     checks = velocity_checks(v2, replay(v2, seed=seed, estimator="playback"), "velocity")
     checks += accff_checks(accff, replay(accff, seed=seed, estimator="playback"))
     checks += estimator_checks(v2, [replay(v2, seed=seed + k) for k in range(ESTIMATOR_SEEDS)])
-    runs = []
-    for suffix in ("", "_rep2", "_rep3"):
-        runs.append(
-            rec.load_position_brake_recording(
-                d / f"px4_sih_v1.16_position_brake{suffix}.csv.gz",
-                d / f"px4_sih_v1.16_position_brake{suffix}.diag.csv.gz",
-            )
-        )
     checks += position_brake_checks(
         runs, [replay(f, seed=seed, estimator="playback") for f in runs]
     )
     return checks
+
+
+def position_brake_runs(data_dir: Path) -> list:
+    """The three position-brake recordings in ``data_dir``, as ``Flight`` s."""
+    d = Path(data_dir)
+    return [
+        rec.load_position_brake_recording(
+            d / f"px4_sih_v1.16_position_brake{suffix}.csv.gz",
+            d / f"px4_sih_v1.16_position_brake{suffix}.diag.csv.gz",
+        )
+        for suffix in ("", "_rep2", "_rep3")
+    ]
 
 
 def format_checks(checks: list[Check]) -> str:
@@ -456,7 +532,99 @@ def format_checks(checks: list[Check]) -> str:
     return "\n".join(lines)
 
 
-def _default_data_dir() -> Path:
+MODEL_SECONDS = 2000.0
+"""Length of the simulated error processes that the recordings' distributions are set against."""
+
+
+@dataclass(frozen=True, eq=False)
+class EstimateErrorReport:
+    """Estimate - truth over every recording against the shim's estimator model: the
+    distributions (``px4_recordings.error_distribution``) and PX4's hover tilt error
+    (``px4_recordings.hover_tilt_errors_deg``; quantiles ``rec.ERROR_QUANTILES``, degrees;
+    the model has no attitude error)."""
+
+    recordings: rec.ErrorDistribution
+    model: rec.ErrorDistribution
+    model_name: str
+    model_seed: int
+    tilt_deg: tuple[float, ...]
+    tilt_seconds: float
+
+    def as_dict(self) -> dict:
+        return {
+            "recordings": self.recordings.as_dict(),
+            "model": {**self.model.as_dict(), "name": self.model_name, "seed": self.model_seed},
+            "tilt_error_deg": {
+                **dict(zip(rec.ERROR_QUANTILE_NAMES, self.tilt_deg, strict=True)),
+                "seconds": self.tilt_seconds,
+            },
+        }
+
+
+def estimate_error_report(
+    flights, *, model=None, model_seconds: float = MODEL_SECONDS, seed: int = 0
+) -> EstimateErrorReport:
+    """:class:`EstimateErrorReport` of ``flights`` against ``model`` (default: the px4-v1.16
+    pairing's estimator model, px4-sih) simulated for ``model_seconds`` from ``seed``."""
+    if model is None:
+        model = pairing("px4-v1.16").estimator
+    tilts = [rec.hover_tilt_errors_deg(f) for f in flights]
+    tilt = np.concatenate(tilts)
+    # hover time: the samples times each recording's median truth interval
+    tilt_seconds = sum(
+        x.size * float(np.median(np.diff(f.truth_t_s))) for x, f in zip(tilts, flights, strict=True)
+    )
+    return EstimateErrorReport(
+        recordings=rec.recorded_error_distribution(flights),
+        model=rec.error_distribution([simulate_errors(model, model_seconds, seed=seed)]),
+        model_name=model.name,
+        model_seed=seed,
+        tilt_deg=tuple(float(x) for x in np.percentile(tilt, rec.ERROR_QUANTILES)),
+        tilt_seconds=tilt_seconds,
+    )
+
+
+def format_estimate_errors(report: EstimateErrorReport) -> str:
+    """The tables of :class:`EstimateErrorReport`: horizontal, then vertical."""
+    r, m = report.recordings, report.model
+    rows = [("|b_p| (m)", "", r.position, m.position)]
+    rows += [
+        ("|b_p(t+tau) - b_p(t)| (m)", f"{w:g}", r.position_increments[w], m.position_increments[w])
+        for w in r.position_increments
+    ]
+    rows.append(("|b_v| (m/s)", "", r.velocity, m.velocity))
+    rows += [
+        ("|int b_v dt| over tau (m)", f"{w:g}", r.velocity_integrals[w], m.velocity_integrals[w])
+        for w in r.velocity_integrals
+    ]
+    lines = [
+        f"estimate - truth: {r.series} recordings ({r.seconds:.0f} s) against the shim's "
+        f"{report.model_name} model ({m.seconds:.0f} s simulated, seed {report.model_seed})",
+    ]
+    head = "p50    p99  p99.9    max"
+    for axis in ("horizontal", "vertical"):
+        lines.append("")
+        lines.append(
+            f"{axis:<27s} {'tau s':>5s}   recorded: {head}   model: {head}   model/rec p99"
+        )
+        for label, tau, qa, qb in rows:
+            a, b = getattr(qa, axis), getattr(qb, axis)
+            ratio = b[1] / a[1] if a[1] > 0 else math.nan
+            cells_a = " ".join(f"{x:6.3f}" for x in a)
+            cells_b = " ".join(f"{x:6.3f}" for x in b)
+            lines.append(f"{label:<27s} {tau:>5s}   {cells_a}   {cells_b}   {ratio:6.2f}")
+    t = report.tilt_deg
+    lines.append("")
+    lines.append(
+        f"PX4 tilt error in hover (indirect, from the true acceleration; "
+        f"{report.tilt_seconds:.0f} s): p50 {t[0]:.2f}  p99 {t[1]:.2f}  p99.9 {t[2]:.2f}  "
+        f"max {t[3]:.2f} deg (the model has no attitude error; the yaw error is not observable)"
+    )
+    return "\n".join(lines)
+
+
+def default_data_dir() -> Path:
+    """The recordings' folder in this repository (tests/data)."""
     return Path(__file__).resolve().parent.parent / "tests" / "data"
 
 
@@ -464,12 +632,34 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m sitl_shim.px4_replay", description=__doc__.split("\n")[0]
     )
-    p.add_argument(
-        "--data", type=Path, default=_default_data_dir(), help="folder of the recordings"
-    )
+    p.add_argument("--data", type=Path, default=default_data_dir(), help="folder of the recordings")
     p.add_argument("--seed", type=int, default=0, help="seed of the drawn estimator")
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--estimate-errors",
+        action="store_true",
+        help="instead of the fit table: estimate - truth distributions (position error, its "
+        "increments, velocity error and its integral) of every recording against the "
+        "estimator model",
+    )
+    p.add_argument(
+        "--model-seconds",
+        type=float,
+        default=MODEL_SECONDS,
+        help="with --estimate-errors: length of the simulated model errors (s)",
+    )
     args = p.parse_args(argv)
+    if args.estimate_errors:
+        try:
+            v2, accff, runs = load_recordings(args.data)
+            report = estimate_error_report(
+                [v2, accff, *runs], model_seconds=args.model_seconds, seed=args.seed
+            )
+        except (OSError, ValueError) as exc:
+            print(f"px4_replay: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(report.as_dict()) if args.json else format_estimate_errors(report))
+        return 0
     try:
         checks = fit_report(args.data, args.seed)
     except (OSError, ValueError) as exc:
@@ -486,4 +676,22 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["SAMPLE_DT_S", "Check", "fit_report", "format_checks", "replay"]
+__all__ = [
+    "SAMPLE_DT_S",
+    "Check",
+    "EstimateErrorReport",
+    "FlightRecorder",
+    "airborne_simulation",
+    "apply_command",
+    "climb_duration_s",
+    "default_data_dir",
+    "estimate_error_report",
+    "fit_report",
+    "format_checks",
+    "format_estimate_errors",
+    "load_recordings",
+    "position_brake_runs",
+    "position_target",
+    "replay",
+    "stop_there_position",
+]

@@ -61,7 +61,43 @@ FIELD_SPECS: dict[str, FieldSpec] = {
         0.01, 100.0, "h_b = (stop_speed - |v_T|) * this: metres, comparable to h"
     ),
     "stop_coast_time_s": FieldSpec(
-        0.0, 30.0, "the last sample's h is lowered by |v_T| * this (residual travel after T)"
+        0.0,
+        30.0,
+        "the last sample's h is lowered by |v_T| * this (residual travel after T); None = the "
+        "model preset's",
+    ),
+    "commit_hold_s": FieldSpec(
+        0.0,
+        2.0,
+        "a committed candidate is checked held this long (at least one command period): the "
+        "longest a setpoint can stay in force at the autopilot (measured gaps 25-164 ms)",
+    ),
+    "estimate_position_error_m": FieldSpec(
+        0.0,
+        5.0,
+        "estimator tube: the change of the position estimate's error over a zero window "
+        "(rho0); None = the model preset's",
+    ),
+    "estimate_position_drift_mps": FieldSpec(
+        0.0,
+        5.0,
+        "estimator tube: growth of that change with the window (cloud age + held time); "
+        "None = the preset's",
+    ),
+    "estimate_position_error_max_m": FieldSpec(
+        0.0, 10.0, "estimator tube: bound of the position-error change; None = the preset's"
+    ),
+    "estimate_velocity_bias_mps": FieldSpec(
+        0.0,
+        5.0,
+        "estimator tube: velocity-bias bound beta, integrated over the velocity-controlled "
+        "time; None = the preset's",
+    ),
+    "estimate_window_s": FieldSpec(
+        0.0,
+        60.0,
+        "estimator tube: longest stretch of a hold counted into the window (later samples are "
+        "checked again against newer clouds); None = the preset's",
     ),
     "tail_box_m": FieldSpec(
         0.0, 0.05, "backup samples at the end that fit a box this big are bounded together"
@@ -135,8 +171,15 @@ class FilterConfig:
     link_latency_s: float = 0.01
     stop_speed_mps: float = 0.3
     stop_barrier_time_s: float = 10.0
-    # >= the px4 preset's creep time constant 1 / (g K_v_near) ~ 4.9 s (see params.PX4).
-    stop_coast_time_s: float = 5.0
+    # None: the preset's (params.ModelParams.stop_coast_time_s: 5 s for the creeping px4).
+    stop_coast_time_s: float | None = None
+    commit_hold_s: float = 0.2
+    # The estimator tube (safety_filter, "Estimator error"); None: the model preset's.
+    estimate_position_error_m: float | None = None
+    estimate_position_drift_mps: float | None = None
+    estimate_position_error_max_m: float | None = None
+    estimate_velocity_bias_mps: float | None = None
+    estimate_window_s: float | None = None
     tail_box_m: float = 0.0
     max_speed_mps: float = 5.0
     max_yaw_rate_radps: float = 2.0
@@ -163,7 +206,7 @@ class FilterConfig:
             if f.name == "model_preset":
                 continue
             value = getattr(self, f.name)
-            if f.name == "horizon_s" and value is None:
+            if f.name in _OPTIONAL and value is None:
                 continue
             spec = FIELD_SPECS[f.name]
             _check_range(f.name, value, spec)
@@ -215,7 +258,7 @@ class FilterConfig:
                     raise ValueError(f"model_preset = {value!r} must be a preset name")
                 kwargs[key] = value
                 continue
-            if key == "horizon_s" and value is None:
+            if key in _OPTIONAL and value is None:
                 kwargs[key] = None
                 continue
             spec = FIELD_SPECS[key]
@@ -249,6 +292,40 @@ class FilterConfig:
             name = self.model_preset if self.model_preset is not None else _params.DEFAULT_PRESET
             model_params = _params.get_preset(name)
         return float(model_params.recommended_horizon_s)  # type: ignore[attr-defined]
+
+    def resolved_estimate_error(self, model_params: object):
+        """The estimator tube's bounds: these keys where set, else the model preset's
+        (``ModelParams.estimate_error``), as a ``params.EstimateErrorBounds``."""
+        import dataclasses as _dc
+
+        base = model_params.estimate_error  # type: ignore[attr-defined]
+        keys = {
+            "estimate_position_error_m": "position_error_m",
+            "estimate_position_drift_mps": "position_drift_mps",
+            "estimate_position_error_max_m": "position_error_max_m",
+            "estimate_velocity_bias_mps": "velocity_bias_mps",
+            "estimate_window_s": "window_s",
+        }
+        changes = {f: getattr(self, k) for k, f in keys.items() if getattr(self, k) is not None}
+        return _dc.replace(base, **changes)
+
+    def resolved_coast_time_s(self, model_params: object) -> float:
+        """``stop_coast_time_s``, or the model's (``ModelParams.stop_coast_time_s``)."""
+        if self.stop_coast_time_s is not None:
+            return float(self.stop_coast_time_s)
+        return float(model_params.stop_coast_time_s)  # type: ignore[attr-defined]
+
+
+# Keys whose None means "the model preset's value".
+_OPTIONAL = (
+    "horizon_s",
+    "stop_coast_time_s",
+    "estimate_position_error_m",
+    "estimate_position_drift_mps",
+    "estimate_position_error_max_m",
+    "estimate_velocity_bias_mps",
+    "estimate_window_s",
+)
 
 
 def _check_range(key: str, value: object, spec: FieldSpec) -> None:

@@ -63,13 +63,15 @@ def test_rk4_rollout_matches_plain_python_reference(name):
     assert np.max(np.abs(traj - expected) / scale) < 1e-9
 
 
-def test_derivative_matches_reference_with_external_force():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_derivative_matches_reference_with_external_force(name):
     # GIVEN an arbitrary state, command and external force
-    params = get_preset("paper")
+    params = get_preset(name)
     m = PredictionModel(params)
     ref = ReferenceModel(params)
     x = m.state_from_kinematics([0, 0, 0], [1.0, 2.0, -1.0], [0.2, 0.1, -1.0], [0.5, 0.4, -0.3])
     x[12:16] += [30.0, -20.0, 10.0, 0.0]
+    x = m.model_state(x, [0.4, -0.2, 0.1])  # with PX4's loop states (an integral)
     cmd = np.array([0.5, -0.5, 0.2, -0.3])
     force = np.array([1.0, -0.5, 0.25])
     # WHEN the kernel and the reference evaluate dx/dt
@@ -81,13 +83,14 @@ def test_derivative_matches_reference_with_external_force():
     np.testing.assert_allclose(got[3:6] - no_force[3:6], force / params.airframe.mass_kg)
 
 
-def test_kernels_run_without_jit():
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_kernels_run_without_jit(name):
     # GIVEN NUMBA_DISABLE_JIT=1 (plain Python semantics, used for coverage runs)
     code = (
         "import numpy as np\n"
         "from companion.core.model import PredictionModel\n"
         "from companion.core.params import get_preset\n"
-        "m = PredictionModel(get_preset('px4'))\n"
+        f"m = PredictionModel(get_preset({name!r}))\n"
         "x = m.hover_state([0, 0, 0]); x[3] = 3.0\n"
         "t = m.rollout(x, np.array([1.0, 0, 0, 0]), 0.1, 0.3, 0.01)\n"
         "assert np.all(np.isfinite(t)) and t.shape == (31, 16)\n"
@@ -135,9 +138,12 @@ def test_horizontal_velocity_step_goes_the_right_way_and_settles(model, axis, si
     assert _t63(t, v, 5.0) < 1.2
     assert v[-1] == pytest.approx(5.0, abs=0.5)
     assert np.max(v) < 5.5
-    # AND it does not wander sideways or vertically
+    # AND it does not wander sideways or vertically: PX4's loop raises the collective thrust
+    # for the target tilt before the vehicle has tilted (the PX4 v1.16 SIH recording's
+    # estimate climbs 0.29-0.35 m/s in its 5 m/s steps, data/px4_sih_v1.16_velocity_v2.csv)
     assert np.max(np.abs(other)) < 1e-6
-    assert np.max(np.abs(traj[:, 5])) < 0.15
+    vertical_bound = 0.5 if model.params.loop == "px4" else 0.15
+    assert np.max(np.abs(traj[:, 5])) < vertical_bound
 
 
 def test_paper_preset_settles_tightly():
@@ -154,7 +160,10 @@ def test_paper_preset_settles_tightly():
 def test_vertical_step(model, vz):
     # GIVEN hover and a climb or descent command
     x0 = model.hover_state([0, 0, 10.0])
-    traj = model.simulate(x0, [0, 0, vz, 0], 5.0, DT_S)
+    # PX4's PI loop against the SIH drag (1 s^-1) has a slow pole: s^2 + (P + c) s + I with
+    # MPC_Z_VEL_P/I_ACC 4, 2 gives -0.44 1/s (2.3 s), so it needs ~10 s to be within 2 %.
+    duration_s = 12.0 if model.params.loop == "px4" else 5.0
+    traj = model.simulate(x0, [0, 0, vz, 0], duration_s, DT_S)
     t = np.arange(len(traj)) * DT_S
     # THEN the vertical speed goes the commanded way, 63 % within 1 s, settled by 5 s
     # (within 2 %: the px4 preset's drag leaves a small proportional-loop offset)
@@ -192,9 +201,9 @@ def test_velocity_command_is_world_frame_at_any_heading(model):
     assert abs(traj[-1, 4]) < 0.05
 
 
-def test_tilt_signs_follow_the_rotation_convention():
+def test_tilt_signs_follow_the_rotation_convention(model):
     # GIVEN the open-loop plant at hover thrust
-    m = PredictionModel(get_preset("paper"))
+    m = model
     volts = np.full(4, m.voltages(m.hover_state([0, 0, 0]), np.zeros(4))[0])
     p = m.param_vector
     out = np.empty(16)
@@ -212,9 +221,9 @@ def test_tilt_signs_follow_the_rotation_convention():
     assert abs(out[3]) < 1e-12
 
 
-def test_mixing_produces_the_torque_each_loop_asks_for():
+def test_mixing_produces_the_torque_each_loop_asks_for(model):
     # GIVEN level hover, at rest, and velocity errors that ask for +pitch, +roll, +yaw rate
-    m = PredictionModel(get_preset("paper"))
+    m = model
     x = m.hover_state([0, 0, 0])
     # WHEN +x velocity is wanted: theta_des > 0, rear motors (2, 3) speed up
     v = m.voltages(x, [1.0, 0, 0, 0])
@@ -243,8 +252,13 @@ def test_stopping_from_5mps_fits_each_presets_horizon(model):
     x0[3] = 5.0
     traj = model.rollout(x0, np.zeros(4), 0.0, horizon, DT_S)
     assert np.linalg.norm(traj[-1, 3:6]) < 0.1
-    # AND it overshoots the stop by less than 5 % of the initial speed
-    assert np.min(traj[:, 3]) > -0.25
+    if model.params.backup == "position_hold":
+        # AND a hold comes back to its point no faster than the position P's setpoint at the
+        # farthest point (MPC_XY_P x the stopping distance)
+        assert np.min(traj[:, 3]) > -model.params.px4_loop.MPC_XY_P * d_stop
+    else:
+        # AND it overshoots the stop by less than 5 % of the initial speed
+        assert np.min(traj[:, 3]) > -0.25
 
 
 def test_recommended_horizons():
@@ -269,23 +283,24 @@ def test_rollout_holds_then_backs_up(model):
     assert traj[-1, 3] < traj[len(held) - 1, 3]
 
 
-def test_rollout_kernel_writes_into_caller_buffers():
+def test_rollout_kernel_writes_into_caller_buffers(model):
     # GIVEN caller-owned work and trajectory buffers
-    m = PredictionModel(get_preset("paper"))
+    m = model
     p = m.param_vector
     x0 = m.hover_state([0, 0, 0])
-    work = np.zeros((5, 16))
-    traj = np.full((51, 16), np.nan)
+    x0 = m.model_state(x0)
+    traj = np.full((51, mk.MODEL_DIM), np.nan)
     # WHEN the kernel rolls out 50 steps with no hold
-    mk.rollout(x0, np.array([9.0, 9.0, 9.0, 9.0]), 0, p, DT_S, 50, work, traj)
+    cmd = np.array([9.0, 9.0, 9.0, 9.0])
+    mk.rollout(x0, cmd, 0, cmd, 0, np.zeros(4), p, DT_S, 50, traj)
     # THEN every row is written and the hold command was never used (still at hover)
     assert np.all(np.isfinite(traj))
     assert np.max(np.abs(traj[:, 0:6])) < 1e-9
 
 
-def test_voltages_stay_within_limits():
+def test_voltages_stay_within_limits(model):
     # GIVEN an absurd command and a violently tumbling state
-    m = PredictionModel(get_preset("paper"))
+    m = model
     af = m.params.airframe
     x = m.state_from_kinematics([0, 0, 0], [30, -30, 10], [1.0, -1.2, 3.0], [20, -20, 10])
     for cmd in ([1e6, -1e6, 1e6, 1e6], [-1e6, 1e6, -1e6, -1e6], [0, 0, 0, 0]):
@@ -382,8 +397,8 @@ def test_other_bad_inputs_raise():
         PredictionModel({"mass_kg": 1.0})
 
 
-def test_step_does_not_modify_its_input():
-    m = PredictionModel(get_preset("paper"))
+def test_step_does_not_modify_its_input(model):
+    m = model
     x = m.hover_state([0, 0, 0])
     before = x.copy()
     new = m.step(x, [1.0, 0, 0, 0], DT_S)
@@ -391,14 +406,15 @@ def test_step_does_not_modify_its_input():
     assert not np.array_equal(new, before)
 
 
-def test_state_from_kinematics_defaults_motors_to_hover_for_the_tilt():
+def test_state_from_kinematics_defaults_motors_to_hover_for_the_tilt(model):
     # GIVEN a tilted attitude and no motor speeds (the daemon only knows ODOMETRY)
-    m = PredictionModel(get_preset("px4"))
+    m = model
     x = m.state_from_kinematics([1, 2, 3], [0.5, 0, 0], [0.2, 0.1, 0.0], [0, 0, 0])
     af = m.params.airframe
     # THEN total thrust times cos(phi) cos(theta) equals the weight
     f_z = 4 * af.k_f * x[12] ** 2
-    assert f_z * math.cos(0.2) * math.cos(0.1) == pytest.approx(af.mass_kg * 9.81)
+    weight_n = af.mass_kg * m.params.gravity_mps2
+    assert f_z * math.cos(0.2) * math.cos(0.1) == pytest.approx(weight_n)
 
 
 # --- parameters ------------------------------------------------------------------------------

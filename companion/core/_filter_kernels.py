@@ -122,7 +122,10 @@ TUBE_RHO_MAX = 2  # m, its bound
 TUBE_BETA = 3  # m/s, velocity-bias bound
 TUBE_WINDOW = 4  # s, the longest stretch of a hold counted into the window
 TUBE_AGE = 5  # s, the cloud's age at this step
-TUBE_DIM = 6
+TUBE_INT_BOUND = 6  # m/s^2, half-width of the initial integral's interval at this step
+# From here one entry per rollout sample k: g(t_k), m per m/s^2 of integral half-width (the
+# peak position deviation an initial-integral error causes, companion.core.integral_tube).
+TUBE_INT_G = 7
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity.
 C_CANDIDATE = 0
 C_V_B = 1
@@ -571,8 +574,12 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
     window ends at the state's time (w = the cloud's age); under a position hold the estimate
     is regulated to the point, so the window runs on to the sample (w = age + t_k, counted up
     to TUBE_WINDOW: later samples are checked again against newer clouds before they come).
+    Plus the initial integral's interval: TUBE_INT_BOUND x g(t_k) (tube[TUBE_INT_G + k]), the
+    most an integral error inside it can move sample k (integral_tube; the envelope over
+    the plans' switch times, so one table serves every plan).
     """
     age = tube[TUBE_AGE]
+    int_bound = tube[TUBE_INT_BOUND]
     window = tube[TUBE_WINDOW]
     s_prev = _speed(traj, 0)
     s_here = s_prev
@@ -582,7 +589,7 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
         if k > k_vel:
             w += min((k - k_vel) * dt_s, window)
         rho = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE] * w, tube[TUBE_RHO_MAX])
-        grow = rho + tube[TUBE_BETA] * dt_s * min(k, k_vel)
+        grow = rho + tube[TUBE_BETA] * dt_s * min(k, k_vel) + int_bound * tube[TUBE_INT_G + k]
         ck[k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
         s_prev = s_here
         s_here = s_next
@@ -1044,7 +1051,7 @@ def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> dict
         "push": np.zeros(max_dirs),
         "bvec": np.zeros(max_dirs),
         "anchor": np.zeros(4),
-        "tube": np.zeros(TUBE_DIM),
+        "tube": np.zeros(TUBE_INT_G + n_traj_rows),
         "traj": np.zeros((n_traj_rows, mk.MODEL_DIM)),
         "ck": np.zeros(n_traj_rows),
         "box": np.zeros(6),

@@ -99,6 +99,13 @@ FIELD_SPECS: dict[str, FieldSpec] = {
         "estimator tube: longest stretch of a hold counted into the window (later samples are "
         "checked again against newer clouds); None = the preset's",
     ),
+    "integral_fallback_bound_mps2": FieldSpec(
+        0.0,
+        20.0,
+        "integral tube: half-width of PX4's velocity integral around the steady prior when no "
+        "observed interval comes with the state; None = PX4's anti-windup bound, g tan(tilt "
+        "max) + drag/mass |v| (about 10 m/s^2: sound, and a tube of metres)",
+    ),
     "tail_box_m": FieldSpec(
         0.0, 0.05, "backup samples at the end that fit a box this big are bounded together"
     ),
@@ -180,6 +187,8 @@ class FilterConfig:
     estimate_position_error_max_m: float | None = None
     estimate_velocity_bias_mps: float | None = None
     estimate_window_s: float | None = None
+    # The integral tube's fallback half-width (safety_filter, "PX4's velocity integral").
+    integral_fallback_bound_mps2: float | None = None
     tail_box_m: float = 0.0
     max_speed_mps: float = 5.0
     max_yaw_rate_radps: float = 2.0
@@ -325,6 +334,7 @@ _OPTIONAL = (
     "estimate_position_error_max_m",
     "estimate_velocity_bias_mps",
     "estimate_window_s",
+    "integral_fallback_bound_mps2",
 )
 
 

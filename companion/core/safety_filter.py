@@ -60,6 +60,16 @@ bounds the stationary tail by one box query and makes h_T^Ω a lower bound withi
 of the exact value (a plan's recomputed value can then dip that much below zero without the
 vehicle being any less safe).
 
+PX4's velocity integral (the px4-v1.16 loop). Every rollout starts from PX4's velocity-PID
+integral: ``VehicleState.velocity_integral_mps2`` when it comes with a finite
+``integral_bound_mps2`` (the daemon's ``integral_observer`` reconstructs it from PX4's
+POSITION_TARGET_LOCAL_NED), else the steady prior drag/mass x v (horizontal; 0 vertical). Its
+half-width b (the state's bound, else ``integral_fallback_bound_mps2``, by default PX4's
+anti-windup bound g tan(tilt max) + drag/mass |v|, so the tube stays finite) widens sample
+k's clearance by b g(t_k), g the peak position deviation per m/s^2 of initial-integral error
+of the linearised loop (``integral_tube``; 0 for the cascade loops), added to the estimator
+tube in ``_filter_kernels._tightening``.
+
 Cost: two rollouts (λ's backup and the commit plan; a third only when the candidate fails)
 and about a hundred exact nearest-point queries per step at T = 2 s, dt = 10 ms; see
 ``companion.core._bench``. Give the cloud a voxel index for the performance filter
@@ -94,6 +104,7 @@ from companion.core.decision import (
     VehicleState,
 )
 from companion.core.filter_config import FilterConfig
+from companion.core.integral_tube import anti_windup_bound_mps2, integral_sensitivity_m_per_mps2
 from companion.core.params import ModelParams
 from companion.core.performance_filter import BAND_TABLE_DV_MPS, band_table
 
@@ -166,6 +177,19 @@ class SafetyFilter:
         tube[fk.TUBE_RHO_MAX] = self.estimate_error.position_error_max_m
         tube[fk.TUBE_BETA] = self.estimate_error.velocity_bias_mps
         tube[fk.TUBE_WINDOW] = self.estimate_error.window_s
+        # The integral tube: g(t_k) per sample, over every plan's velocity-controlled steps.
+        g = integral_sensitivity_m_per_mps2(
+            model_params, self.dt_s, rows - 1, self.latency_steps + self.commit_steps
+        )
+        tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows] = g
+        # Without an observed interval: the configured half-width around the steady prior,
+        # else PX4's anti-windup bound (|I| <= g tan(tilt) horizontally, g vertically) plus
+        # the prior itself (drag/mass |v|, added per state in step).
+        fallback = config.integral_fallback_bound_mps2
+        self._integral_fallback_mps2 = (
+            anti_windup_bound_mps2(model_params) if fallback is None else float(fallback)
+        )
+        self._fallback_adds_prior = fallback is None
         self._last_position = None  # the last valid state's position (fail-safe holds)
         self.last_queries = 0
 
@@ -268,15 +292,24 @@ class SafetyFilter:
         out = ws["out"]
         x = self._x
         x[0:16] = state.x
-        # PX4's velocity integral: observed, or its steady-state prior (see __init__).
-        if state.velocity_integral_mps2 is not None and self._px4_loop:
+        # PX4's velocity integral: observed (with a finite interval), or its steady-state
+        # prior (see __init__); its half-width goes into the tube (module doc).
+        bound = state.integral_bound_mps2
+        observed = state.velocity_integral_mps2 is not None and 0.0 <= bound < math.inf
+        if observed and self._px4_loop:
             x[16:19] = state.velocity_integral_mps2
+            ws["tube"][fk.TUBE_INT_BOUND] = bound
         elif self._px4_loop:
             x[16] = self._drag_per_mass * state.x[3]
             x[17] = self._drag_per_mass * state.x[4]
             x[18] = 0.0
+            b = self._integral_fallback_mps2
+            if self._fallback_adds_prior:
+                b += max(abs(x[16]), abs(x[17]))
+            ws["tube"][fk.TUBE_INT_BOUND] = b
         else:
             x[16:19] = 0.0
+            ws["tube"][fk.TUBE_INT_BOUND] = 0.0
         x[19:22] = state.x[3:6]  # the derivative filter at rest
         self._v_des[:] = v_des
         fk.filter_core(

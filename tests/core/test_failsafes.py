@@ -202,6 +202,7 @@ def test_no_command_near_a_wall_inside_the_soft_margin_pushes_out(rig):
         estimate_position_drift_mps=0.0,
         estimate_position_error_max_m=0.0,
         estimate_velocity_bias_mps=0.0,
+        integral_fallback_bound_mps2=0.0,  # the steady prior is PX4's integral at rest
     )
     filt = SafetyFilter(exact, rig.params)
     d = rig.step(v=None, cloud=PointIndex.build(_worlds.wall(0.55).points(0.05)), filt=filt)

@@ -21,6 +21,10 @@ from hypothesis import strategies as st
 from companion.core import _filter_kernels as fk
 from companion.core.decision import Decision, Reason
 from companion.core.filter_config import FIELD_SPECS, FilterConfig
+from companion.core.integral_tube import (
+    anti_windup_bound_mps2,
+    integral_sensitivity_m_per_mps2,
+)
 from companion.core.model import PredictionModel
 from companion.core.params import PRESETS, get_preset
 from companion.core.safety_filter import CloudSnapshot, Command, SafetyFilter, VehicleState
@@ -47,6 +51,7 @@ EXACT_ESTIMATE = FilterConfig(
     estimate_position_drift_mps=0.0,
     estimate_position_error_max_m=0.0,
     estimate_velocity_bias_mps=0.0,
+    integral_fallback_bound_mps2=0.0,  # the steady prior is PX4's integral at hover
 )
 
 
@@ -61,17 +66,27 @@ def stop_distance_m(name: str, speed_mps: float) -> float:
     return PredictionModel(get_preset(name)).stopping_distance_m(speed_mps)
 
 
+def _steady_integral(model: PredictionModel, x: np.ndarray) -> np.ndarray:
+    """PX4's integral in steady flight at x's velocity (drag/mass x v; 0 without a PX4 loop)."""
+    if model.params.loop != "px4":
+        return np.zeros(3)
+    c = model.params.airframe.drag_coeff_kgps / model.params.airframe.mass_kg
+    return np.array([c * x[3], c * x[4], 0.0])
+
+
 def wall_cloud(distance_m: float) -> CloudSnapshot:
     return CloudSnapshot(0.0, PointIndex.build(_worlds.wall(distance_m).points(0.05)))
 
 
 def brute_barrier(
-    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 6, k_vel=0
-):
+    traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 6, k_vel=0,
+    int_bound=0.0, int_g=None,
+):  # fmt: skip
     """The definition of the tightened h_T^Ω, by querying every sample against every point;
     the estimator tube (rho0, rate, rho_max, beta, window, age): min(rho0 + rate w, rho_max)
     with w = age (+ the held time after k_vel steps, at most window) plus beta x the
-    velocity-controlled time up to the sample grows every sample."""
+    velocity-controlled time up to the sample, plus the integral tube int_bound x int_g[k],
+    grows every sample k."""
     rho0, rate, rho_max, beta, window, age = tube
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
@@ -88,6 +103,8 @@ def brute_barrier(
     k = np.arange(n + 1)
     w = age + np.minimum(np.maximum(k - k_vel, 0) * dt_s, window)
     c += np.minimum(rho0 + rate * w, rho_max) + beta * dt_s * np.minimum(k, k_vel)
+    if int_g is not None:
+        c += int_bound * np.asarray(int_g)[: n + 1]
     c[n] += coast_s * speeds[n]
     h_min = float((d - c).min())
     h_b = (stop_speed - speeds[n]) * hb_time
@@ -113,8 +130,11 @@ def brute_barrier(
         st.floats(0.0, 1.0),
     ),
     st.integers(0, 70),
+    st.floats(0.0, 2.0),
 )
-def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_at, tube, k_vel):
+def test_pruned_barrier_equals_brute_force(
+    seed, n_points, speed, coast_s, stop_at, tube, k_vel, int_bound
+):
     # GIVEN a random cloud and a random smooth trajectory (positions and velocities)
     rng = np.random.default_rng(seed)
     pts = rng.uniform(-3.0, 3.0, size=(n_points, 3))
@@ -136,8 +156,11 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, coast_s, stop_
     ck = np.zeros(n + 1)
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
-    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, tube, k_vel)
-    tube = np.array(tube)
+    # (the integral tube: a random per-sample g, as integral_tube's, rising to ~0.4 m/(m/s^2))
+    int_g = np.maximum.accumulate(rng.uniform(0.0, 0.4, size=n + 1) * np.linspace(0, 1, n + 1))
+    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, tube, k_vel, int_bound, int_g)
+    tube = np.concatenate([tube, [int_bound], int_g])
+    assert (fk.TUBE_INT_BOUND, fk.TUBE_INT_G) == (6, 7)
     for tail_box_m in (0.0, 0.01):
         h_t, h_min, h_b, _, queries = fk.trajectory_barrier(
             traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3, ck, box
@@ -189,7 +212,8 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
         estimate_window_s=0.3,
     )
     exact = get_preset(name).estimate_error.position_error_max_m == 0.0
-    filt, model = preset_rig(name, FilterConfig(**bounds) if exact else None)
+    no_int = FilterConfig(integral_fallback_bound_mps2=0.0)  # test_the_integral_tube_...
+    filt, model = preset_rig(name, no_int.replace(**bounds) if exact else no_int)
     e = filt.estimate_error
     radius = model.params.airframe.vehicle_radius_m
     x = model.hover_state(np.zeros(3))
@@ -207,6 +231,37 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
         t_vel, window = (filt.latency_steps + filt.n_backup) * filt.dt_s, 0.0
     rho = min(e.position_error_m + e.position_drift_mps * window, e.position_error_max_m)
     assert d.h_T_m == pytest.approx(h_exact - rho - e.velocity_bias_mps * t_vel, abs=1e-6)
+
+
+def test_the_integral_tube_grows_the_hover_barrier():
+    # GIVEN px4-v1.16 hovering 12 m from a wall, the estimate exact, PX4's integral observed
+    # with a fresh stream's interval (0.1 m/s^2), a stale one's (0.6), or not at all
+    params = get_preset("px4-v1.16")
+    filt = SafetyFilter(EXACT_ESTIMATE.replace(integral_fallback_bound_mps2=None), params)
+    x = PredictionModel(params).hover_state(np.zeros(3))
+    rows = filt.latency_steps + filt.commit_steps + filt.n_backup + 1
+    g = integral_sensitivity_m_per_mps2(
+        params, filt.dt_s, rows - 1, filt.latency_steps + filt.commit_steps
+    )
+    clear_m = params.airframe.vehicle_radius_m + filt.config.hard_margin_m
+    h_exact = 2.5 - clear_m  # below h_b (stop speed x stop barrier time, at rest)
+    stop = Command(0.0, (0.0, 0.0, 0.0))
+    for bound in (0.0, 0.1, 0.6):
+        d = filt.step(VehicleState(0.0, x, np.zeros(3), bound), wall_cloud(2.5), stop, 0.0)
+        # THEN h_T^Ω is the geometry less bound x g at the backup's end (the hold stands
+        # still, and g only grows)
+        assert d.h_T_m == pytest.approx(h_exact - bound * g[filt.n_backup + 1], abs=1e-6)
+    # and without an interval the fallback is PX4's anti-windup bound (g tan 45 deg at
+    # rest): a tube of metres, finite
+    h_exact = 12.0 - clear_m
+    cloud = wall_cloud(12.0)
+    d = filt.step(VehicleState(0.0, x), cloud, stop, 0.0)
+    fallback = anti_windup_bound_mps2(params)
+    assert d.h_T_m == pytest.approx(h_exact - fallback * g[filt.n_backup + 1], abs=1e-6)
+    assert 5.0 < h_exact - d.h_T_m < 10.0
+    # and an interval that says "unknown" (inf) is the fallback too
+    d_inf = filt.step(VehicleState(0.0, x, np.zeros(3), math.inf), cloud, stop, 0.0)
+    assert d_inf.h_T_m == pytest.approx(d.h_T_m, abs=1e-9)
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
@@ -256,7 +311,9 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
         filt.reset()
         x = model.hover_state(np.zeros(3))
         x[3] = 3.0
-        d = filt.step(VehicleState(0.0, x), wall_cloud(dist), Command(0.0, (4.0, 1.0, 0.0)), 0.0)
+        # PX4's integral observed at its steady value (no integral tube: see the test of it)
+        state = VehicleState(0.0, x, _steady_integral(model, x), 0.0)
+        d = filt.step(state, wall_cloud(dist), Command(0.0, (4.0, 1.0, 0.0)), 0.0)
         seen.add(d.commit)
         lam = 0.0 if d.h_T_m <= 0 else 1.0 - math.exp(-3.0 * d.h_T_m / filt.config.margin_gap_m)
         # THEN λ is eq. (23) of h_T^Ω
@@ -287,17 +344,26 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     cfg = filt.config
     x = model.hover_state(np.zeros(3))
     x[3] = 2.0
+    # PX4's integral observed at the steady prior to +-0.3 m/s^2: the integral tube
+    # 0.3 g(t_k) (integral_tube; 0 for the cascade loops) grows every sample too
+    c = model.params.airframe.drag_coeff_kgps / model.params.airframe.mass_kg
+    prior = [c * x[3], c * x[4], 0.0] if model.params.loop == "px4" else [0.0, 0.0, 0.0]
+    int_bound = 0.3
+    rows = filt.latency_steps + filt.commit_steps + filt.n_backup + 1
+    int_g = integral_sensitivity_m_per_mps2(
+        model.params, cfg.dt_s, rows - 1, filt.latency_steps + filt.commit_steps
+    )
     tube_m = e.position_error_max_m + e.velocity_bias_mps * filt.n_backup * filt.dt_s
+    tube_m += int_bound * int_g.max()
     cloud = wall_cloud(radius + cfg.hard_margin_m + stop_distance_m(name, 2.0) + 1.2 + tube_m)
-    d = filt.step(VehicleState(0.0, x), cloud, Command(0.0, (3.0, 0.5, 0.0)), 0.0)
+    state = VehicleState(0.0, x, prior, int_bound)
+    d = filt.step(state, cloud, Command(0.0, (3.0, 0.5, 0.0)), 0.0)
     assert d.commit == "candidate"
     # WHEN the plan (previous command = zero for the latency, candidate for one period, then
     # the backup for T) is rolled out step by step in Python and h_T^Ω evaluated by brute force
     # (the reference formulation, tests/core/_reference_model.py; PX4's integral starts at
     # the filter's steady-state prior, drag / mass x velocity, its derivative filter at rest)
     ref = ReferenceModel(model.params)
-    c = model.params.airframe.drag_coeff_kgps / model.params.airframe.mass_kg
-    prior = [c * x[3], c * x[4], 0.0] if model.params.loop == "px4" else [0.0, 0.0, 0.0]
     xs = [*x.tolist(), *prior, *x[3:6].tolist()]
     traj = [xs]
     backup = None
@@ -327,9 +393,17 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     ref_h = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
         cfg.stop_speed_mps, cfg.stop_barrier_time_s, filt.coast_time_s, tube, k_vel,
+        int_bound, int_g,
     )  # fmt: skip
     # THEN the filter's h_commit is that value (to the formulations' rounding)
     assert d.h_commit_m == pytest.approx(ref_h[0], abs=1e-7)
+    # and the integral tube is in it: without, the samples' minimum would be higher
+    ref_no_int = brute_barrier(
+        np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
+        cfg.stop_speed_mps, cfg.stop_barrier_time_s, filt.coast_time_s, tube, k_vel,
+    )  # fmt: skip
+    if model.params.loop == "px4":
+        assert ref_no_int[1] > ref_h[1] + 0.1 * int_bound * int_g.max()
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)

@@ -100,6 +100,7 @@ from companion.core.frames import ned_to_core_vector
 
 __all__ = [
     "GRAVITY_MPS2",
+    "integral_from_setpoints",
     "IntegralEstimate",
     "IntegralObserver",
     "ObserverConfig",
@@ -117,6 +118,15 @@ _ROUND_OUT_MPS2 = 1e-9
 _STAMP_EPS_S = 1e-6  # ODOMETRY's time_usec truncates the same instant to the microsecond
 _WEIGHT_HORIZON = 6.0  # filter time constants summed over in the variance factor (e^-12)
 _PEAK_BUCKETS = 5  # the recent peak of the roughness, kept in this many buckets
+
+
+def integral_from_setpoints(acc_sp, vel_sp, vel, vel_deriv, p_gain, d_gain):
+    """Equation (1), the one place it is written: PX4's velocity integral
+    I = a_sp - P (v_sp - v) + D dv_f/dt from its streamed acceleration and velocity setpoints,
+    the velocity estimate the loop used and its low-passed derivative (per axis, any frame
+    and shape that broadcast; NaN where an axis is not velocity-controlled). The observer
+    uses it on the live stream, ``px4_fit.diag_integral_ned`` on the recordings."""
+    return acc_sp - p_gain * (vel_sp - vel) + d_gain * vel_deriv
 
 
 def _check(obj: object, name: str, lo: float, hi: float) -> None:
@@ -591,7 +601,7 @@ class IntegralObserver:
         if span < c.warmup_s or h.n - h.segment_start < 3:
             self.counters["warming_up"] += 1
             return
-        rec = asp - self._p * (vsp - v) + self._d * y  # (1)
+        rec = integral_from_setpoints(asp, vsp, v, y, self._p, self._d)  # (1)
         observed = np.isfinite(rec)
         if not observed.any():
             return  # nothing velocity-controlled: nothing learnt

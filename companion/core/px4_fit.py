@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.core import _model_kernels as mk
+from companion.core.integral_observer import integral_from_setpoints
 from companion.core.params import PRESETS, ModelParams, Px4LoopGains, VelocityControllerGains
 
 DT_S = 0.01
@@ -419,7 +420,7 @@ def diag_integral_ned(diag: _Diag, gains=None) -> np.ndarray:
     dv = np.stack([np.interp(t_ps, t_lp, deriv[:, j]) for j in range(3)], axis=1)
     p = np.array([g.MPC_XY_VEL_P_ACC, g.MPC_XY_VEL_P_ACC, g.MPC_Z_VEL_P_ACC])
     d = np.array([g.MPC_XY_VEL_D_ACC, g.MPC_XY_VEL_D_ACC, g.MPC_Z_VEL_D_ACC])
-    return diag.ps[:, 3:6] - p * (diag.ps[:, 0:3] - v_est) + d * dv
+    return integral_from_setpoints(diag.ps[:, 3:6], diag.ps[:, 0:3], v_est, dv, p, d)
 
 
 def _interp3(t: float | np.ndarray, ts: np.ndarray, values: np.ndarray) -> np.ndarray:

@@ -122,10 +122,13 @@ TUBE_RHO_MAX = 2  # m, its bound
 TUBE_BETA = 3  # m/s, velocity-bias bound
 TUBE_WINDOW = 4  # s, the longest stretch of a hold counted into the window
 TUBE_AGE = 5  # s, the cloud's age at this step
-TUBE_INT_BOUND = 6  # m/s^2, half-width of the initial integral's interval at this step
-# From here one entry per rollout sample k: g(t_k), m per m/s^2 of integral half-width (the
-# peak position deviation an initial-integral error causes, companion.core.integral_tube).
-TUBE_INT_G = 7
+TUBE_INT_BOUND = 6  # m/s^2, horizontal half-width of the initial integral at this step
+TUBE_INT_BOUND_Z = 7  # m/s^2, its vertical half-width
+TUBE_INT_GZ_AT = 8  # where g_z's entries begin (TUBE_INT_G + rows; make_workspace sets it)
+# From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
+# half-width (the peak position deviation an initial-integral error causes, both horizontal
+# axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's.
+TUBE_INT_G = 9
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity.
 C_CANDIDATE = 0
 C_V_B = 1
@@ -574,12 +577,15 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
     window ends at the state's time (w = the cloud's age); under a position hold the estimate
     is regulated to the point, so the window runs on to the sample (w = age + t_k, counted up
     to TUBE_WINDOW: later samples are checked again against newer clouds before they come).
-    Plus the initial integral's interval: TUBE_INT_BOUND x g(t_k) (tube[TUBE_INT_G + k]), the
-    most an integral error inside it can move sample k (integral_tube; the envelope over
-    the plans' switch times, so one table serves every plan).
+    Plus the initial integral's interval: TUBE_INT_BOUND x g_xy(t_k) (tube[TUBE_INT_G + k])
+    + TUBE_INT_BOUND_Z x g_z(t_k) (tube[tube[TUBE_INT_GZ_AT] + k]), the most an integral
+    error inside the box can move sample k (integral_tube, per column by the triangle
+    inequality; the envelope over the plans' switch times, so one table serves every plan).
     """
     age = tube[TUBE_AGE]
     int_bound = tube[TUBE_INT_BOUND]
+    int_bound_z = tube[TUBE_INT_BOUND_Z]
+    gz_at = int(tube[TUBE_INT_GZ_AT])
     window = tube[TUBE_WINDOW]
     s_prev = _speed(traj, 0)
     s_here = s_prev
@@ -589,7 +595,12 @@ def _tightening(traj, n, dt_s, clear_radius_m, coast_s, tube, k_vel, ck):
         if k > k_vel:
             w += min((k - k_vel) * dt_s, window)
         rho = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE] * w, tube[TUBE_RHO_MAX])
-        grow = rho + tube[TUBE_BETA] * dt_s * min(k, k_vel) + int_bound * tube[TUBE_INT_G + k]
+        grow = (
+            rho
+            + tube[TUBE_BETA] * dt_s * min(k, k_vel)
+            + int_bound * tube[TUBE_INT_G + k]
+            + int_bound_z * tube[gz_at + k]
+        )
         ck[k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
         s_prev = s_here
         s_here = s_next
@@ -1039,6 +1050,12 @@ def state_is_sane(x, max_pos, max_vel, max_rate, max_motor, max_yaw, max_roll, m
     return abs(x[6]) <= max_roll and abs(x[7]) < max_pitch and abs(x[8]) <= max_yaw
 
 
+def _tube(n_traj_rows):
+    tube = np.zeros(TUBE_INT_G + 2 * n_traj_rows)
+    tube[TUBE_INT_GZ_AT] = TUBE_INT_G + n_traj_rows
+    return tube
+
+
 def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> dict:
     """Scratch arrays for filter_core (allocated once per filter)."""
     return {
@@ -1051,7 +1068,7 @@ def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> dict
         "push": np.zeros(max_dirs),
         "bvec": np.zeros(max_dirs),
         "anchor": np.zeros(4),
-        "tube": np.zeros(TUBE_INT_G + n_traj_rows),
+        "tube": _tube(n_traj_rows),
         "traj": np.zeros((n_traj_rows, mk.MODEL_DIM)),
         "ck": np.zeros(n_traj_rows),
         "box": np.zeros(6),

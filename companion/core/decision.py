@@ -65,7 +65,9 @@ class VehicleState:
     integral as reconstructed from its POSITION_TARGET_LOCAL_NED stream (PX4 streams its
     acceleration setpoint), and ``integral_bound_mps2`` the half-width of the interval that
     contains the true integral per axis (inf: unknown, the model's prior applies; 0: exact).
-    None means "not observed" (the bound is then inf).
+    None means "not observed" (the bound is then inf). ``integral_half_width_mps2`` (3,),
+    optional, gives the half-width per core axis (each at most ``integral_bound_mps2``): the
+    filter's integral tube then uses the horizontal and vertical ones separately.
 
     Non-finite values are accepted here on purpose: the filter answers them with
     ``INVALID_STATE`` instead of raising, so a bad estimate can never crash the loop.
@@ -75,6 +77,7 @@ class VehicleState:
     x: np.ndarray
     velocity_integral_mps2: np.ndarray | None = None
     integral_bound_mps2: float = math.inf
+    integral_half_width_mps2: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         a = np.array(self.x, dtype=np.float64).reshape(-1)
@@ -95,6 +98,15 @@ class VehicleState:
         else:
             object.__setattr__(self, "integral_bound_mps2", math.inf)
         object.__setattr__(self, "integral_bound_mps2", float(self.integral_bound_mps2))
+        if self.integral_half_width_mps2 is not None:
+            hw = np.array(self.integral_half_width_mps2, dtype=np.float64).reshape(-1)
+            if hw.shape != (3,):
+                raise ValueError(
+                    f"integral_half_width_mps2 must have shape (3,), got "
+                    f"{np.shape(self.integral_half_width_mps2)}"
+                )
+            hw.setflags(write=False)
+            object.__setattr__(self, "integral_half_width_mps2", hw)
 
     @classmethod
     def from_kinematics(

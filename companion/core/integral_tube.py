@@ -39,7 +39,12 @@ import numpy as np
 
 from companion.core import _model_kernels as mk
 
-__all__ = ["anti_windup_bound_mps2", "integral_sensitivity_m_per_mps2"]
+__all__ = [
+    "anti_windup_bound_mps2",
+    "anti_windup_bounds_mps2",
+    "integral_sensitivity_m_per_mps2",
+    "integral_sensitivity_per_axis",
+]
 
 # Central-difference step (m/s^2): small enough that no limit (tilt, thrust) is touched from
 # hover, large enough that float64 rounding stays below 1e-9 m per m/s^2.
@@ -56,6 +61,13 @@ def anti_windup_bound_mps2(params) -> float:
     return max(g * math.tan(float(params.gains.max_tilt_rad)), g)
 
 
+def anti_windup_bounds_mps2(params) -> tuple[float, float]:
+    """(horizontal, vertical) half-widths that always contain PX4's integral: g tan(tilt
+    max) (the tracking anti-windup) and g (PX4's clamp of I_z)."""
+    g = float(params.gravity_mps2)
+    return g * math.tan(float(params.gains.max_tilt_rad)), g
+
+
 def integral_sensitivity_m_per_mps2(
     params, dt_s: float, n_steps: int, max_velocity_steps: int
 ) -> np.ndarray:
@@ -64,15 +76,36 @@ def integral_sensitivity_m_per_mps2(
     module docstring). ``max_velocity_steps``: the most velocity-controlled steps before a
     position-hold backup begins (latency + commit steps); ignored for a zero-velocity
     backup (every step velocity-controlled)."""
+    return _cached(params, dt_s, n_steps, max_velocity_steps)[0].copy()
+
+
+def integral_sensitivity_per_axis(
+    params, dt_s: float, n_steps: int, max_velocity_steps: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(g_xy, g_z), each (n_steps + 1,): the peak position deviation (m) per m/s^2 of
+    horizontal (per horizontal axis, both summed) and of vertical initial-integral
+    half-width, so that |dp(t_k)| <= b_xy g_xy(t_k) + b_z g_z(t_k) for dI in the box
+    [-b_xy, b_xy]^2 x [-b_z, b_z]: the triangle inequality over the columns of Phi_pI,
+    |Phi dI| <= sum_j |dI_j| |Phi[:, j]|, each group's peak taken on its own (>= the peak of
+    the sum). Per column rather than Euclidean (|Phi dI| <= ||Phi||_2 |dI|_2) because the
+    half-widths differ by axis: the Euclidean bound would charge the vertical one to every
+    direction the horizontal columns move."""
+    _, g_xy, g_z = _cached(params, dt_s, n_steps, max_velocity_steps)
+    return g_xy.copy(), g_z.copy()
+
+
+def _cached(params, dt_s, n_steps, max_velocity_steps):
     p = params.as_array()
     key = (p.tobytes(), float(dt_s), int(n_steps), int(max_velocity_steps))
     if key not in _CACHE:
-        _CACHE[key] = _sensitivity(p, float(dt_s), int(n_steps), int(max_velocity_steps))
-        _CACHE[key].setflags(write=False)
-    return _CACHE[key].copy()
+        out = _sensitivity(p, float(dt_s), int(n_steps), int(max_velocity_steps))
+        for a in out:
+            a.setflags(write=False)
+        _CACHE[key] = out
+    return _CACHE[key]
 
 
-_CACHE: dict[tuple, np.ndarray] = {}
+_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 # Operating points the envelope is taken over: steady level flight at these speeds (m/s)
 # along x, commanded to keep it or to stop. Linearised at hover alone, a 5 m/s plan moves up
 # to 1.6x further per m/s^2 in its first half second (the braking tilts harder, and thrust
@@ -80,10 +113,14 @@ _CACHE: dict[tuple, np.ndarray] = {}
 _SPEEDS_MPS = (0.0, 2.5, 5.0)
 
 
-def _sensitivity(p: np.ndarray, dt_s: float, n: int, max_velocity_steps: int) -> np.ndarray:
+def _sensitivity(p: np.ndarray, dt_s: float, n: int, max_velocity_steps: int):
+    """(g, g_xy, g_z): the envelopes of the column-norm sum, of its horizontal columns and
+    of its vertical one."""
     g = np.zeros(n + 1)
+    g_xy = np.zeros(n + 1)
+    g_z = np.zeros(n + 1)
     if p[mk.P_LOOP] < 0.5:
-        return g  # no integral in the model: its error moves nothing
+        return g, g_xy, g_z  # no integral in the model: its error moves nothing
     hold = p[mk.P_BACKUP_HOLD] > 0.5
     switches = range(min(max_velocity_steps, n) + 1) if hold else (n,)
     anchor = np.zeros(4)
@@ -99,7 +136,7 @@ def _sensitivity(p: np.ndarray, dt_s: float, n: int, max_velocity_steps: int) ->
         for cmd_speed in {0.0, speed}:
             cmd = np.array([cmd_speed, 0.0, 0.0, 0.0])
             for s in switches:
-                total = np.zeros(n + 1)
+                cols = []
                 for j in range(3):
                     xp = x0.copy()
                     xm = x0.copy()
@@ -108,6 +145,8 @@ def _sensitivity(p: np.ndarray, dt_s: float, n: int, max_velocity_steps: int) ->
                     mk.rollout(xp, cmd, s, cmd, 0, anchor, p, dt_s, n - s, plus)
                     mk.rollout(xm, cmd, s, cmd, 0, anchor, p, dt_s, n - s, minus)
                     dp = (plus[:, 0:3] - minus[:, 0:3]) / (2.0 * _DELTA_MPS2)
-                    total += np.sqrt(np.sum(dp * dp, axis=1))
-                np.maximum(g, np.maximum.accumulate(total), out=g)
-    return g
+                    cols.append(np.sqrt(np.sum(dp * dp, axis=1)))
+                np.maximum(g, np.maximum.accumulate(cols[0] + cols[1] + cols[2]), out=g)
+                np.maximum(g_xy, np.maximum.accumulate(cols[0] + cols[1]), out=g_xy)
+                np.maximum(g_z, np.maximum.accumulate(cols[2]), out=g_z)
+    return g, g_xy, g_z

@@ -63,12 +63,14 @@ vehicle being any less safe).
 PX4's velocity integral (the px4-v1.16 loop). Every rollout starts from PX4's velocity-PID
 integral: ``VehicleState.velocity_integral_mps2`` when it comes with a finite
 ``integral_bound_mps2`` (the daemon's ``integral_observer`` reconstructs it from PX4's
-POSITION_TARGET_LOCAL_NED), else the steady prior drag/mass x v (horizontal; 0 vertical). Its
-half-width b (the state's bound, else ``integral_fallback_bound_mps2``, by default PX4's
-anti-windup bound g tan(tilt max) + drag/mass |v|, so the tube stays finite) widens sample
-k's clearance by b g(t_k), g the peak position deviation per m/s^2 of initial-integral error
-of the linearised loop (``integral_tube``; 0 for the cascade loops), added to the estimator
-tube in ``_filter_kernels._tightening``.
+POSITION_TARGET_LOCAL_NED and dead-reckons it with the setpoints sent), else the steady prior
+drag/mass x v (horizontal; 0 vertical). Its half-widths, horizontal b_xy and vertical b_z (the
+state's per-axis ``integral_half_width_mps2``, else its bound on both; without an observed
+interval ``integral_fallback_bound_mps2`` on both, by default PX4's anti-windup bounds g
+tan(tilt max) + drag/mass |v| horizontally and g vertically, so the tube stays finite),
+widen sample k's clearance by b_xy g_xy(t_k) + b_z g_z(t_k), g the peak position deviation
+per m/s^2 of initial-integral error of the linearised loop per column (``integral_tube``; 0
+for the cascade loops), added to the estimator tube in ``_filter_kernels._tightening``.
 
 Cost: two rollouts (λ's backup and the commit plan; a third only when the candidate fails)
 and about a hundred exact nearest-point queries per step at T = 2 s, dt = 10 ms; see
@@ -104,7 +106,7 @@ from companion.core.decision import (
     VehicleState,
 )
 from companion.core.filter_config import FilterConfig
-from companion.core.integral_tube import anti_windup_bound_mps2, integral_sensitivity_m_per_mps2
+from companion.core.integral_tube import anti_windup_bounds_mps2, integral_sensitivity_per_axis
 from companion.core.params import ModelParams
 from companion.core.performance_filter import BAND_TABLE_DV_MPS, band_table
 
@@ -177,17 +179,22 @@ class SafetyFilter:
         tube[fk.TUBE_RHO_MAX] = self.estimate_error.position_error_max_m
         tube[fk.TUBE_BETA] = self.estimate_error.velocity_bias_mps
         tube[fk.TUBE_WINDOW] = self.estimate_error.window_s
-        # The integral tube: g(t_k) per sample, over every plan's velocity-controlled steps.
-        g = integral_sensitivity_m_per_mps2(
+        # The integral tube: g_xy(t_k), g_z(t_k) per sample, over every plan's
+        # velocity-controlled steps (per column: integral_tube.integral_sensitivity_per_axis).
+        g_xy, g_z = integral_sensitivity_per_axis(
             model_params, self.dt_s, rows - 1, self.latency_steps + self.commit_steps
         )
-        tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows] = g
-        # Without an observed interval: the configured half-width around the steady prior,
-        # else PX4's anti-windup bound (|I| <= g tan(tilt) horizontally, g vertically) plus
-        # the prior itself (drag/mass |v|, added per state in step).
+        tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows] = g_xy
+        gz_at = int(tube[fk.TUBE_INT_GZ_AT])
+        tube[gz_at : gz_at + rows] = g_z
+        # Without an observed interval: the configured half-width around the steady prior
+        # on every axis, else PX4's anti-windup bounds (|I| <= g tan(tilt) horizontally, g
+        # vertically), horizontally plus the prior itself (drag/mass |v|, added in step).
         fallback = config.integral_fallback_bound_mps2
         self._integral_fallback_mps2 = (
-            anti_windup_bound_mps2(model_params) if fallback is None else float(fallback)
+            anti_windup_bounds_mps2(model_params)
+            if fallback is None
+            else (float(fallback), float(fallback))
         )
         self._fallback_adds_prior = fallback is None
         self._last_position = None  # the last valid state's position (fail-safe holds)
@@ -296,20 +303,30 @@ class SafetyFilter:
         # prior (see __init__); its half-width goes into the tube (module doc).
         bound = state.integral_bound_mps2
         observed = state.velocity_integral_mps2 is not None and 0.0 <= bound < math.inf
+        tube = ws["tube"]
         if observed and self._px4_loop:
             x[16:19] = state.velocity_integral_mps2
-            ws["tube"][fk.TUBE_INT_BOUND] = bound
+            b_xy = b_z = bound
+            hw = state.integral_half_width_mps2
+            if hw is not None:  # per axis, each within the bound (NaN or worse: the bound)
+                ok = np.isfinite(hw) & (hw >= 0.0)
+                hw = np.where(ok, np.minimum(hw, bound), bound)
+                b_xy, b_z = max(float(hw[0]), float(hw[1])), float(hw[2])
+            tube[fk.TUBE_INT_BOUND] = b_xy
+            tube[fk.TUBE_INT_BOUND_Z] = b_z
         elif self._px4_loop:
             x[16] = self._drag_per_mass * state.x[3]
             x[17] = self._drag_per_mass * state.x[4]
             x[18] = 0.0
-            b = self._integral_fallback_mps2
+            b_xy, b_z = self._integral_fallback_mps2
             if self._fallback_adds_prior:
-                b += max(abs(x[16]), abs(x[17]))
-            ws["tube"][fk.TUBE_INT_BOUND] = b
+                b_xy += max(abs(x[16]), abs(x[17]))
+            tube[fk.TUBE_INT_BOUND] = b_xy
+            tube[fk.TUBE_INT_BOUND_Z] = b_z
         else:
             x[16:19] = 0.0
-            ws["tube"][fk.TUBE_INT_BOUND] = 0.0
+            tube[fk.TUBE_INT_BOUND] = 0.0
+            tube[fk.TUBE_INT_BOUND_Z] = 0.0
         x[19:22] = state.x[3:6]  # the derivative filter at rest
         self._v_des[:] = v_des
         fk.filter_core(

@@ -11,7 +11,9 @@ import pytest
 from companion.core import _model_kernels as mk
 from companion.core.integral_tube import (
     anti_windup_bound_mps2,
+    anti_windup_bounds_mps2,
     integral_sensitivity_m_per_mps2,
+    integral_sensitivity_per_axis,
 )
 from companion.core.model import PredictionModel
 from companion.core.params import get_preset
@@ -78,3 +80,43 @@ def test_the_nonlinear_model_stays_inside_it(g116, speed_mps, steps_vel, axis):
                 # acceleration, a second-order term)
                 tol = 1.02 if b <= 0.5 else 1.15
                 assert np.all(dp <= tol * b * g116 + (2e-3 if b > 0.5 else 1e-4))
+
+
+def test_per_axis_it_splits_into_horizontal_and_vertical_parts(g116):
+    # GIVEN the per-axis tables of the same plans
+    g_xy, g_z = integral_sensitivity_per_axis(P116, DT_S, N, VEL_STEPS)
+    # THEN the envelope of the sum is at most the sum of the envelopes, and the vertical
+    # column moves the vehicle much less than the horizontal ones (the stiffer vertical loop:
+    # ~0.15 against ~0.8 m per m/s^2)
+    assert np.all(g116 <= g_xy + g_z + 1e-12)
+    assert np.all(np.diff(g_xy) >= 0.0)
+    assert np.all(np.diff(g_z) >= 0.0)
+    assert g_z.max() < 0.3 * g_xy.max()
+    # and the fallback bounds are g tan(tilt max) horizontally and g vertically
+    fb_xy, fb_z = anti_windup_bounds_mps2(P116)
+    assert fb_z == P116.gravity_mps2
+    assert fb_xy == pytest.approx(fb_z, rel=1e-3)
+
+
+@pytest.mark.parametrize("speed_mps", [0.0, 3.0, 5.0])
+@pytest.mark.parametrize("steps_vel", [0, VEL_STEPS])
+def test_the_nonlinear_model_stays_inside_the_per_axis_tube(speed_mps, steps_vel):
+    # GIVEN steady flight along x, kept or stopped, and a box tight horizontally and wide
+    # vertically (a dead-reckoned interval with the stream cut: b_xy 0.1, b_z 0.5)
+    g_xy, g_z = integral_sensitivity_per_axis(P116, DT_S, N, VEL_STEPS)
+    p = P116.as_array()
+    c = P116.airframe.drag_coeff_kgps / P116.airframe.mass_kg
+    x = np.zeros(mk.MODEL_DIM)
+    x[0:16] = PredictionModel(P116).hover_state(np.zeros(3))
+    x[3], x[mk.S_INT], x[mk.S_VF] = speed_mps, c * speed_mps, speed_mps
+    b = np.array([0.1, 0.1, 0.5])
+    for cmd_speed in {0.0, speed_mps}:
+        cmd = np.array([cmd_speed, 0.0, 0.0, 0.0])
+        nominal = _rollout(p, x, cmd, steps_vel)[:, 0:3]
+        # WHEN the initial integral is off on every corner of the box
+        for signs in itertools.product((-1.0, 1.0), repeat=3):
+            xp = x.copy()
+            xp[mk.S_INT : mk.S_INT + 3] += b * np.array(signs)
+            dp = np.linalg.norm(_rollout(p, xp, cmd, steps_vel)[:, 0:3] - nominal, axis=1)
+            # THEN every sample moves by at most b_xy g_xy(t_k) + b_z g_z(t_k) (2 %)
+            assert np.all(dp <= 1.02 * (b[0] * g_xy + b[2] * g_z) + 1e-4)

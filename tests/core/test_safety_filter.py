@@ -22,8 +22,8 @@ from companion.core import _filter_kernels as fk
 from companion.core.decision import Decision, Reason
 from companion.core.filter_config import FIELD_SPECS, FilterConfig
 from companion.core.integral_tube import (
-    anti_windup_bound_mps2,
-    integral_sensitivity_m_per_mps2,
+    anti_windup_bounds_mps2,
+    integral_sensitivity_per_axis,
 )
 from companion.core.model import PredictionModel
 from companion.core.params import PRESETS, get_preset
@@ -80,13 +80,13 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
 
 def brute_barrier(
     traj, dt_s, pts, clear_radius, stop_speed, hb_time, coast_s, tube=(0.0,) * 6, k_vel=0,
-    int_bound=0.0, int_g=None,
+    int_bound=0.0, int_g=None, int_bound_z=0.0, int_gz=None,
 ):  # fmt: skip
     """The definition of the tightened h_T^Ω, by querying every sample against every point;
     the estimator tube (rho0, rate, rho_max, beta, window, age): min(rho0 + rate w, rho_max)
     with w = age (+ the held time after k_vel steps, at most window) plus beta x the
-    velocity-controlled time up to the sample, plus the integral tube int_bound x int_g[k],
-    grows every sample k."""
+    velocity-controlled time up to the sample, plus the integral tube int_bound x int_g[k] +
+    int_bound_z x int_gz[k], grows every sample k."""
     rho0, rate, rho_max, beta, window, age = tube
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
@@ -105,6 +105,8 @@ def brute_barrier(
     c += np.minimum(rho0 + rate * w, rho_max) + beta * dt_s * np.minimum(k, k_vel)
     if int_g is not None:
         c += int_bound * np.asarray(int_g)[: n + 1]
+    if int_gz is not None:
+        c += int_bound_z * np.asarray(int_gz)[: n + 1]
     c[n] += coast_s * speeds[n]
     h_min = float((d - c).min())
     h_b = (stop_speed - speeds[n]) * hb_time
@@ -157,10 +159,18 @@ def test_pruned_barrier_equals_brute_force(
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
     # (the integral tube: a random per-sample g, as integral_tube's, rising to ~0.4 m/(m/s^2))
+    # and a vertical g_z and half-width beside the horizontal ones)
     int_g = np.maximum.accumulate(rng.uniform(0.0, 0.4, size=n + 1) * np.linspace(0, 1, n + 1))
-    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, coast_s, tube, k_vel, int_bound, int_g)
-    tube = np.concatenate([tube, [int_bound], int_g])
-    assert (fk.TUBE_INT_BOUND, fk.TUBE_INT_G) == (6, 7)
+    int_gz = np.maximum.accumulate(rng.uniform(0.0, 0.1, size=n + 1))
+    int_bound_z = 2.0 * int_bound + 0.1
+    ref = brute_barrier(
+        traj, dt, pts, 0.45, 0.3, 10.0, coast_s, tube, k_vel, int_bound, int_g, int_bound_z,
+        int_gz,
+    )  # fmt: skip
+    tube = np.concatenate([tube, [int_bound, int_bound_z, 9 + n + 1], int_g, int_gz])
+    assert (fk.TUBE_INT_BOUND, fk.TUBE_INT_BOUND_Z, fk.TUBE_INT_GZ_AT, fk.TUBE_INT_G) == (
+        6, 7, 8, 9,
+    )  # fmt: skip
     for tail_box_m in (0.0, 0.01):
         h_t, h_min, h_b, _, queries = fk.trajectory_barrier(
             traj, n, dt, tree, 0.45, 0.3, 10.0, coast_s, tube, k_vel, tail_box_m, 1e3, ck, box
@@ -240,24 +250,32 @@ def test_the_integral_tube_grows_the_hover_barrier():
     filt = SafetyFilter(EXACT_ESTIMATE.replace(integral_fallback_bound_mps2=None), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     rows = filt.latency_steps + filt.commit_steps + filt.n_backup + 1
-    g = integral_sensitivity_m_per_mps2(
+    g_xy, g_z = integral_sensitivity_per_axis(
         params, filt.dt_s, rows - 1, filt.latency_steps + filt.commit_steps
     )
+    end = filt.n_backup + 1
     clear_m = params.airframe.vehicle_radius_m + filt.config.hard_margin_m
     h_exact = 2.5 - clear_m  # below h_b (stop speed x stop barrier time, at rest)
     stop = Command(0.0, (0.0, 0.0, 0.0))
     for bound in (0.0, 0.1, 0.6):
         d = filt.step(VehicleState(0.0, x, np.zeros(3), bound), wall_cloud(2.5), stop, 0.0)
-        # THEN h_T^Ω is the geometry less bound x g at the backup's end (the hold stands
-        # still, and g only grows)
-        assert d.h_T_m == pytest.approx(h_exact - bound * g[filt.n_backup + 1], abs=1e-6)
-    # and without an interval the fallback is PX4's anti-windup bound (g tan 45 deg at
-    # rest): a tube of metres, finite
+        # THEN h_T^Ω is the geometry less bound x (g_xy + g_z) at the backup's end (the hold
+        # stands still, and g only grows)
+        assert d.h_T_m == pytest.approx(h_exact - bound * (g_xy[end] + g_z[end]), abs=1e-6)
+    # and per axis (a dead-reckoned interval: tight horizontally, wide vertically) each
+    # half-width takes its own g: b_xy g_xy + b_z g_z
+    state = VehicleState(0.0, x, np.zeros(3), 1.5, (0.1, 0.2, 1.5))
+    d = filt.step(state, wall_cloud(2.5), stop, 0.0)
+    assert d.h_T_m == pytest.approx(h_exact - 0.2 * g_xy[end] - 1.5 * g_z[end], abs=1e-6)
+    assert g_z[end] < 0.3 * g_xy[end]  # the vertical loop is the stiffer: b_z costs less
+    # and without an interval the fallback is PX4's anti-windup bounds (g tan 45 deg and g
+    # at rest): a tube of metres, finite
     h_exact = 12.0 - clear_m
     cloud = wall_cloud(12.0)
     d = filt.step(VehicleState(0.0, x), cloud, stop, 0.0)
-    fallback = anti_windup_bound_mps2(params)
-    assert d.h_T_m == pytest.approx(h_exact - fallback * g[filt.n_backup + 1], abs=1e-6)
+    fb_xy, fb_z = anti_windup_bounds_mps2(params)
+    tube = fb_xy * g_xy[end] + fb_z * g_z[end]
+    assert d.h_T_m == pytest.approx(h_exact - tube, abs=1e-6)
     assert 5.0 < h_exact - d.h_T_m < 10.0
     # and an interval that says "unknown" (inf) is the fallback too
     d_inf = filt.step(VehicleState(0.0, x, np.zeros(3), math.inf), cloud, stop, 0.0)
@@ -350,9 +368,10 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     prior = [c * x[3], c * x[4], 0.0] if model.params.loop == "px4" else [0.0, 0.0, 0.0]
     int_bound = 0.3
     rows = filt.latency_steps + filt.commit_steps + filt.n_backup + 1
-    int_g = integral_sensitivity_m_per_mps2(
+    g_xy, g_z = integral_sensitivity_per_axis(
         model.params, cfg.dt_s, rows - 1, filt.latency_steps + filt.commit_steps
     )
+    int_g = g_xy + g_z  # one bound on every axis
     tube_m = e.position_error_max_m + e.velocity_bias_mps * filt.n_backup * filt.dt_s
     tube_m += int_bound * int_g.max()
     cloud = wall_cloud(radius + cfg.hard_margin_m + stop_distance_m(name, 2.0) + 1.2 + tube_m)

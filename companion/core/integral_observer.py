@@ -50,9 +50,9 @@ know, as ``coverage`` standard deviations of the random parts plus the determini
 - a feed-forward bound given by the caller (0 in offboard; PX4's acceleration limits in
   Hold or Position mode, whose smoothed trajectories feed forward an acceleration).
 
-**With age.** The integral moves at ``dI/dt = K_i e``, ``e`` the integrator's input:
-``v_sp - v``, zeroed by the vertical anti-windup, and modified by the horizontal tracking
-anti-windup to ``e - (2 / P)(a_sp - a_produced)``, which stays below
+**With age, without the sent setpoint.** The integral moves at ``dI/dt = K_i e``, ``e`` the
+integrator's input: ``v_sp - v``, zeroed by the vertical anti-windup, and modified by the
+horizontal tracking anti-windup to ``e - (2 / P)(a_sp - a_produced)``, which stays below
 ``max(|v_sp - v|, 2 a_max / P)`` (``a_produced`` along ``a_sp``: PX4's tilt limit keeps the
 direction); vertically PX4 also folds each hover-thrust update into
 the integral (``updateHoverThrust``), an extra ``z_integral_drift_mps3``. PX4 limits
@@ -70,6 +70,59 @@ grown to its stamp (both contain the truth; disjoint means an assumption failed:
 the middle of that intersection (the tightest symmetric box; the raw evaluation of (1) is
 :attr:`IntegralObserver.last_reconstruction`).
 
+**Dead reckoning with the sent setpoint.** The growth above assumes PX4 may fly any allowed
+setpoint. Backstop knows the one it sent (:meth:`IntegralObserver.on_sent`, with ``flown``
+False outside offboard, where PX4 flies its own), so between reconstructions - and when the
+stream is late, cut or gone - the interval is carried forward by PX4's own integrator,
+
+    dI/dt = K_i u,   u = v_sp - v  (modified by the anti-windup, below)
+
+per axis, K_i = MPC_XY_VEL_I_ACC / MPC_Z_VEL_I_ACC (the preset's ``Px4LoopGains``, as the
+model's), ``v`` the velocity estimate (the state stream: PX4's own estimate), ``v_sp`` the
+sent velocity, or for a hold MPC_XY_P / MPC_Z_P (p_hold - p) with ``p`` the position estimate
+(no feed-forward), limited as PX4 limits it (horizontal norm MPC_XY_VEL_MAX, vertical
+[-MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN]). Piece by piece between velocity samples and setpoint
+starts, trapezoidal, both ends of the interval move: ``lo += K_i min u``, ``hi += K_i max u``
+with ``u`` evaluated at the interval's center and eight corners (u depends on I through the
+anti-windup), mirroring the shim (``sitl_shim.px4_position_control``) and the model
+(deviation 12 of ``_model_kernels``): the tracking anti-windup ``u_xy = e_xy - (2 / P)(a_sp -
+a_produced)``, ``a_produced`` along ``a_sp`` with magnitude ``(g - a_z) tan(tilt)`` (the hover
+thrust cancels; tilt limited to MPC_TILTMAX_AIR), so a downward demand or the tilt limit
+winds it; where a thrust limit may act (specific thrust outside ``thrust_clear_*``) the
+vertical input may be 0 (PX4 freezes it) and the horizontal anything up to the hard bound;
+above ``xy_unsaturated_mps2`` of horizontal demand the horizontal input may be 0 (measured on
+PX4 SIH, not in the shim's model); ``|I_z| <= g`` is PX4's clamp, applied to each end (a
+monotone map: the interval shrinks when pushed into it). The dead reckoning's own error is
+added to the half-width:
+
+- the estimate between samples: PX4's loop sees every estimate tick, the stream one in five.
+  The unseen path is the Brownian bridge of intensity ``q`` above; its integral over a piece
+  of length L has variance ``q L^3 / 12``, independent across pieces, so ``coverage x K_i x
+  sqrt(sum q L^3 / 12)`` (~1e-3 m/s^2 after 2 s at SIH's q);
+- PX4 integrates per tick (rectangles): ``K_i |e_b - e_a| dt / 2`` per piece;
+- a hold: the position between samples, ``|p - p_lin| <= L |dv| / 8 + coverage sqrt(q L^3 /
+  12)``, through MPC_*_P: ``K_i P_pos`` times that, per second;
+- the setpoint's timing: PX4 uses a setpoint from ``stamp + setpoint_delay_s``, give or take
+  ``setpoint_delay_spread_s`` (the link, its next tick, the time alignment, one lost period):
+  ``K_i |dv_sp| x spread`` per change (the hard rate over twice the spread if either side is
+  unknown), counted for changes within the spread of the interval's ends too;
+- vertically the hover-thrust updates, ``z_integral_drift_mps3`` per second (the dominant
+  term: PX4 folds each update into I_z, which no setpoint predicts);
+- past the newest velocity sample (a stale state), the hard growth.
+
+Where nothing was sent, it is not flown (``flown`` False), a hold lacks a position, or the
+velocity history has a gap, that piece grows by the hard bound, as before. The dead reckoning
+always starts from a reconstruction: with no stream ever the integral stays unknown and the
+filter uses its prior (drag/mass x v) with the fallback half-width (PX4's anti-windup bound).
+Dead reckoning cannot make an unknown integral known - the error of I obeys d(dI)/dt = 0 -
+except through a clamp (the vertical +-g), and the shim resets the integral only on arming
+(PX4 resets it on arming and while landed), which the daemon does not observe, so nothing
+else is relied on. Measured (``python -m companion.core.integral_effect``): on the shim the
+true integral stays inside at every state with the stream cut for 3 s (error / half-width
+<= 0.66); on PX4 SIH's v2 recording with the stream withheld for 0.1-2 s the reconstructed
+truth is inside at 98-99 % of rows and the interval meets the truth's own (its base) at
+>= 99.5 % (tests/core/test_integral_dead_reckoning.py).
+
 Before any reconstruction, and on an axis never velocity-controlled, the integral is unknown:
 center 0, half-width inf.
 
@@ -80,8 +133,9 @@ cannot see is the estimate between samples; a hard bound on it would need a boun
 estimate's per-tick increments, and one built on a 25 m/s^2 rate is about +-0.7 m/s^2
 horizontally (wider than the drag at 1 m/s), so that part is a coverage bound on a measured
 intensity - the shim's errors stay below 0.61 of it (tests/core/test_integral_observer.py).
-Between samples nothing about the setpoint is known, so the growth is a hard bound from PX4's
-own limits, with the center held rather than predicted.
+Without the sent setpoint, nothing about it is known between samples, so the growth is a hard
+bound from PX4's own limits, with the center held rather than predicted; with it, the
+integral is dead-reckoned (above).
 
 Bad input never raises: non-finite or absurd values and stamps that do not increase are
 rejected; a target whose velocity never comes is dropped; each is counted in
@@ -90,6 +144,7 @@ rejected; a target whose velocity never comes is dropped; each is counted in
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 from dataclasses import dataclass, fields
@@ -118,6 +173,9 @@ _ROUND_OUT_MPS2 = 1e-9
 _STAMP_EPS_S = 1e-6  # ODOMETRY's time_usec truncates the same instant to the microsecond
 _WEIGHT_HORIZON = 6.0  # filter time constants summed over in the variance factor (e^-12)
 _PEAK_BUCKETS = 5  # the recent peak of the roughness, kept in this many buckets
+_ABSURD_POSITION_M = 1.0e5
+_CORNER_MAX_MPS2 = 1.0  # widest integral box the input's corner evaluation is used on
+_UNKNOWN, _VELOCITY, _HOLD = 0, 1, 2  # kinds of sent setpoint
 
 
 def integral_from_setpoints(acc_sp, vel_sp, vel, vel_deriv, p_gain, d_gain):
@@ -148,6 +206,8 @@ _GAIN_RANGES = {
     "z_i": (0.2, 3.0),
     "z_d": (0.0, 2.0),
     "veld_lp_hz": (0.0, 10.0),
+    "xy_pos_p": (0.0, 2.0),
+    "z_pos_p": (0.1, 1.5),
 }
 
 
@@ -165,10 +225,28 @@ class VelocityPidGains:
     z_i: float = 2.0  # MPC_Z_VEL_I_ACC, 1/s^2
     z_d: float = 0.0  # MPC_Z_VEL_D_ACC
     veld_lp_hz: float = 5.0  # MPC_VELD_LP, Hz (0: no filtering)
+    xy_pos_p: float = 0.95  # MPC_XY_P, 1/s: a hold's v_sp = P_pos (p_hold - p)
+    z_pos_p: float = 1.0  # MPC_Z_P, 1/s
 
     def __post_init__(self) -> None:
         for f in fields(self):
             _check(self, f.name, *_GAIN_RANGES[f.name])
+
+    @classmethod
+    def from_px4_loop(cls, loop) -> VelocityPidGains:
+        """The gains of a ``params.Px4LoopGains`` (the model preset's: one source of PX4's
+        gains for the model, the observer and the fit)."""
+        return cls(
+            xy_p=loop.MPC_XY_VEL_P_ACC,
+            xy_i=loop.MPC_XY_VEL_I_ACC,
+            xy_d=loop.MPC_XY_VEL_D_ACC,
+            z_p=loop.MPC_Z_VEL_P_ACC,
+            z_i=loop.MPC_Z_VEL_I_ACC,
+            z_d=loop.MPC_Z_VEL_D_ACC,
+            veld_lp_hz=loop.MPC_VELD_LP,
+            xy_pos_p=loop.MPC_XY_P,
+            z_pos_p=loop.MPC_Z_P,
+        )
 
     @property
     def p(self) -> np.ndarray:
@@ -181,6 +259,10 @@ class VelocityPidGains:
     @property
     def d(self) -> np.ndarray:
         return np.array([self.xy_d, self.xy_d, self.z_d])
+
+    @property
+    def pos_p(self) -> np.ndarray:
+        return np.array([self.xy_pos_p, self.xy_pos_p, self.z_pos_p])
 
 
 _CONFIG_RANGES = {
@@ -201,6 +283,12 @@ _CONFIG_RANGES = {
     "max_pending": (1, 1024),
     "max_lead_s": (0.0, 60.0),
     "restart_jump_s": (0.01, 3600.0),
+    "setpoint_delay_s": (0.0, 1.0),
+    "setpoint_delay_spread_s": (0.0, 1.0),
+    "xy_unsaturated_mps2": (0.0, 100.0),
+    "thrust_clear_min_mps2": (0.0, 100.0),
+    "thrust_clear_max_mps2": (0.0, 100.0),
+    "max_setpoints": (2, 100000),
 }
 
 
@@ -226,11 +314,26 @@ class ObserverConfig:
     max_pending: int = 16  # targets waiting for their velocity sample
     max_lead_s: float = 0.5  # a target stamped further ahead of the newest velocity: absurd
     restart_jump_s: float = 1.0  # a velocity this much older than the newest: a new time base
+    # Dead reckoning with the sent setpoint (module docstring, "Dead reckoning"):
+    setpoint_delay_s: float = 0.01  # from the sent stamp (vehicle time) to PX4's first use
+    # +- around it: the link, PX4's next tick, the time alignment, one lost setpoint period
+    setpoint_delay_spread_s: float = 0.05
+    # PX4's thrust limits cannot clip a specific thrust demand between these (m/s^2): its
+    # minimum MPC_THR_MIN 0.12 is 0.12 g / hover, 2.4 at SIH's hover 0.49 (3.9 at 0.3); its
+    # maximum, with MPC_THR_XY_MARG, 0.95 g / hover, 19 at 0.49 (13.3 at 0.7)
+    thrust_clear_min_mps2: float = 4.0
+    # above this horizontal demand the integral may also stop: PX4 v1.16 SIH's is seen to
+    # in the first ~0.3 s of 3-5 m/s steps (|a_xy| 5-9.4 m/s^2), where the model of its
+    # anti-windup (the shim's) still integrates at K_i x 3.5 m/s
+    xy_unsaturated_mps2: float = 3.0
+    thrust_clear_max_mps2: float = 13.0
+    max_setpoints: int = 4096  # sent setpoints kept (changes only)
 
     def __post_init__(self) -> None:
         for f in fields(self):
             _check(self, f.name, *_CONFIG_RANGES[f.name])
         object.__setattr__(self, "max_pending", int(self.max_pending))
+        object.__setattr__(self, "max_setpoints", int(self.max_setpoints))
         window = self.stamp_skew_s + self.stamp_resolution_s
         if window >= 1.0 / self.loop_rate_hz:
             raise ValueError(
@@ -273,6 +376,12 @@ class IntegralEstimate:
         """One half-width for all axes (the largest), as ``VehicleState`` carries it."""
         return float(np.max(self.half_width_mps2))
 
+    @property
+    def half_width_core_mps2(self) -> np.ndarray:
+        """The per-axis half-widths in the core frame's axis order (x, y, z: the same
+        magnitudes, the axes only change sign)."""
+        return self.half_width_mps2.copy()
+
 
 @dataclass(frozen=True)
 class Reconstruction:
@@ -295,6 +404,7 @@ class _VelocityHistory:
         self.y = np.zeros((self.capacity, 3))
         self.q = np.zeros((self.capacity, 3))
         self.c = np.zeros((self.capacity, 3))  # integral of K_i e_max (+ drift), m/s^2
+        self.p = np.full((self.capacity, 3), math.nan)  # position estimate (NaN: not given)
         self.n = 0
         self.segment_start = 0  # first index of the current gap-free segment
 
@@ -306,17 +416,43 @@ class _VelocityHistory:
     def newest_s(self) -> float:
         return float(self.t[self.n - 1]) if self.n else -math.inf
 
-    def append(self, t, v, y, q, c) -> None:
+    def append(self, t, v, y, q, c, p) -> None:
         if self.n == self.capacity:
             keep = self.capacity // 2
             drop = self.n - keep
-            for a in (self.t, self.v, self.y, self.q, self.c):
+            for a in (self.t, self.v, self.y, self.q, self.c, self.p):
                 a[:keep] = a[drop : self.n]
             self.n = keep
             self.segment_start = max(0, self.segment_start - drop)
         k = self.n
         self.t[k], self.v[k], self.y[k], self.q[k], self.c[k] = t, v, y, q, c
+        self.p[k] = p
         self.n += 1
+
+
+@dataclass(frozen=True)
+class _Sent:
+    """A setpoint Backstop sent: in force at PX4 from ``start_s`` (nominally), of ``kind``
+    (_VELOCITY: v_sp NED; _HOLD: the point NED; _UNKNOWN: PX4 flies its own)."""
+
+    start_s: float
+    kind: int
+    vec: np.ndarray
+
+
+@dataclass
+class _DeadReckoning:
+    """The dead-reckoned interval from the reconstruction at ``anchor_s`` to ``t_s``: the
+    nominal ends ``lo``/``hi`` (through PX4's clamps), the variance sum of the estimate
+    between samples (``var``, (m/s)^2 s^2 per axis, times K_i^2 later) and the deterministic
+    widening ``det`` (m/s^2)."""
+
+    anchor_s: float
+    t_s: float
+    lo: np.ndarray
+    hi: np.ndarray
+    var: np.ndarray
+    det: np.ndarray
 
 
 class IntegralObserver:
@@ -339,6 +475,8 @@ class IntegralObserver:
         "velocity_gaps",
         "inconsistent",
         "resets",
+        "setpoints",
+        "rejected_setpoints",
     )
 
     def __init__(
@@ -361,7 +499,12 @@ class IntegralObserver:
         # the horizontal tracking anti-windup's input stays below 2 a_max / P
         self._e_floor = np.array([2.0 * self._prior[0] / self._p[0]] * 2 + [0.0])
         self._drift = np.array([0.0, 0.0, c.z_integral_drift_mps3])
+        self._pos_p = g.pos_p
+        self._tan_tilt = math.tan(math.radians(c.tilt_max_deg))
+        self._g = GRAVITY_MPS2
         self._hist = _VelocityHistory(int(math.ceil(c.history_s * c.loop_rate_hz)))
+        # the sent setpoints (changes only): (in force from, kind, vector, flown)
+        self._sent: deque[_Sent] = deque(maxlen=c.max_setpoints)
         self._pending: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque()
         self.counters: dict[str, int] = dict.fromkeys(self.COUNTERS, 0)
         self._clear()
@@ -377,6 +520,8 @@ class IntegralObserver:
         self._rec_t = math.nan
         self._rec_c = np.zeros(3)
         self._rec_b = np.full(3, math.inf)
+        self._sent.clear()
+        self._dr_cache: _DeadReckoning | None = None
 
     # ------------------------------------------------------------------ input
     def reset(self) -> None:
@@ -384,14 +529,20 @@ class IntegralObserver:
         self._clear()
         self.counters["resets"] += 1
 
-    def on_velocity(self, stamp_s: float, velocity_ned_mps) -> bool:
-        """A velocity estimate (NED, m/s) at ``stamp_s``; False (counted) if rejected."""
+    def on_velocity(self, stamp_s: float, velocity_ned_mps, position_ned_m=None) -> bool:
+        """A velocity estimate (NED, m/s) at ``stamp_s``, with the position estimate (NED, m;
+        needed to dead-reckon through a position hold); False (counted) if rejected."""
         try:
             t = float(stamp_s)
             v = np.array(velocity_ned_mps, dtype=np.float64).reshape(3)
+            p = np.full(3, math.nan)
+            if position_ned_m is not None:
+                p = np.array(position_ned_m, dtype=np.float64).reshape(3)
         except (TypeError, ValueError):
             self.counters["rejected_non_finite"] += 1
             return False
+        if not np.all(np.isfinite(p)) or np.any(np.abs(p) > _ABSURD_POSITION_M):
+            p = np.full(3, math.nan)  # the velocity is still good: only the hold is not
         if not (math.isfinite(t) and np.all(np.isfinite(v))):
             self.counters["rejected_non_finite"] += 1
             return False
@@ -405,8 +556,51 @@ class IntegralObserver:
                 return False
             self.reset()  # the time base went back by more than a jitter: a new one
         self.counters["velocities"] += 1
-        self._add_velocity(t, v)
+        self._add_velocity(t, v, p)
         self._process_pending()
+        return True
+
+    def on_sent(
+        self,
+        stamp_s: float,
+        velocity_ned_mps=None,
+        hold_position_ned_m=None,
+        flown: bool = True,
+    ) -> bool:
+        """What Backstop sent PX4 at ``stamp_s`` (vehicle time): a velocity setpoint (NED,
+        m/s) or a hold of ``hold_position_ned_m`` (NED, m; position only, no feed-forward).
+        ``flown``: PX4 flies it (offboard); False: PX4 flies its own setpoints, unknown here.
+        The integral is dead-reckoned with it between reconstructions (module docstring).
+        False (counted) if rejected; a repeat of the setpoint in force is not stored."""
+        try:
+            t = float(stamp_s)
+            if hold_position_ned_m is not None:
+                kind, vec = _HOLD, np.array(hold_position_ned_m, dtype=np.float64).reshape(3)
+            elif velocity_ned_mps is not None:
+                kind, vec = _VELOCITY, np.array(velocity_ned_mps, dtype=np.float64).reshape(3)
+            else:
+                kind, vec = _UNKNOWN, np.zeros(3)
+        except (TypeError, ValueError):
+            self.counters["rejected_setpoints"] += 1
+            return False
+        limit = _ABSURD_POSITION_M if kind == _HOLD else _ABSURD_VELOCITY_MPS
+        if not (math.isfinite(t) and np.all(np.isfinite(vec))) or np.any(np.abs(vec) > limit):
+            self.counters["rejected_setpoints"] += 1
+            return False
+        if not flown:
+            kind, vec = _UNKNOWN, np.zeros(3)
+        start = t + self.config.setpoint_delay_s
+        last = self._sent[-1] if self._sent else None
+        if last is not None and start <= last.start_s:
+            self.counters["rejected_setpoints"] += 1
+            return False
+        self.counters["setpoints"] += 1
+        if last is not None and last.kind == kind and np.array_equal(last.vec, vec):
+            return True
+        self._sent.append(_Sent(start, kind, vec))
+        cache = self._dr_cache
+        if cache is not None and start - self.config.setpoint_delay_spread_s <= cache.t_s:
+            self._dr_cache = None  # it changes what the cache has integrated
         return True
 
     def on_target(
@@ -462,8 +656,7 @@ class IntegralObserver:
         t = float(stamp_s)
         if not (math.isfinite(t) and math.isfinite(self._rec_t)):
             return IntegralEstimate(t, np.zeros(3), np.full(3, math.inf), math.inf)
-        grow = self._growth(self._rec_t, t)
-        lo, hi = self._clip(self._rec_c - self._rec_b - grow, self._rec_c + self._rec_b + grow)
+        lo, hi = self._clip(*self._interval_at(t))
         known = np.isfinite(self._rec_b)
         center = np.where(known, 0.5 * (lo + hi), 0.0)
         # rounded outward: an integral on the prior's edge (PX4's vertical clamp) stays inside
@@ -498,10 +691,10 @@ class IntegralObserver:
         speed = np.abs(v) + self._prior * extra_s
         return self._i * np.maximum(self._lim + speed, self._e_floor) + self._drift
 
-    def _add_velocity(self, t: float, v: np.ndarray) -> None:
+    def _add_velocity(self, t: float, v: np.ndarray, p: np.ndarray) -> None:
         h = self._hist
         if not h.n:
-            h.append(t, v, np.zeros(3), self._q_now(), np.zeros(3))
+            h.append(t, v, np.zeros(3), self._q_now(), np.zeros(3), p)
             h.segment_start = 0
             return
         k = h.n - 1
@@ -511,7 +704,7 @@ class IntegralObserver:
             # Too long to interpolate across: the derivative filter starts again; the growth
             # integral goes on, with the larger of the two rates over the gap.
             self.counters["velocity_gaps"] += 1
-            h.append(t, v, np.zeros(3), self._q_now(), cum)
+            h.append(t, v, np.zeros(3), self._q_now(), cum, p)
             h.segment_start = h.n - 1
             return
         s = (v - h.v[k]) / step
@@ -520,7 +713,7 @@ class IntegralObserver:
             h1 = h.t[k] - h.t[k - 1]
             z = (v - h.v[k]) - (step / h1) * (h.v[k] - h.v[k - 1])
             self._update_roughness(t, step, z * z / (step * (1.0 + step / h1)))
-        h.append(t, v, y, self._q_now(), cum)
+        h.append(t, v, y, self._q_now(), cum, p)
 
     def _update_roughness(self, t: float, dt: float, q_sample: np.ndarray) -> None:
         c = self.config
@@ -624,8 +817,7 @@ class IntegralObserver:
         # this reconstruction, intersected with the previous interval grown to its stamp
         lo_p, hi_p = np.full(3, -math.inf), np.full(3, math.inf)
         if math.isfinite(self._rec_t):
-            grow = self._growth(self._rec_t, t_at)
-            lo_p, hi_p = self._rec_c - self._rec_b - grow, self._rec_c + self._rec_b + grow
+            lo_p, hi_p = self._interval_at(t_at)
         lo_n, hi_n = rec - base, rec + base
         lo = np.where(observed, np.maximum(lo_n, lo_p), lo_p)
         hi = np.where(observed, np.minimum(hi_n, hi_p), hi_p)
@@ -638,6 +830,7 @@ class IntegralObserver:
         self._rec_c = np.where(known, 0.5 * (lo + hi), 0.0)
         self._rec_b = np.where(known, 0.5 * (hi - lo), math.inf)
         self._rec_t = t_at
+        self._dr_cache = None
         self.counters["reconstructed"] += 1
 
     def _deriv_variance_factor(self, t: float, j: int, f: float) -> float:
@@ -675,6 +868,220 @@ class IntegralObserver:
             s1 = w0 * (1.0 - beta**n) / (1.0 - beta)
             s2 = w0 * w0 * (1.0 - beta ** (2.0 * n)) / (1.0 - beta * beta)
         return np.maximum(s2 - s1 * s1 / m, 0.0)
+
+    # ------------------------------------------------------------------ dead reckoning
+    def _interval_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The interval (lo, hi), before the prior box, at ``t``: from the newest
+        reconstruction dead-reckoned with the sent setpoints (module docstring); before it,
+        the hard growth backwards."""
+        lo0, hi0 = self._rec_c - self._rec_b, self._rec_c + self._rec_b
+        if t < self._rec_t:
+            grow = self._growth(self._rec_t, t)
+            return lo0 - grow, hi0 + grow
+        st = self._dr_cache
+        if st is None or st.anchor_s != self._rec_t or st.t_s > t:
+            st = self._dr_start(lo0, hi0)
+        upto = min(t, self._hist.newest_s)
+        if upto > st.t_s:
+            st = self._dr_advance(st, upto)
+            self._dr_cache = st
+        lo, hi, det = st.lo.copy(), st.hi.copy(), st.det.copy()
+        if t > st.t_s:  # past the newest velocity sample: the hard bound
+            h = self._hist
+            extra = t - st.t_s
+            g = self._rate_any(h.v[h.n - 1], extra) * extra
+            lo -= g
+            hi += g
+        # changes whose nominal start is later but may already be in force
+        spread = self.config.setpoint_delay_spread_s
+        for k in self._sent_between(t, t + spread):
+            det += self._change_term(k, t)
+        known = np.isfinite(self._rec_b)
+        lo, hi = np.where(known, lo, 0.0), np.where(known, hi, 0.0)
+        mid = 0.5 * (lo + hi)
+        half = 0.5 * (hi - lo) + self.config.coverage * self._i * np.sqrt(st.var) + det
+        return np.where(known, mid - half, -math.inf), np.where(known, mid + half, math.inf)
+
+    def _dr_start(self, lo0: np.ndarray, hi0: np.ndarray) -> _DeadReckoning:
+        t0 = self._rec_t
+        det = np.zeros(3)
+        for k in self._sent_between(t0 - self.config.setpoint_delay_spread_s, t0):
+            det += self._change_term(k, t0)  # a change just before may not be in force yet
+        return _DeadReckoning(t0, t0, lo0.copy(), hi0.copy(), np.zeros(3), det)
+
+    def _sent_between(self, a: float, b: float) -> range:
+        """Indices of the sent setpoints starting in (a, b]."""
+        starts = [s.start_s for s in self._sent]
+        return range(bisect.bisect_right(starts, a), bisect.bisect_right(starts, b))
+
+    def _sent_at(self, t: float) -> _Sent | None:
+        starts = [s.start_s for s in self._sent]
+        k = bisect.bisect_right(starts, t) - 1
+        return self._sent[k] if k >= 0 else None
+
+    def _change_term(self, k: int, t: float) -> np.ndarray:
+        """The widening for the sent setpoint k's start being uncertain by the delay spread:
+        K_i |v_sp(new) - v_sp(old)| x spread (the hard rate over twice the spread if either
+        is unknown to us)."""
+        spread = self.config.setpoint_delay_spread_s
+        v, p, _, _ = self._at(t)
+        new = self._sent[k]
+        old = self._sent[k - 1] if k > 0 else None
+        a = self._setpoint_velocity(new, p)
+        b = None if old is None else self._setpoint_velocity(old, p)
+        if a is None or b is None:
+            return self._rate(v) * 2.0 * spread
+        return self._i * np.abs(a - b) * spread
+
+    def _setpoint_velocity(self, sent: _Sent | None, p: np.ndarray) -> np.ndarray | None:
+        """PX4's velocity setpoint for ``sent`` at position ``p``, limited as PX4 limits it
+        (horizontal norm MPC_XY_VEL_MAX, vertical [-MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN]);
+        None if unknown."""
+        if sent is None or sent.kind == _UNKNOWN:
+            return None
+        if sent.kind == _HOLD:
+            if not np.all(np.isfinite(p)):
+                return None
+            v = self._pos_p * (sent.vec - p)
+        else:
+            v = sent.vec.copy()
+        c = self.config
+        n = math.hypot(v[0], v[1])
+        if n > c.xy_vel_max_mps:
+            v[0:2] *= c.xy_vel_max_mps / n
+        v[2] = min(max(v[2], -c.z_vel_max_up_mps), c.z_vel_max_dn_mps)
+        return v
+
+    def _at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """(v, p, y, j) at ``t`` by linear interpolation in history interval j (j = -1:
+        outside the history or across a gap: v, p the nearest sample's, y 0)."""
+        h = self._hist
+        if h.n < 2 or t < h.t[0] or t > h.t[h.n - 1]:
+            k = 0 if h.n and t < h.t[0] else h.n - 1
+            return h.v[k].copy(), h.p[k].copy(), np.zeros(3), -1
+        j = min(int(np.searchsorted(h.t[: h.n], t, side="right")) - 1, h.n - 2)
+        span = h.t[j + 1] - h.t[j]
+        if span > self.config.max_velocity_gap_s:
+            return h.v[j].copy(), h.p[j].copy(), np.zeros(3), -1
+        u = t - h.t[j]
+        f = u / span
+        s = (h.v[j + 1] - h.v[j]) / span
+        v = h.v[j] + s * u
+        p = h.p[j] + f * (h.p[j + 1] - h.p[j])
+        return v, p, s + (h.y[j] - s) * self._decay(u), j
+
+    def _input(self, e: np.ndarray, integral: np.ndarray, y: np.ndarray):
+        """PX4's integrator input for velocity error ``e`` at ``integral`` (derivative state
+        ``y``), as the shim and the model (deviation 12) compute it: the tracking anti-windup
+        e - (2 / P)(a_sp - a_produced) horizontally, a_produced along a_sp with magnitude
+        (g - a_z) tan(tilt), tilt = atan(|a_xy| / g) limited to MPC_TILTMAX_AIR (the hover
+        thrust cancels); above ``xy_unsaturated_mps2`` also the input with nothing produced
+        (the anti-windup's other extreme, or None); and whether a thrust limit may act
+        (specific thrust outside the clear range: the vertical integral may freeze, the
+        horizontal output be clipped)."""
+        c = self.config
+        g = self._g
+        acc = self._p * e + integral - self._d * y
+        h = math.hypot(acc[0], acc[1])
+        tan_eff = min(h / g, self._tan_tilt)
+        produced = max(g - acc[2], 0.0) * tan_eff
+        out = e.copy()
+        arw = 2.0 / self._p[0]
+        if h > produced and h > 0.0:
+            out[0:2] -= arw * (1.0 - produced / h) * acc[0:2]
+        alt = None
+        if h > c.xy_unsaturated_mps2:  # PX4's horizontal integral may stop (measured)
+            alt = out.copy()
+            alt[0:2] = 0.0
+        specific = (g - acc[2]) * math.sqrt(1.0 + tan_eff * tan_eff)
+        limited = not (c.thrust_clear_min_mps2 <= specific <= c.thrust_clear_max_mps2)
+        return out, alt, limited
+
+    def _increment(self, ea, eb, ya, yb, lo, hi, span):
+        """Bounds of the integral's change over a piece of ``span`` s with velocity errors
+        ea, eb at its ends, for any integral in [lo, hi]: the input evaluated at the box's
+        center and corners (it is smooth in the integral away from the tilt limit's corner;
+        a box wider than _CORNER_MAX_MPS2 is not trusted to it), trapezoidal in time."""
+        finite = np.isfinite(lo) & np.isfinite(hi)
+        half = np.where(finite, 0.5 * (hi - lo), math.inf)
+        mid = np.where(finite, 0.5 * (lo + hi), 0.0)
+        wide = not np.all(half <= _CORNER_MAX_MPS2)
+        pts = [mid]
+        if not wide:
+            for sx in (-1.0, 1.0):
+                for sy in (-1.0, 1.0):
+                    for sz in (-1.0, 1.0):
+                        pts.append(mid + half * np.array([sx, sy, sz]))
+        ends = []
+        limited = wide
+        for e, y in ((ea, ya), (eb, yb)):
+            vals = []
+            for pt in pts:
+                u, alt, lim = self._input(e, pt, y)
+                vals.append(u)
+                if alt is not None:
+                    vals.append(alt)
+                limited |= lim
+            vals = np.array(vals)
+            ends.append((vals.min(axis=0), vals.max(axis=0)))
+        k = self._i * span * 0.5
+        d_lo = k * (ends[0][0] + ends[1][0])
+        d_hi = k * (ends[0][1] + ends[1][1])
+        if limited:
+            # a thrust limit may act: horizontally |input| <= max(|e|, 2 a_max / P) (the
+            # tracking anti-windup), vertically the integral may freeze
+            e_max = np.maximum(np.maximum(np.abs(ea), np.abs(eb)), self._e_floor)
+            d_lo[0:2] = np.minimum(d_lo[0:2], -(self._i * e_max * span)[0:2])
+            d_hi[0:2] = np.maximum(d_hi[0:2], (self._i * e_max * span)[0:2])
+            d_lo[2], d_hi[2] = min(d_lo[2], 0.0), max(d_hi[2], 0.0)
+        return d_lo, d_hi
+
+    def _dr_advance(self, st: _DeadReckoning, t1: float) -> _DeadReckoning:
+        """Integrate dI/dt = K_i (v_sp - v) from ``st.t_s`` to ``t1`` (<= the newest
+        velocity sample), piece by piece between velocity samples and setpoint starts."""
+        h = self._hist
+        c = self.config
+        lo, hi, var, det = st.lo.copy(), st.hi.copy(), st.var.copy(), st.det.copy()
+        starts = [s.start_s for s in self._sent]
+        a = st.t_s
+        g = self._g
+        while a < t1:
+            k = int(np.searchsorted(h.t[: h.n], a, side="right"))
+            r = bisect.bisect_right(starts, a)
+            b = min(t1, h.t[k] if k < h.n else math.inf, starts[r] if r < len(starts) else math.inf)
+            span = b - a
+            va, pa, ya, ja = self._at(a)
+            vb, pb, yb, jb = self._at(b)
+            j = ja if ja >= 0 else jb
+            sent = self._sent[r - 1] if r > 0 else None
+            vsp_a = self._setpoint_velocity(sent, pa)
+            vsp_b = self._setpoint_velocity(sent, pb)
+            if j < 0 or ja != jb and min(ja, jb) < 0 or vsp_a is None or vsp_b is None:
+                grow = np.maximum(self._rate(va), self._rate(vb)) * span
+                lo -= grow
+                hi += grow
+            else:
+                ea, eb = vsp_a - va, vsp_b - vb
+                d_lo, d_hi = self._increment(ea, eb, ya, yb, lo, hi, span)
+                lo += d_lo
+                hi += d_hi
+                # the estimate between samples: a Brownian bridge of intensity q, whose
+                # integral over the piece has variance q span^3 / 12
+                q = h.q[min(j + 1, h.n - 1)]
+                var += q * span**3 / 12.0
+                # PX4 integrates per tick (rectangles): |de| dt / 2 over the piece
+                det += self._i * np.abs(eb - ea) * (0.5 * self._dt)
+                if sent.kind == _HOLD:  # the position between samples, through MPC_*_P
+                    eps_p = span * np.abs(vb - va) / 8.0 + c.coverage * np.sqrt(q * span**3 / 12.0)
+                    det += self._i * self._pos_p * eps_p * span
+                det[2] += c.z_integral_drift_mps3 * span
+            # PX4's vertical clamp |I_z| <= g (monotone: each end through it)
+            lo[2] = min(max(lo[2], -g), g)
+            hi[2] = min(max(hi[2], -g), g)
+            if r < len(starts) and b == starts[r]:
+                det += self._change_term(r, b)
+            a = b
+        return _DeadReckoning(st.anchor_s, t1, lo, hi, var, det)
 
     # ------------------------------------------------------------------ the interval
     def _clip(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

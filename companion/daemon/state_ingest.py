@@ -25,7 +25,12 @@ import numpy as np
 
 from companion.core import frames
 from companion.core.decision import VehicleState
-from companion.core.integral_observer import IntegralEstimate, IntegralObserver
+from companion.core.integral_observer import (
+    IntegralEstimate,
+    IntegralObserver,
+    ObserverConfig,
+    VelocityPidGains,
+)
 from companion.core.model import PredictionModel
 
 __all__ = ["PoseHistory", "StateIngest", "TimeAlignment"]
@@ -248,6 +253,16 @@ def _rotation_core(q_ned_wxyz: np.ndarray) -> np.ndarray:
     return _S @ frames.quaternion_to_rotation_matrix(q_ned_wxyz) @ _S
 
 
+def observer_for(params) -> IntegralObserver:
+    """The integral observer for a model preset: PX4's gains from its ``px4_loop`` (one
+    source of PX4's gains), and where the preset flies PX4's loop its tilt limit (a cascade
+    preset's tilt is its own fit, not MPC_TILTMAX_AIR: PX4's default then)."""
+    config = ObserverConfig()
+    if params.loop == "px4":
+        config = ObserverConfig(tilt_max_deg=math.degrees(params.gains.max_tilt_rad))
+    return IntegralObserver(VelocityPidGains.from_px4_loop(params.px4_loop), config)
+
+
 class StateIngest:
     """Builds the core's VehicleState from ODOMETRY, or LOCAL_POSITION_NED + ATTITUDE.
 
@@ -274,7 +289,7 @@ class StateIngest:
         integral: IntegralObserver | None = None,
     ) -> None:
         self.model = model
-        self.integral = integral if integral is not None else IntegralObserver()
+        self.integral = integral if integral is not None else observer_for(model.params)
         self.integral_estimate: IntegralEstimate | None = None
         self.reboot_jump_s = float(reboot_jump_s)
         self.poses = PoseHistory(pose_capacity)
@@ -383,12 +398,25 @@ class StateIngest:
             self.state = self._with_integral(self.state.stamp_s, self.state.x)
         return True
 
+    def on_sent(
+        self, stamp_s: float, velocity_ned_mps=None, hold_position_ned_m=None, *, flown: bool
+    ) -> bool:
+        """What the daemon sent PX4 at ``stamp_s`` (vehicle time): a velocity setpoint or a
+        hold (NED), ``flown`` while PX4 is in offboard; the observer dead-reckons the integral
+        with it. The state is refreshed at its own stamp."""
+        ok = self.integral.on_sent(stamp_s, velocity_ned_mps, hold_position_ned_m, flown)
+        if ok and self.state is not None:
+            self.state = self._with_integral(self.state.stamp_s, self.state.x)
+        return ok
+
     def _with_integral(self, stamp: float, x: np.ndarray) -> VehicleState:
         est = self.integral.estimate(stamp)
         self.integral_estimate = est
         if not est.known:
             return VehicleState(stamp, x)
-        return VehicleState(stamp, x, est.center_core_mps2, est.bound_mps2)
+        return VehicleState(
+            stamp, x, est.center_core_mps2, est.bound_mps2, est.half_width_core_mps2
+        )
 
     def _accept(self, stamp, local_s, pos, v, eul, w, q, pos_ned, vel_ned) -> None:
         if self.poses.newest_stamp_s - stamp > self.reboot_jump_s:
@@ -403,7 +431,7 @@ class StateIngest:
         except ValueError:
             self.counters["state_rejected"] += 1
             return
-        self.integral.on_velocity(stamp, vel_ned)
+        self.integral.on_velocity(stamp, vel_ned, pos_ned)
         self.state = self._with_integral(stamp, x)
         self.yaw_ned_rad = -float(eul[2])
         self.position_ned_m = np.asarray(pos_ned, dtype=np.float64)

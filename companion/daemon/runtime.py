@@ -557,25 +557,29 @@ class Runtime:
         ap = self.cfg.autopilot
         if decision.hold_position_m is not None:
             hp = decision.hold_position_m  # core frame (z-up, y west) -> NED
+            hold_ned = (float(hp[0]), -float(hp[1]), -float(hp[2]))
             sp = mc.position_setpoint(
-                self._boot_ms(local),
-                ap.target_system,
-                ap.target_component,
-                (float(hp[0]), -float(hp[1]), -float(hp[2])),
-                0.0,
+                self._boot_ms(local), ap.target_system, ap.target_component, hold_ned, 0.0
             )
             self.counters["holds_sent"] += 1
+            sent = (None, hold_ned)
         else:
             v = decision.v_safe
+            vel_ned = (float(v[0]), -float(v[1]), -float(v[2]))
             sp = mc.velocity_setpoint(
                 self._boot_ms(local),
                 ap.target_system,
                 ap.target_component,
-                (float(v[0]), -float(v[1]), -float(v[2])),
+                vel_ned,
                 -float(decision.yaw_rate_safe),
             )
+            sent = (vel_ned, None)
         self._send(AUTOPILOT, sp)
         self._note_sent(time.monotonic())
+        if vnow is not None and self.links[AUTOPILOT].connected:
+            # what PX4 flies while in offboard: the integral observer dead-reckons with it
+            with self.state_lock:
+                self.state.on_sent(vnow, *sent, flown=self._autopilot_offboard(local))
         if self._pending_arrival_s is not None:
             self.status.latency_s.append(time.monotonic() - self._pending_arrival_s)
             self._pending_arrival_s = None

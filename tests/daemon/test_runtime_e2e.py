@@ -732,3 +732,53 @@ def test_cloud_published_by_a_test_is_used_and_bad_input_is_counted(tmp_path):
         assert later is not None
         assert later["ready"]
         assert math.isfinite(later["uptime_s"])
+
+
+@pytest.mark.parametrize("offboard", [True, False])
+def test_the_sent_setpoint_reaches_the_integral_observer(offboard):
+    # GIVEN PX4 hovering, its integral reconstructed once (as above), in offboard or in Hold
+    rt = fake_runtime()
+    ap = Peer(1, 1)
+    mode = 6 << 16 if offboard else (4 << 16) | (3 << 24)
+    rt._handle("autopilot", ap(mavlink.MAVLink_heartbeat_message(2, 12, 0x81, mode, 4, 3)), 0.0)
+    for k in range(51):
+        t = 0.02 * k
+        rt._handle("autopilot", ap(odometry(t)), t)
+        if k >= 25:  # the daemon streams setpoints at 50 Hz
+            with_far_wall(rt, t)
+            rt.control_step(t)
+    rt._handle("autopilot", ap(_position_target(1.0, (0.8, -0.3, 0.5))), 1.0)
+    rt.links["autopilot"].messages()
+    # WHEN the control steps send PX4 its setpoints for 1 s more while ODOMETRY keeps coming
+    # and POSITION_TARGET_LOCAL_NED does not (the stream cut)
+    for k in range(51, 101):
+        t = 0.02 * k
+        rt._handle("autopilot", ap(odometry(t)), t)
+        with_far_wall(rt, t)
+        rt.control_step(t)
+    # THEN each setpoint sent reached the observer, as PX4 gets it (NED), flown only in
+    # offboard (a repeat is not stored: the observer keeps the changes)
+    sent = [
+        m
+        for m in rt.links["autopilot"].messages()
+        if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    ]
+    assert len(sent) == 50
+    assert rt.state.integral.counters["setpoints"] == 26 + 50
+    last = rt.state.integral._sent[-1]
+    if offboard:
+        m = sent[-1]
+        held = not (m.type_mask & 0x7)  # position given: a hold
+        expect = (m.x, m.y, m.z) if held else (m.vx, m.vy, m.vz)
+        np.testing.assert_allclose(last.vec, expect, atol=1e-5)
+        assert last.kind == (2 if held else 1)
+    else:
+        assert last.kind == 0  # PX4 flies its own: unknown here
+    # AND the state's interval is dead-reckoned with them in offboard: after 1 s without the
+    # stream it is still tight (PX4 holds what was sent), otherwise it has grown to about
+    # the prior (g tan 45 deg horizontally: anything PX4 may fly)
+    half = rt.state.state.integral_half_width_mps2
+    if offboard:
+        assert np.all(half[:2] < 0.3)
+    else:
+        assert np.all(half[:2] > 3.0)

@@ -1117,7 +1117,7 @@ def check_config_main(argv: Sequence[str] | None = None) -> int:
 def example_toml() -> str:
     """The example configuration: every key at its default, with unit, range and meaning."""
     from companion.core import params as _params
-    from companion.core.filter_config import FIELD_SPECS
+    from companion.core.filter_config import FIELD_SPECS, UNSET_MEANING
 
     out = [
         "# Backstop configuration (TOML). Every key is shown at its default with its unit,",
@@ -1145,7 +1145,8 @@ def example_toml() -> str:
         out.append(f"# {fspec.meaning}. {kind} in [{_fmt(fspec.lo)}, {_fmt(fspec.hi)}]")
         value = getattr(defaults, name)
         if value is None:
-            out.append(f"# {name} = <unset: the model preset's>")
+            unset = UNSET_MEANING.get(name, "the model preset's")
+            out.append(f"# {name} = <unset: {unset}>")
         else:
             out.append(f"# {name} = {_toml_value(value)}")
     presets = ", ".join(repr(p) for p in sorted(_params.PRESETS))

@@ -102,9 +102,11 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "integral_fallback_bound_mps2": FieldSpec(
         0.0,
         20.0,
-        "integral tube: half-width of PX4's velocity integral around the steady prior when no "
-        "observed interval comes with the state; None = PX4's anti-windup bound, g tan(tilt "
-        "max) + drag/mass |v| (about 10 m/s^2: sound, and a tube of metres)",
+        "integral tube: half-width, on every axis, of PX4's velocity integral around the "
+        "steady prior (drag/mass x v horizontally, 0 vertically) while the state carries no "
+        "observed interval (no POSITION_TARGET_LOCAL_NED reconstruction yet); None = PX4's "
+        "anti-windup bounds for the preset, g tan(tilt max) + drag/mass |v| horizontally and g "
+        "vertically (about 10 m/s^2: sound, and a tube of metres)",
     ),
     "tail_box_m": FieldSpec(
         0.0, 0.05, "backup samples at the end that fit a box this big are bounded together"
@@ -325,7 +327,10 @@ class FilterConfig:
         return float(model_params.stop_coast_time_s)  # type: ignore[attr-defined]
 
 
-# Keys whose None means "the model preset's value".
+# What an unset key means, where it is not "the model preset's value".
+UNSET_MEANING = {"integral_fallback_bound_mps2": "PX4's anti-windup bounds for the preset"}
+
+# Keys whose None means "the model preset's value" (or UNSET_MEANING's).
 _OPTIONAL = (
     "horizon_s",
     "stop_coast_time_s",

@@ -175,6 +175,10 @@ _WEIGHT_HORIZON = 6.0  # filter time constants summed over in the variance facto
 _PEAK_BUCKETS = 5  # the recent peak of the roughness, kept in this many buckets
 _ABSURD_POSITION_M = 1.0e5
 _CORNER_MAX_MPS2 = 1.0  # widest integral box the input's corner evaluation is used on
+# the box's center and its eight corners, in half-widths
+_CORNERS = np.array(
+    [[0.0, 0.0, 0.0]] + [[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]
+)
 _UNKNOWN, _VELOCITY, _HOLD = 0, 1, 2  # kinds of sent setpoint
 
 
@@ -971,31 +975,32 @@ class IntegralObserver:
         return v, p, s + (h.y[j] - s) * self._decay(u), j
 
     def _input(self, e: np.ndarray, integral: np.ndarray, y: np.ndarray):
-        """PX4's integrator input for velocity error ``e`` at ``integral`` (derivative state
-        ``y``), as the shim and the model (deviation 12) compute it: the tracking anti-windup
-        e - (2 / P)(a_sp - a_produced) horizontally, a_produced along a_sp with magnitude
-        (g - a_z) tan(tilt), tilt = atan(|a_xy| / g) limited to MPC_TILTMAX_AIR (the hover
-        thrust cancels); above ``xy_unsaturated_mps2`` also the input with nothing produced
-        (the anti-windup's other extreme, or None); and whether a thrust limit may act
-        (specific thrust outside the clear range: the vertical integral may freeze, the
+        """PX4's integrator input for velocity error ``e`` at each of the integrals
+        ``integral`` (m, 3; derivative state ``y``), as the shim and the model (deviation
+        12) compute it: the tracking anti-windup e - (2 / P)(a_sp - a_produced)
+        horizontally, a_produced along a_sp with magnitude (g - a_z) tan(tilt), tilt =
+        atan(|a_xy| / g) limited to MPC_TILTMAX_AIR (the hover thrust cancels). Returns the
+        inputs (m, 3), which of them may also be 0 horizontally (above
+        ``xy_unsaturated_mps2``: measured on PX4 SIH), and whether a thrust limit may act at
+        any (specific thrust outside the clear range: the vertical integral may freeze, the
         horizontal output be clipped)."""
         c = self.config
         g = self._g
         acc = self._p * e + integral - self._d * y
-        h = math.hypot(acc[0], acc[1])
-        tan_eff = min(h / g, self._tan_tilt)
-        produced = max(g - acc[2], 0.0) * tan_eff
-        out = e.copy()
+        h = np.hypot(acc[:, 0], acc[:, 1])
+        tan_eff = np.minimum(h / g, self._tan_tilt)
+        produced = np.maximum(g - acc[:, 2], 0.0) * tan_eff
+        out = np.broadcast_to(e, acc.shape).copy()
         arw = 2.0 / self._p[0]
-        if h > produced and h > 0.0:
-            out[0:2] -= arw * (1.0 - produced / h) * acc[0:2]
-        alt = None
-        if h > c.xy_unsaturated_mps2:  # PX4's horizontal integral may stop (measured)
-            alt = out.copy()
-            alt[0:2] = 0.0
-        specific = (g - acc[2]) * math.sqrt(1.0 + tan_eff * tan_eff)
-        limited = not (c.thrust_clear_min_mps2 <= specific <= c.thrust_clear_max_mps2)
-        return out, alt, limited
+        wind = (h > produced) & (h > 0.0)
+        scale = np.where(wind, arw * (1.0 - produced / np.where(h > 0.0, h, 1.0)), 0.0)
+        out[:, 0:2] -= scale[:, None] * acc[:, 0:2]
+        may_stop = h > c.xy_unsaturated_mps2
+        specific = (g - acc[:, 2]) * np.sqrt(1.0 + tan_eff * tan_eff)
+        limited = bool(
+            np.any((specific < c.thrust_clear_min_mps2) | (specific > c.thrust_clear_max_mps2))
+        )
+        return out, may_stop, limited
 
     def _increment(self, ea, eb, ya, yb, lo, hi, span):
         """Bounds of the integral's change over a piece of ``span`` s with velocity errors
@@ -1006,24 +1011,17 @@ class IntegralObserver:
         half = np.where(finite, 0.5 * (hi - lo), math.inf)
         mid = np.where(finite, 0.5 * (lo + hi), 0.0)
         wide = not np.all(half <= _CORNER_MAX_MPS2)
-        pts = [mid]
-        if not wide:
-            for sx in (-1.0, 1.0):
-                for sy in (-1.0, 1.0):
-                    for sz in (-1.0, 1.0):
-                        pts.append(mid + half * np.array([sx, sy, sz]))
+        pts = mid[None, :] if wide else mid + np.where(finite, half, 0.0) * _CORNERS
         ends = []
         limited = wide
         for e, y in ((ea, ya), (eb, yb)):
-            vals = []
-            for pt in pts:
-                u, alt, lim = self._input(e, pt, y)
-                vals.append(u)
-                if alt is not None:
-                    vals.append(alt)
-                limited |= lim
-            vals = np.array(vals)
-            ends.append((vals.min(axis=0), vals.max(axis=0)))
+            u, may_stop, lim = self._input(e, pts, y)
+            limited |= lim
+            u_lo, u_hi = u.min(axis=0), u.max(axis=0)
+            if may_stop.any():  # PX4's horizontal integral may stop there
+                u_lo[0:2] = np.minimum(u_lo[0:2], 0.0)
+                u_hi[0:2] = np.maximum(u_hi[0:2], 0.0)
+            ends.append((u_lo, u_hi))
         k = self._i * span * 0.5
         d_lo = k * (ends[0][0] + ends[1][0])
         d_hi = k * (ends[0][1] + ends[1][1])

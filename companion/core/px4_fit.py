@@ -754,13 +754,14 @@ def recorded_brake_metrics(case: BrakeCase) -> tuple[float | None, float]:
 
 
 def model_brake_trajectory(
-    params: ModelParams, case: BrakeCase, integral: str = "steady"
+    params: ModelParams, case: BrakeCase, integral: str | np.ndarray = "steady"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (n,) s, position (n, 3), velocity (n, 3)) of the model holding the case's point for
     POSITION_BRAKE_WINDOW_S from its recorded state (t in (0, 6] s, step DT_S).
 
     integral "steady": the integral of steady flight at the recorded velocity (drag per mass x
-    v, horizontal; 0 vertical); "recorded": the one reconstructed from the diag at the switch.
+    v, horizontal; 0 vertical); "recorded": the one reconstructed from the diag at the switch;
+    or an array (3,), core frame: that one (e.g. the observer's, dead-reckoned).
     """
     p = params.as_array()
     p[mk.P_BACKUP_HOLD] = 1.0
@@ -770,7 +771,9 @@ def model_brake_trajectory(
     x0[6:9] = case.euler0_rad
     x0[9:12] = case.rates0_radps
     x0[12:16] = mk.hover_motor_speed(p, math.cos(case.euler0_rad[0]) * math.cos(case.euler0_rad[1]))
-    if integral == "steady":
+    if not isinstance(integral, str):
+        x0[mk.S_INT : mk.S_INT + 3] = np.asarray(integral, dtype=np.float64).reshape(3)
+    elif integral == "steady":
         c = params.airframe.drag_coeff_kgps / params.airframe.mass_kg
         x0[mk.S_INT : mk.S_INT + 3] = (c * case.v0_mps[0], c * case.v0_mps[1], 0.0)
     elif integral == "recorded":
@@ -787,7 +790,7 @@ def model_brake_trajectory(
 
 
 def model_brake_metrics(
-    params: ModelParams, case: BrakeCase, integral: str = "steady"
+    params: ModelParams, case: BrakeCase, integral: str | np.ndarray = "steady"
 ) -> tuple[float | None, float]:
     """(t_fwd, excursion) of model_brake_trajectory (as recorded_brake_metrics)."""
     t, pos, vel = model_brake_trajectory(params, case, integral)

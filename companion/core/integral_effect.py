@@ -129,12 +129,13 @@ def run_observer(
     *,
     dead_reckoning: bool = True,
     observer: IntegralObserver | None = None,
+    bases: bool = True,
 ) -> tuple[IntegralObserver, np.ndarray]:
     """Feed ``rec`` to an observer, the POSITION_TARGET rows at stamps where ``withheld``
     is true left out (``on_withheld(row, stamp, observer)`` called at each instead); the
     sent setpoints only with ``dead_reckoning``. Returns the observer and, per row, the
     base half-width of its reconstruction by a second observer fed every row (the truth's
-    own interval; inf where it made none)."""
+    own interval; inf where it made none; all inf without ``bases``)."""
     diag = rec.diag
     obs = observer if observer is not None else IntegralObserver()
     full = IntegralObserver(obs.gains, obs.config)
@@ -148,14 +149,16 @@ def run_observer(
         before = full.last_reconstruction
         if kind == 0:
             obs.on_velocity(t, diag.lpos[i, 3:6], diag.lpos[i, 0:3])
-            full.on_velocity(t, diag.lpos[i, 3:6], diag.lpos[i, 0:3])
+            if bases:
+                full.on_velocity(t, diag.lpos[i, 3:6], diag.lpos[i, 0:3])
         elif kind == 1:
             _, v, hold = rec.sent[i]
             flown = rec.offboard_at(t) and (v is not None or hold is not None)
             obs.on_sent(t, v, hold, flown=flown)
         else:
             ff = 0.0 if rec.offboard_at(t) else _FF_OUTSIDE_OFFBOARD
-            full.on_target(t, diag.ps[i, 0:3], diag.ps[i, 3:6], ff)
+            if bases:
+                full.on_target(t, diag.ps[i, 0:3], diag.ps[i, 3:6], ff)
             if withheld(t):
                 if on_withheld is not None:
                     on_withheld(i, t, obs)
@@ -290,7 +293,7 @@ def _brake_integrals(withhold_s: float) -> dict[tuple[str, str], np.ndarray]:
             return ok
 
         obs.on_velocity = on_velocity  # type: ignore[method-assign]
-        run_observer(rec, withheld, observer=obs)
+        run_observer(rec, withheld, observer=obs, bases=False)
         for name, c in found.items():
             out[(rep, name)] = c
     return out

@@ -76,10 +76,10 @@ assumes"):
 (A1) Model: the prediction is the vehicle's closed loop. Covered for PX4 by the px4-v1.16
      preset (PX4 v1.16's position P, velocity PID with its integral, tilt and thrust limits,
      its parameter defaults, drag and attitude loop fitted to PX4's estimate; the rollout
-     starts from the autopilot's integral where ``VehicleState`` carries it, else from the
-     steady prior drag/mass·v). Not covered: unsensed forces (wind, payload), PX4 parameters
-     other than the defaults, motor speeds (assumed at hover), model error beyond the fit;
-     the interval tubes of DESIGN §3.7 are the next issue.
+     starts from PX4's integral, observed with an interval, below). Not covered: unsensed
+     forces (wind, payload), PX4 parameters other than the defaults, motor speeds (assumed
+     at hover), model error beyond the fit; the interval tubes of DESIGN §3.7 are the next
+     issue.
 (A2) Estimate: state and cloud are PX4's estimate. Covered by the estimator tube
      (``params.EstimateErrorBounds``, ``_filter_kernels._tightening``): the cloud is
      transformed with the estimated pose at its stamp, so what separates true from planned
@@ -107,6 +107,18 @@ Under a hold under way, a command that does not approach the nearest point is se
 held point moving at it (position + feed-forward): PX4's velocity-estimate bias would
 otherwise carry the vehicle on between holds (measured through processes). The model flies
 it as a velocity; the tracking lag keeps the vehicle behind the plan, away from the point.
+
+PX4's velocity integral (the px4-v1.16 loop). Every rollout starts from PX4's velocity-PID
+integral: ``VehicleState.velocity_integral_mps2`` when it comes with a finite
+``integral_bound_mps2`` (the daemon's ``integral_observer`` reconstructs it from PX4's
+POSITION_TARGET_LOCAL_NED and dead-reckons it with the setpoints sent), else the steady prior
+drag/mass x v (horizontal; 0 vertical). Its half-widths, horizontal b_xy and vertical b_z (the
+state's per-axis ``integral_half_width_mps2``, else its bound on both; without an observed
+interval ``integral_fallback_bound_mps2`` on both, by default PX4's anti-windup bounds g
+tan(tilt max) + drag/mass |v| horizontally and g vertically, so the tube stays finite),
+widen sample k's clearance by b_xy g_xy(t_k) + b_z g_z(t_k), g the peak position deviation
+per m/s^2 of initial-integral error of the linearised loop per column (``integral_tube``; 0
+for the cascade loops), added to the estimator tube in ``_filter_kernels._tightening``.
 
 Cost: two rollouts (λ's backup and the commit plan; at most two more when the candidate
 fails: ``v_b`` unless it is the blend, ``v_perf`` when zero fails too; and the ranking's three
@@ -146,6 +158,7 @@ from companion.core.decision import (
     VehicleState,
 )
 from companion.core.filter_config import FilterConfig
+from companion.core.integral_tube import anti_windup_bounds_mps2, integral_sensitivity_per_axis
 from companion.core.params import ModelParams
 from companion.core.performance_filter import BAND_TABLE_DV_MPS, band_table
 
@@ -219,6 +232,24 @@ class SafetyFilter:
         tube[fk.TUBE_RHO_MAX] = self.estimate_error.position_error_max_m
         tube[fk.TUBE_BETA] = self.estimate_error.velocity_bias_mps
         tube[fk.TUBE_WINDOW] = self.estimate_error.window_s
+        # The integral tube: g_xy(t_k), g_z(t_k) per sample, over every plan's
+        # velocity-controlled steps (per column: integral_tube.integral_sensitivity_per_axis).
+        g_xy, g_z = integral_sensitivity_per_axis(
+            model_params, self.dt_s, rows - 1, self.latency_steps + self.commit_steps
+        )
+        tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows] = g_xy
+        gz_at = int(tube[fk.TUBE_INT_GZ_AT])
+        tube[gz_at : gz_at + rows] = g_z
+        # Without an observed interval: the configured half-width around the steady prior
+        # on every axis, else PX4's anti-windup bounds (|I| <= g tan(tilt) horizontally, g
+        # vertically), horizontally plus the prior itself (drag/mass |v|, added in step).
+        fallback = config.integral_fallback_bound_mps2
+        self._integral_fallback_mps2 = (
+            anti_windup_bounds_mps2(model_params)
+            if fallback is None
+            else (float(fallback), float(fallback))
+        )
+        self._fallback_adds_prior = fallback is None
         self._last_position = None  # the last valid state's position (fail-safe holds)
         self.last_queries = 0
 
@@ -322,15 +353,34 @@ class SafetyFilter:
         out = ws["out"]
         x = self._x
         x[0:16] = state.x
-        # PX4's velocity integral: observed, or its steady-state prior (see __init__).
-        if state.velocity_integral_mps2 is not None and self._px4_loop:
+        # PX4's velocity integral: observed (with a finite interval), or its steady-state
+        # prior (see __init__); its half-width goes into the tube (module doc).
+        bound = state.integral_bound_mps2
+        observed = state.velocity_integral_mps2 is not None and 0.0 <= bound < math.inf
+        tube = ws["tube"]
+        if observed and self._px4_loop:
             x[16:19] = state.velocity_integral_mps2
+            b_xy = b_z = bound
+            hw = state.integral_half_width_mps2
+            if hw is not None:  # per axis, each within the bound (NaN or worse: the bound)
+                ok = np.isfinite(hw) & (hw >= 0.0)
+                hw = np.where(ok, np.minimum(hw, bound), bound)
+                b_xy, b_z = max(float(hw[0]), float(hw[1])), float(hw[2])
+            tube[fk.TUBE_INT_BOUND] = b_xy
+            tube[fk.TUBE_INT_BOUND_Z] = b_z
         elif self._px4_loop:
             x[16] = self._drag_per_mass * state.x[3]
             x[17] = self._drag_per_mass * state.x[4]
             x[18] = 0.0
+            b_xy, b_z = self._integral_fallback_mps2
+            if self._fallback_adds_prior:
+                b_xy += max(abs(x[16]), abs(x[17]))
+            tube[fk.TUBE_INT_BOUND] = b_xy
+            tube[fk.TUBE_INT_BOUND_Z] = b_z
         else:
             x[16:19] = 0.0
+            tube[fk.TUBE_INT_BOUND] = 0.0
+            tube[fk.TUBE_INT_BOUND_Z] = 0.0
         x[19:22] = state.x[3:6]  # the derivative filter at rest
         self._v_des[:] = v_des
         fk.filter_core(

@@ -322,7 +322,11 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="cave campaign")
     ap.add_argument(
-        "--presets", nargs="+", default=["px4-v1.16", "paper"], choices=sorted(PAIRINGS), help="cave"
+        "--presets",
+        nargs="+",
+        default=["px4-v1.16", "paper"],
+        choices=sorted(PAIRINGS),
+        help="cave",
     )
     ap.add_argument("--duration-s", type=float, default=60.0, help="cave campaign")
     ap.add_argument("--world", default="cave-small", help="cave campaign")

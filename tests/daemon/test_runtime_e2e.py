@@ -108,7 +108,8 @@ def test_housekeeping_heartbeat_stream_requests_timesync_and_status_telemetry():
     to_ap = rt.links["autopilot"].messages()
     to_planner = rt.links["planner0"].messages()
     # THEN the autopilot gets Backstop's HEARTBEAT (type 18, autopilot 8, component 191),
-    # a SET_MESSAGE_INTERVAL per state message (none is streaming fast enough yet) and TIMESYNC
+    # a SET_MESSAGE_INTERVAL per state message (none is streaming fast enough yet; PX4's own
+    # POSITION_TARGET_LOCAL_NED is one: the velocity integral's stream) and TIMESYNC
     hb = [m for m in to_ap if m.get_type() == "HEARTBEAT"]
     assert [(m.type, m.autopilot, m.get_srcComponent()) for m in hb] == [(18, 8, 191)]
     intervals = {
@@ -120,6 +121,7 @@ def test_housekeeping_heartbeat_stream_requests_timesync_and_status_telemetry():
         mavlink.MAVLINK_MSG_ID_ODOMETRY,
         mavlink.MAVLINK_MSG_ID_ATTITUDE,
         mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
     }
     assert [m.tc1 for m in to_ap if m.get_type() == "TIMESYNC"] == [0]
     # AND the planners get λ, h, clearance and the 72-bin OBSTACLE_DISTANCE for QGC
@@ -328,6 +330,42 @@ def test_state_messages_from_another_id_on_the_autopilot_link_are_not_the_vehicl
     rt._handle("autopilot", Peer(1, 1)(odometry(1.0, north_m=2.0)), 1.0)
     assert rt.state.counters["odometry"] == 1
     assert rt.state.position_ned_m[0] == pytest.approx(2.0)
+
+
+def _position_target(t_s: float, a_sp_ned) -> object:
+    return mavlink.MAVLink_position_target_local_ned_message(
+        int(round(t_s * 1000)), 1, 0x0C07, 0, 0, 0, 0, 0, 0, *a_sp_ned, 0, 0
+    )
+
+
+@pytest.mark.parametrize("offboard", [True, False])
+def test_px4s_position_target_gives_the_state_its_integral(offboard):
+    # GIVEN PX4 (1, 1) hovering (ODOMETRY at 50 Hz for 1 s), in offboard or in Hold
+    rt = fake_runtime()
+    ap = Peer(1, 1)
+    mode = 6 << 16 if offboard else (4 << 16) | (3 << 24)  # PX4 main mode OFFBOARD / AUTO_LOITER
+    rt._handle("autopilot", ap(mavlink.MAVLink_heartbeat_message(2, 12, 0x81, mode, 4, 3)), 0.0)
+    for k in range(51):
+        rt._handle("autopilot", ap(odometry(0.02 * k)), 0.02 * k)
+    # WHEN its POSITION_TARGET_LOCAL_NED arrives: at rest the integral is its a_sp
+    rt._handle("autopilot", ap(_position_target(1.0, (0.8, -0.3, 0.5))), 1.0)
+    # THEN it is forwarded, and the state carries the integral in the core frame (z up)
+    assert "POSITION_TARGET_LOCAL_NED" in [m.get_type() for m in rt.links["planner0"].messages()]
+    state = rt.state.state
+    np.testing.assert_allclose(state.velocity_integral_mps2, [0.8, 0.3, -0.5], atol=1e-6)
+    # AND in offboard PX4 flies Backstop's velocity setpoints (no feed-forward inside a_sp);
+    # in Hold its flight task's feed-forward may be there (up to 5 m/s^2)
+    base = rt.state.integral.last_reconstruction.half_width_mps2
+    if offboard:
+        assert state.integral_bound_mps2 < 0.1
+    else:
+        assert np.all(base >= [5.0, 5.0, 4.0])
+        assert state.integral_bound_mps2 >= 4.0
+    # AND the status document reports it, with the observer's counters
+    doc = rt.status_document(1.0)
+    assert doc["velocity_integral"]["ned_mps2"] == pytest.approx([0.8, -0.3, 0.5], abs=1e-4)
+    assert doc["counters"]["integral"]["reconstructed"] == 1
+    assert doc["counters"]["state"]["position_target"] == 1
 
 
 def _scan_ahead_after_pitch_up(rt, late_pose: bool):
@@ -694,3 +732,53 @@ def test_cloud_published_by_a_test_is_used_and_bad_input_is_counted(tmp_path):
         assert later is not None
         assert later["ready"]
         assert math.isfinite(later["uptime_s"])
+
+
+@pytest.mark.parametrize("offboard", [True, False])
+def test_the_sent_setpoint_reaches_the_integral_observer(offboard):
+    # GIVEN PX4 hovering, its integral reconstructed once (as above), in offboard or in Hold
+    rt = fake_runtime()
+    ap = Peer(1, 1)
+    mode = 6 << 16 if offboard else (4 << 16) | (3 << 24)
+    rt._handle("autopilot", ap(mavlink.MAVLink_heartbeat_message(2, 12, 0x81, mode, 4, 3)), 0.0)
+    for k in range(51):
+        t = 0.02 * k
+        rt._handle("autopilot", ap(odometry(t)), t)
+        if k >= 25:  # the daemon streams setpoints at 50 Hz
+            with_far_wall(rt, t)
+            rt.control_step(t)
+    rt._handle("autopilot", ap(_position_target(1.0, (0.8, -0.3, 0.5))), 1.0)
+    rt.links["autopilot"].messages()
+    # WHEN the control steps send PX4 its setpoints for 1 s more while ODOMETRY keeps coming
+    # and POSITION_TARGET_LOCAL_NED does not (the stream cut)
+    for k in range(51, 101):
+        t = 0.02 * k
+        rt._handle("autopilot", ap(odometry(t)), t)
+        with_far_wall(rt, t)
+        rt.control_step(t)
+    # THEN each setpoint sent reached the observer, as PX4 gets it (NED), flown only in
+    # offboard (a repeat is not stored: the observer keeps the changes)
+    sent = [
+        m
+        for m in rt.links["autopilot"].messages()
+        if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    ]
+    assert len(sent) == 50
+    assert rt.state.integral.counters["setpoints"] == 26 + 50
+    last = rt.state.integral._sent[-1]
+    if offboard:
+        m = sent[-1]
+        held = not (m.type_mask & 0x7)  # position given: a hold
+        expect = (m.x, m.y, m.z) if held else (m.vx, m.vy, m.vz)
+        np.testing.assert_allclose(last.vec, expect, atol=1e-5)
+        assert last.kind == (2 if held else 1)
+    else:
+        assert last.kind == 0  # PX4 flies its own: unknown here
+    # AND the state's interval is dead-reckoned with them in offboard: after 1 s without the
+    # stream it is still tight (PX4 holds what was sent), otherwise it has grown to about
+    # the prior (g tan 45 deg horizontally: anything PX4 may fly)
+    half = rt.state.state.integral_half_width_mps2
+    if offboard:
+        assert np.all(half[:2] < 0.3)
+    else:
+        assert np.all(half[:2] > 3.0)

@@ -295,7 +295,7 @@ def run_closed_loop(
     shim_airframe: AirframeParams | None = None,
     true_motor_speeds: bool = False,
     true_scan_pose: bool = False,
-    autopilot_integral: bool = False,
+    autopilot_integral: bool = True,
     settle_s: float | None = None,
     record_trace: bool = False,
 ) -> dict:
@@ -313,9 +313,11 @@ def run_closed_loop(
     shim's true motor speeds instead of hover speeds (a diagnostic: the daemon cannot).
     ``true_scan_pose``: transform scans with the true pose at their stamp instead of the
     estimated one (a diagnostic: the daemon has only the estimate; module docstring).
-    ``autopilot_integral``: give the filter the shim autopilot's true velocity integral (a
-    diagnostic: the daemon does not reconstruct it, so by default the state carries None and
-    the filter applies its prior, drag x velocity). ``settle_s``: after take-off, hover this
+    ``autopilot_integral``: give the filter the shim autopilot's true velocity integral with
+    a zero interval (default: the daemon reconstructs it from PX4's POSITION_TARGET_LOCAL_NED
+    stream with an interval, ``integral_observer``, that the harness does not simulate);
+    False: the state carries none, and the filter flies its prior with its fallback tube
+    (PX4's anti-windup bounds: metres). ``settle_s``: after take-off, hover this
     long once PX4's take-off has finished (mode no longer ``AUTO.TAKEOFF``) and go; None
     (default) waits until the *true* height is within 0.1 m and the speed below 0.1 m/s, which
     a noisy estimator (the vehicle holds its estimate, not the truth) can take up to 20 s.

@@ -16,6 +16,7 @@ import pytest
 from companion.codecs.mavlink_codec import POSITION_TYPE_MASK_YAW_RATE
 from companion.core.filter_config import FilterConfig
 from companion.core.model import STOPPED_SPEED_MPS
+from companion.core.params import get_preset
 from sitl_shim.autopilot import FRAME_LOCAL_NED
 from sitl_shim.harness import crosscheck as cc
 from sitl_shim.harness.campaign import LongestFreeRayPlanner
@@ -70,11 +71,22 @@ def _head_on(preset: str, duration_s: float) -> dict:
 
 def _assert_stopped_before_wall(r: dict) -> None:
     _assert_safe(r)
-    assert _speed(r["final_velocity_core_mps"]) < STOPPED_SPEED_MPS, r  # the model's "stopped"
+    # stopped: the model's "stopped"; with the px4-sih estimator PX4 holds its *estimate*
+    # still, and the truth moves with the estimate's velocity error (the preset's bound beta)
+    params = get_preset(r["preset"])
+    wander_mps = params.estimate_error.velocity_bias_mps
+    assert _speed(r["final_velocity_core_mps"]) < STOPPED_SPEED_MPS + wander_mps, r
     assert r["final_position_core_m"][0] < WALL_X_M - RADIUS_M - HARD_M, r
     # it did fly up to the wall: it ends inside the performance band (soft margin + band_m),
-    # where the performance filter removes the approach; stopping farther out wastes room
-    assert r["final_position_core_m"][0] > WALL_X_M - RADIUS_M - CFG.soft_margin_m - CFG.band_m, r
+    # where the performance filter removes the approach, widened by the estimator tube's
+    # largest growth (the window's position error, beta over the latency and commit hold,
+    # the cloud memory's voxel diagonal): stopping farther out wastes room
+    e = params.estimate_error
+    tube_m = min(e.position_error_m + e.position_drift_mps * e.window_s, e.position_error_max_m)
+    tube_m += e.velocity_bias_mps * (CFG.link_latency_s + CFG.commit_hold_s)
+    tube_m += 0.1 * math.sqrt(3.0) if tube_m > 0.0 else 0.0
+    reach_m = CFG.soft_margin_m + CFG.band_m + tube_m
+    assert r["final_position_core_m"][0] > WALL_X_M - RADIUS_M - reach_m, r
     assert r["filter"]["interventions"] > 0
 
 

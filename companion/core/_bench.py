@@ -58,6 +58,23 @@ def lidar_room_cloud(n_points: int, seed: int = 0, noise_m: float = 0.02) -> np.
     return dirs * t[:, None]
 
 
+# PX4's integral as the daemon hands it over with a fresh POSITION_TARGET_LOCAL_NED stream:
+# the interval's median half-width (``python -m companion.core.integral_effect``).
+FRESH_INTEGRAL_HALF_WIDTH_MPS2 = 0.26
+
+
+def _state(params, x: np.ndarray):
+    """The filter's input for x: with PX4's loop, the integral the steady flight carries
+    (drag/mass x v horizontally) with a fresh stream's interval, as the daemon observes it."""
+    from companion.core.decision import VehicleState
+
+    if params.loop != "px4":
+        return VehicleState(0.0, x)
+    carried = params.airframe.drag_coeff_kgps / params.airframe.mass_kg * x[3:6]
+    carried[2] = 0.0
+    return VehicleState(0.0, x, carried, FRESH_INTEGRAL_HALF_WIDTH_MPS2)
+
+
 def _states(model, rng: np.random.Generator, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     out = []
     for _ in range(count):
@@ -92,7 +109,7 @@ def bench_filter(
     ``build_ms`` is the full-resolution index (the barrier's); the performance filter's
     voxel index (``perf_voxel_m``) is built beside it, reported as ``perf_index_build_ms``.
     """
-    from companion.core.decision import CloudSnapshot, Command, VehicleState
+    from companion.core.decision import CloudSnapshot, Command
     from companion.core.filter_config import FilterConfig
     from companion.core.model import PredictionModel
     from companion.core.params import DEFAULT_PRESET, get_preset
@@ -123,7 +140,7 @@ def bench_filter(
             builds.append(t1 - t0)
             perf_builds.append(time.perf_counter() - t1)
         cloud = CloudSnapshot(0.0, index, perf_index)
-        inputs = [(VehicleState(0.0, x), Command(0.0, c)) for x, c in scenes]
+        inputs = [(_state(params, x), Command(0.0, c)) for x, c in scenes]
         for state, cmd in inputs[:8]:
             filt.step(state, cloud, cmd, 0.0)
         times = np.empty(repeats)

@@ -495,7 +495,7 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     # and the integral tube is in it: without, the samples' minimum would be higher
     ref_no_int = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
-        cfg.stop_speed_mps, cfg.stop_barrier_time_s, filt.coast_time_s, tube, k_vel,
+        cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel,
     )  # fmt: skip
     if model.params.loop == "px4":
         assert ref_no_int[1] > ref_h[1] + 0.1 * int_bound * int_g.max()
@@ -654,7 +654,15 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
     inside the hard margin), ``never`` (n + 1) if none.
     approach: the command's speed towards the nearest point."""
     cfg = filt.config
-    tube = tuple(filt._ws["tube"])  # the estimator tube of this step (the cloud's age in it)
+    ws_tube = filt._ws["tube"]  # the estimator tube of this step (the cloud's age in it)
+    tube = tuple(ws_tube[: fk.TUBE_POINT + 1])
+    gz_at = int(ws_tube[fk.TUBE_INT_GZ_AT])
+    integral = dict(  # and the integral's interval, per sample
+        int_bound=ws_tube[fk.TUBE_INT_BOUND],
+        int_g=ws_tube[fk.TUBE_INT_G : gz_at],
+        int_bound_z=ws_tube[fk.TUBE_INT_BOUND_Z],
+        int_gz=ws_tube[gz_at:],
+    )
     x0 = filt._x.copy()  # the step's model state (the loop's integral prior included)
     lat, hold, n_b = filt.latency_steps, filt.commit_steps, filt.n_backup
     clear = filt.vehicle_radius_m + cfg.hard_margin_m
@@ -684,11 +692,11 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         else:
             traj = rollout(v, hold, n_b)
             k_vel = lat + hold if filt.holds_position else n
-            h = brute_h(traj, filt.dt_s, pts, clear, tube, k_vel)
+            h = brute_h(traj, filt.dt_s, pts, clear, tube, k_vel, **integral)
             h_b = (cfg.stop_speed_mps - np.linalg.norm(traj[n, 3:6])) * cfg.stop_barrier_time_s
             h_t = min(float(h.min()), h_b)
             kept = rollout(v, hold + n_b, 0)
-        h_kept = brute_h(kept, filt.dt_s, pts, clear, tube, k_rank)
+        h_kept = brute_h(kept, filt.dt_s, pts, clear, tube, k_rank, **integral)
         out[name] = {
             "h_T": h_t,
             "enter": first_below(h_kept, fk.ENTER_H_M),
@@ -718,13 +726,19 @@ def _least_unsafe_by_the_rule(plans: dict) -> str:
 
 def _creeping_at_a_wall(preset: str, wall_m: float, speed: float, v_cmd, cfg=None):
     """A fresh filter's decision for the vehicle flying at ``speed`` straight at a wall
-    ``wall_m`` ahead, commanded ``v_cmd``; (filter, decision, cloud)."""
+    ``wall_m`` ahead, commanded ``v_cmd``; (filter, decision, cloud). With PX4's loop, its
+    integral is observed exactly, at what the steady flight carries (drag/mass x v): these
+    are tests of the ranking; the integral's interval has its own."""
     params = get_preset(preset)
     filt = SafetyFilter(cfg or FilterConfig(), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
     x[3] = speed
+    state = VehicleState(0.0, x)
+    if params.loop == "px4":
+        carried = params.airframe.drag_coeff_kgps / params.airframe.mass_kg * speed
+        state = VehicleState(0.0, x, (carried, 0.0, 0.0), 0.0)
     cloud = wall_cloud(wall_m)
-    return filt, filt.step(VehicleState(0.0, x), cloud, Command(0.0, v_cmd), 0.0), cloud
+    return filt, filt.step(state, cloud, Command(0.0, v_cmd), 0.0), cloud
 
 
 _SENT = {"zero": Reason.BACKUP_COMMIT_ZERO, "v_b": Reason.BACKUP_COMMIT}

@@ -44,8 +44,8 @@ def test_the_hold_backup_bounds_it_and_the_cascades_have_none(g116):
     assert np.all(np.diff(g116) >= 0.0)
     assert 0.8 < g116[-1] < 1.6
     assert g116[300] == pytest.approx(g116[-1], rel=0.1)
-    # and a model without an integral state has no integral tube
-    for name in ("paper", "px4"):
+    # and a model without an integral state (the paper cascade) has no integral tube
+    for name in ("paper",):
         assert not integral_sensitivity_m_per_mps2(get_preset(name), DT_S, 50, 5).any()
     # and the fallback half-width is PX4's anti-windup bound: g tan(45 deg) (= g)
     assert anti_windup_bound_mps2(P116) == pytest.approx(P116.gravity_mps2, rel=1e-3)

@@ -19,8 +19,9 @@ one voxel diagonal (``voxel_m * sqrt(3)``).
 
 Limits:
 - Positions are quantised: a representative can be up to ``voxel_m * sqrt(3)`` from the raw
-  point it stands for (``point_error_m``; snapshots carry it and the safety filter's barrier
-  grows every sample by it).
+  point it stands for (``point_error_m``; a snapshot given it grows every sample of the safety
+  filter's barrier by it; the daemon does not pass it on yet: covered, it closes 1.5 m
+  corridors).
 - Nothing is ever cleared by free-space evidence: a moving obstacle (or a person walking past)
   leaves ghost points along its path until they age out. That is conservative -- the filter
   sees more obstacles, never fewer -- but it can block a passage for up to ``max_age_s``.

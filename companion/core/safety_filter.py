@@ -91,10 +91,11 @@ assumes"):
      m/s·w, ≤ 1.1 m; β = 1.0 m/s). Not covered: the 0.1 % tail, vertical errors (the tube is
      a sphere with the horizontal figures), PX4's attitude error (about 4° p99: a point at
      range r moves by up to 0.07 r), an estimate stream that stops (stale-state fail-safe).
-(A3) Cloud: static, and every surface near the vehicle is in it. The cloud's own
-     quantisation is covered (``CloudSnapshot.point_error_m``: the daemon's 0.1 m voxel memory
-     moves a point up to its diagonal, 0.17 m, and every sample grows by it). Not covered:
-     surfaces between the lidar's rays (a thin pole), moving obstacles, what was never seen.
+(A3) Cloud: static, and every surface near the vehicle is in it. Not covered: the voxel
+     memory's shift (a point moves up to the 0.1 m voxel diagonal, 0.17 m; a snapshot given
+     ``CloudSnapshot.point_error_m`` grows every sample by it, but the daemon does not pass it
+     on: covered, it leaves a 1.5 m corridor no room), surfaces between the lidar's rays (a
+     thin pole), moving obstacles, what was never seen.
 (A4) Command hold: a committed command stays in force at most ``commit_hold_s`` (0.2 s,
      above the measured 25-164 ms gaps between sent setpoints) after the link latency; the
      commit check holds each candidate that long. Not covered: a longer gap, up to PX4's

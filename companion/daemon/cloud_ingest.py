@@ -210,9 +210,8 @@ class CloudIngest:
         points, _, _ = self.memory.snapshot(now, center_core_m, self.cfg.crop_radius_m)
         points = round_to_float32(points)
         self.snapshot_points = points
-        self.snapshot = CloudSnapshot(
-            self.last_observation_s,
-            PointIndex.build(points),
-            point_error_m=self.memory.point_error_m,
-        )
+        # The memory's voxel shift (``CloudMemory.point_error_m``, 0.17 m at 0.1 m) is not
+        # passed on: covered, it leaves a 1.5 m corridor no room (measured through processes);
+        # the guarantee's list in the README says so.
+        self.snapshot = CloudSnapshot(self.last_observation_s, PointIndex.build(points))
         return self.snapshot

@@ -1025,7 +1025,6 @@ class _CloudProcess:
         self._start()
 
     def ingest(self, data: bytes, poses, vehicle_now_s, wall_minus_vehicle_s):
-        from companion.core.cloud_memory import voxel_point_error_m
         from companion.core.decision import CloudSnapshot
         from companion.core.spatial_index import PointIndex
         from companion.daemon.cloud_ingest import IngestResult
@@ -1047,8 +1046,7 @@ class _CloudProcess:
         self.last_error = last_error
         if tree:
             index = PointIndex(tuple(tree))
-            error_m = voxel_point_error_m(self.cfg.voxel_m)
-            self.snapshot = CloudSnapshot(last_obs, index, point_error_m=error_m)
+            self.snapshot = CloudSnapshot(last_obs, index)
             self.snapshot_points = index.points
             self.obstacle_msg = obstacle
         return res

@@ -384,8 +384,7 @@ def run_closed_loop(
         pending.clear()
         pts, newest, _ = memory.snapshot(now_s, center, crop_radius_m)
         stamp = newest if math.isfinite(newest) else now_s
-        # the memory's quantisation goes with its points, as the daemon's snapshots carry it
-        cloud = CloudSnapshot.from_points(stamp, pts, point_error_m=memory.point_error_m)
+        cloud = CloudSnapshot.from_points(stamp, pts)
         cloud_sizes.append(int(pts.shape[0]))
         if observe is not None:
             observe(pts, stamp)

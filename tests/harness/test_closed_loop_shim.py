@@ -50,7 +50,7 @@ PX4_SLIDE_REASON = (
 PX4_CORRIDOR_REASON = (
     "found by this harness, open in issue 9 (corridor retention >= 0.9): radius 0.25 + hard "
     "margin 0.2 + the estimator tube (0.13 m + 0.21 m of velocity bias over the commit hold + "
-    "the 0.17 m voxel diagonal) on each side leave no room in the 1.5 m corridor, so px4-v1.16 "
+    "the integral's interval) on each side leave no room in the 1.5 m corridor, so px4-v1.16 "
     "stops at its mouth: x = -1.0 m after 8 s (wanted > 15 m), retention 0.07, min clearance "
     "0.74 m, no violation"
 )
@@ -83,12 +83,11 @@ def _assert_stopped_before_wall(r: dict) -> None:
     assert r["final_position_core_m"][0] < WALL_X_M - RADIUS_M - HARD_M, r
     # it did fly up to the wall: it ends inside the performance band (soft margin + band_m),
     # where the performance filter removes the approach, widened by the estimator tube's
-    # largest growth (the window's position error, beta over the latency and commit hold,
-    # the cloud memory's voxel diagonal): stopping farther out wastes room
+    # largest growth (the window's position error, beta over the latency and commit hold):
+    # stopping farther out wastes room
     e = params.estimate_error
     tube_m = min(e.position_error_m + e.position_drift_mps * e.window_s, e.position_error_max_m)
     tube_m += e.velocity_bias_mps * (CFG.link_latency_s + CFG.commit_hold_s)
-    tube_m += 0.1 * math.sqrt(3.0) if tube_m > 0.0 else 0.0
     reach_m = CFG.soft_margin_m + CFG.band_m + tube_m
     assert r["final_position_core_m"][0] > WALL_X_M - RADIUS_M - reach_m, r
     assert r["filter"]["interventions"] > 0

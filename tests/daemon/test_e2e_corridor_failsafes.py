@@ -211,5 +211,6 @@ def test_stale_state_sends_zero_velocity_and_a_statustext_then_resumes(tmp_path)
     assert seen["status_stale"]["failsafe"] is True
     # AND when the state returns the commanded flight resumes and the fault clears
     assert seen["resumed"] is not None, log_tails(tmp_path)
-    assert any("stale_state cleared" in t for t in relay.texts_since(seen["t_restore"]))
+    restored = relay.texts_since(seen["t_restore"])
+    assert any("stale_state cleared" in t for t in restored), (restored, texts[-5:])
     assert seen["status_after"] is not None

@@ -136,8 +136,9 @@ def test_head_on_into_a_wall_stops_and_holds(perf_voxel_m):
     assert f.clearance_m[-1] <= cfg.soft_margin_m + cfg.band_m
     # ... and it holds there instead of drifting through: in the last second it moves less
     # than a vehicle below STOPPED_SPEED_MPS could
-    late = f.pos_m[f.after(4.0)]
-    assert np.ptp(late[:, 0]) < STOPPED_SPEED_MPS * 1.0
+    last_s = 1.0
+    late = f.pos_m[f.after(f.t_s[-1] - last_s)]
+    assert np.ptp(late[:, 0]) < STOPPED_SPEED_MPS * last_s
     assert f.pos_m[:, 0].max() < 4.0 - f.radius_m - f.hard_margin_m
     assert any(d.intervening for d in f.decisions)
 

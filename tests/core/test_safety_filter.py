@@ -27,7 +27,7 @@ from companion.core.integral_tube import (
     integral_sensitivity_per_axis,
 )
 from companion.core.model import PredictionModel
-from companion.core.params import DEFAULT_PRESET, PRESETS, get_preset
+from companion.core.params import DEFAULT_PRESET, PRESETS, PX4_SIH_ESTIMATE, get_preset
 from companion.core.safety_filter import CloudSnapshot, Command, SafetyFilter, VehicleState
 from companion.core.spatial_index import PointIndex
 from tests.core import _worlds
@@ -233,12 +233,13 @@ def test_hover_in_front_of_a_wall_h_equals_distance_minus_radius_and_margin(name
 def test_the_estimator_tube_grows_the_hover_barrier(name):
     # GIVEN the vehicle hovering 1.0 m from a wall, a fresh cloud, and an estimator tube (the
     # preset's, or the px4-sih figures where the preset assumes an exact estimate)
+    sih = PX4_SIH_ESTIMATE
     bounds = dict(
-        estimate_position_error_m=0.05,
-        estimate_position_drift_mps=0.25,
-        estimate_position_error_max_m=1.1,
-        estimate_velocity_bias_mps=0.5,
-        estimate_window_s=0.3,
+        estimate_position_error_m=sih.position_error_m,
+        estimate_position_drift_mps=sih.position_drift_mps,
+        estimate_position_error_max_m=sih.position_error_max_m,
+        estimate_velocity_bias_mps=0.5 * sih.velocity_bias_mps,
+        estimate_window_s=sih.window_s,
     )
     exact = get_preset(name).estimate_error.position_error_max_m == 0.0
     no_int = FilterConfig(integral_fallback_bound_mps2=0.0)  # test_the_integral_tube_...

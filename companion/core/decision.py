@@ -58,15 +58,6 @@ def _vec3(value: object, name: str) -> np.ndarray:
     return a
 
 
-def _frozen_vec3(name: str, value: object) -> np.ndarray:
-    """value as a read-only float64 (3,); ValueError naming it otherwise."""
-    v = np.array(value, dtype=np.float64).reshape(-1)
-    if v.shape != (3,):
-        raise ValueError(f"{name} must have shape (3,), got {np.shape(value)}")
-    v.setflags(write=False)
-    return v
-
-
 @dataclass(frozen=True)
 class VehicleState:
     """The estimated vehicle state: ``x`` is the 16-element core state at ``stamp_s``.
@@ -98,7 +89,7 @@ class VehicleState:
         object.__setattr__(self, "stamp_s", float(self.stamp_s))
         for name in ("velocity_integral_mps2", "integral_half_width_mps2"):
             if getattr(self, name) is not None:
-                object.__setattr__(self, name, _frozen_vec3(name, getattr(self, name)))
+                object.__setattr__(self, name, _vec3(getattr(self, name), name))
         if self.velocity_integral_mps2 is None:
             object.__setattr__(self, "integral_bound_mps2", math.inf)
         object.__setattr__(self, "integral_bound_mps2", float(self.integral_bound_mps2))

@@ -127,10 +127,13 @@ TUBE_POINT = 6  # m, how far an indexed point may be from the surface it stands 
 TUBE_INT_BOUND = 7  # m/s^2, horizontal half-width of the initial integral at this step
 TUBE_INT_BOUND_Z = 8  # m/s^2, its vertical half-width
 TUBE_INT_GZ_AT = 9  # where g_z's entries begin (TUBE_INT_G + rows; make_workspace sets it)
+TUBE_BIAS_AT = 10  # where g_bias_vel's entries begin (TUBE_INT_G + 2 rows; make_workspace)
 # From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
 # half-width (the peak position deviation an initial-integral error causes, both horizontal
-# axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's.
-TUBE_INT_G = 10
+# axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's,
+# then g_bias_vel(t_k) and g_bias_hold(t_k), m per m/s of velocity-estimate bias while
+# velocity-controlled and once the hold has begun (companion.core.bias_tube).
+TUBE_INT_G = 11
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity.
 C_CANDIDATE = 0
 C_V_B = 1
@@ -586,8 +589,11 @@ def _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck):
     The tube (see safety_filter, "Estimator error"): the cloud lives in the estimate frame, so
     what separates the true clearance from the planned one is the change of the position
     estimate's error since a point was scanned, rho(w) = min(TUBE_RHO0 + TUBE_RHO_RATE w,
-    TUBE_RHO_MAX) over the window w, plus the velocity bias integrated over the
-    velocity-controlled time, TUBE_BETA x min(t_k, k_vel dt). While velocity-controlled the
+    TUBE_RHO_MAX) over the window w, plus the velocity bias's effect, TUBE_BETA x
+    g_bias_vel(t_k) while velocity-controlled (k <= k_vel: ~ the bias integrated, t_k) and
+    TUBE_BETA x g_bias_hold(t_k) once the hold has begun (the estimate settles bias / K_p
+    short of the point, after the drift before it; companion.core.bias_tube, the envelope
+    over the plans' switch times up to latency + commit steps). While velocity-controlled the
     window ends at the state's time (w = the cloud's age); under a position hold the estimate
     is regulated to the point, so the window runs on to the sample (w = age + t_k, counted up
     to TUBE_WINDOW: later samples are checked again against newer clouds before they come).
@@ -601,19 +607,24 @@ def _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck):
     int_bound = tube[TUBE_INT_BOUND]
     int_bound_z = tube[TUBE_INT_BOUND_Z]
     gz_at = int(tube[TUBE_INT_GZ_AT])
+    bias_at = int(tube[TUBE_BIAS_AT])
+    rows = gz_at - TUBE_INT_G
+    beta = tube[TUBE_BETA]
     window = tube[TUBE_WINDOW]
     s_prev = _speed(traj, 0)
     s_here = s_prev
     for k in range(n + 1):
         s_next = _speed(traj, k + 1) if k < n else s_here
         w = age
+        bias = beta * tube[bias_at + k]
         if k > k_vel:
             w += min((k - k_vel) * dt_s, window)
+            bias = beta * tube[bias_at + rows + k]
         rho = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE] * w, tube[TUBE_RHO_MAX])
         grow = (
             rho
             + tube[TUBE_POINT]
-            + tube[TUBE_BETA] * dt_s * min(k, k_vel)
+            + bias
             + int_bound * tube[TUBE_INT_G + k]
             + int_bound_z * tube[gz_at + k]
         )
@@ -1196,8 +1207,9 @@ def state_is_sane(x, max_pos, max_vel, max_rate, max_motor, max_yaw, max_roll, m
 
 
 def _tube(n_traj_rows):
-    tube = np.zeros(TUBE_INT_G + 2 * n_traj_rows)
+    tube = np.zeros(TUBE_INT_G + 4 * n_traj_rows)
     tube[TUBE_INT_GZ_AT] = TUBE_INT_G + n_traj_rows
+    tube[TUBE_BIAS_AT] = TUBE_INT_G + 2 * n_traj_rows
     return tube
 
 

@@ -42,8 +42,10 @@ from companion.core import _model_kernels as mk
 __all__ = [
     "anti_windup_bound_mps2",
     "anti_windup_bounds_mps2",
+    "cached_tables",
     "integral_sensitivity_m_per_mps2",
     "integral_sensitivity_per_axis",
+    "steady_operating_points",
 ]
 
 # Central-difference step (m/s^2): small enough that no limit (tilt, thrust) is touched from
@@ -95,22 +97,44 @@ def integral_sensitivity_per_axis(
 
 
 def _cached(params, dt_s, n_steps, max_velocity_steps):
+    return cached_tables(_sensitivity, params, dt_s, n_steps, max_velocity_steps)
+
+
+def cached_tables(compute, params, dt_s: float, n_steps: int, max_velocity_steps: int):
+    """compute(p, dt_s, n_steps, max_velocity_steps) -> tuple of arrays, computed once per
+    (function, parameters, grid) and returned read-only (filters are built per flight and
+    per test; the tables take ~1 s). Shared with ``bias_tube``."""
     p = params.as_array()
-    key = (p.tobytes(), float(dt_s), int(n_steps), int(max_velocity_steps))
+    key = (compute, p.tobytes(), float(dt_s), int(n_steps), int(max_velocity_steps))
     if key not in _CACHE:
-        out = _sensitivity(p, float(dt_s), int(n_steps), int(max_velocity_steps))
+        out = compute(p, float(dt_s), int(n_steps), int(max_velocity_steps))
         for a in out:
             a.setflags(write=False)
         _CACHE[key] = out
     return _CACHE[key]
 
 
-_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_CACHE: dict[tuple, tuple[np.ndarray, ...]] = {}
 # Operating points the envelope is taken over: steady level flight at these speeds (m/s)
 # along x, commanded to keep it or to stop. Linearised at hover alone, a 5 m/s plan moves up
 # to 1.6x further per m/s^2 in its first half second (the braking tilts harder, and thrust
 # along a tilted body turns an integral error into more horizontal acceleration).
 _SPEEDS_MPS = (0.0, 2.5, 5.0)
+
+
+def steady_operating_points(p: np.ndarray):
+    """(x0, cmd) pairs the tubes' envelopes are taken over: steady level flight along x at
+    each of _SPEEDS_MPS (integral carrying the drag, derivative filter at the speed),
+    commanded to keep it or to stop. Shared with ``bias_tube``."""
+    drag_per_mass = p[mk.P_DRAG] * p[mk.P_INV_MASS]
+    for speed in _SPEEDS_MPS:
+        x0 = np.zeros(mk.MODEL_DIM)
+        x0[mk.S_MOT : mk.S_MOT + 4] = mk.hover_motor_speed(p, 1.0)
+        x0[mk.S_VEL] = speed
+        x0[mk.S_INT] = drag_per_mass * speed  # the steady integral carries the drag
+        x0[mk.S_VF] = speed
+        for cmd_speed in sorted({0.0, speed}):
+            yield x0, np.array([cmd_speed, 0.0, 0.0, 0.0])
 
 
 def _sensitivity(p: np.ndarray, dt_s: float, n: int, max_velocity_steps: int):
@@ -126,27 +150,19 @@ def _sensitivity(p: np.ndarray, dt_s: float, n: int, max_velocity_steps: int):
     anchor = np.zeros(4)
     plus = np.zeros((n + 1, mk.MODEL_DIM))
     minus = np.zeros((n + 1, mk.MODEL_DIM))
-    drag_per_mass = p[mk.P_DRAG] * p[mk.P_INV_MASS]
-    for speed in _SPEEDS_MPS:
-        x0 = np.zeros(mk.MODEL_DIM)
-        x0[mk.S_MOT : mk.S_MOT + 4] = mk.hover_motor_speed(p, 1.0)
-        x0[mk.S_VEL] = speed
-        x0[mk.S_INT] = drag_per_mass * speed  # the steady integral carries the drag
-        x0[mk.S_VF] = speed
-        for cmd_speed in {0.0, speed}:
-            cmd = np.array([cmd_speed, 0.0, 0.0, 0.0])
-            for s in switches:
-                cols = []
-                for j in range(3):
-                    xp = x0.copy()
-                    xm = x0.copy()
-                    xp[mk.S_INT + j] += _DELTA_MPS2
-                    xm[mk.S_INT + j] -= _DELTA_MPS2
-                    mk.rollout(xp, cmd, s, cmd, 0, anchor, p, dt_s, n - s, plus)
-                    mk.rollout(xm, cmd, s, cmd, 0, anchor, p, dt_s, n - s, minus)
-                    dp = (plus[:, 0:3] - minus[:, 0:3]) / (2.0 * _DELTA_MPS2)
-                    cols.append(np.sqrt(np.sum(dp * dp, axis=1)))
-                np.maximum(g, np.maximum.accumulate(cols[0] + cols[1] + cols[2]), out=g)
-                np.maximum(g_xy, np.maximum.accumulate(cols[0] + cols[1]), out=g_xy)
-                np.maximum(g_z, np.maximum.accumulate(cols[2]), out=g_z)
+    for x0, cmd in steady_operating_points(p):
+        for s in switches:
+            cols = []
+            for j in range(3):
+                xp = x0.copy()
+                xm = x0.copy()
+                xp[mk.S_INT + j] += _DELTA_MPS2
+                xm[mk.S_INT + j] -= _DELTA_MPS2
+                mk.rollout(xp, cmd, s, cmd, 0, anchor, p, dt_s, n - s, plus)
+                mk.rollout(xm, cmd, s, cmd, 0, anchor, p, dt_s, n - s, minus)
+                dp = (plus[:, 0:3] - minus[:, 0:3]) / (2.0 * _DELTA_MPS2)
+                cols.append(np.sqrt(np.sum(dp * dp, axis=1)))
+            np.maximum(g, np.maximum.accumulate(cols[0] + cols[1] + cols[2]), out=g)
+            np.maximum(g_xy, np.maximum.accumulate(cols[0] + cols[1]), out=g_xy)
+            np.maximum(g_z, np.maximum.accumulate(cols[2]), out=g_z)
     return g, g_xy, g_z

@@ -84,9 +84,11 @@ assumes"):
      (``params.EstimateErrorBounds``, ``_filter_kernels._tightening``): the cloud is
      transformed with the estimated pose at its stamp, so what separates true from planned
      clearance is the change of the position error since the scan, min(ρ0 + ρ' w, ρmax) over
-     the window w (the cloud's age, plus the held time up to ``window_s`` under a hold: a hold
-     regulates the estimate to its point, and the true position converges to it within that
-     error), plus the velocity bias β integrated over the velocity-controlled time. The
+     the window w (the cloud's age, plus the held time up to ``window_s`` under a hold), plus
+     the velocity bias b (|b| ≤ β): velocity-controlled the vehicle drifts ~b t from the
+     plan; under a hold PX4 regulates its *estimate*, which the bias leaves b / MPC_XY_P
+     short of the point (1.05 m at 1 m/s), so those samples grow by β × the bias tube's
+     g_hold (``bias_tube``: the linearised loop's peak, ~1.25 m per m/s). The
      px4-v1.16 defaults are the p99.9 figures of PX4 SIH's truth − estimate (0.05 m + 0.25
      m/s·w, ≤ 1.1 m; β = 1.0 m/s). Not covered: the 0.1 % tail, vertical errors (the tube is
      a sphere with the horizontal figures), PX4's attitude error (about 4° p99: a point at
@@ -151,6 +153,7 @@ import numpy as np
 
 from companion.core import _filter_kernels as fk
 from companion.core import _model_kernels as mk
+from companion.core.bias_tube import velocity_bias_sensitivity
 from companion.core.decision import (
     CloudSnapshot,
     Command,
@@ -241,6 +244,13 @@ class SafetyFilter:
         tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows] = g_xy
         gz_at = int(tube[fk.TUBE_INT_GZ_AT])
         tube[gz_at : gz_at + rows] = g_z
+        # The bias tube: g_bias_vel(t_k), g_bias_hold(t_k) (bias_tube.velocity_bias_sensitivity).
+        g_bias_vel, g_bias_hold = velocity_bias_sensitivity(
+            model_params, self.dt_s, rows - 1, self.latency_steps + self.commit_steps
+        )
+        bias_at = int(tube[fk.TUBE_BIAS_AT])
+        tube[bias_at : bias_at + rows] = g_bias_vel
+        tube[bias_at + rows : bias_at + 2 * rows] = g_bias_hold
         # Without an observed interval: the configured half-width around the steady prior
         # on every axis, else PX4's anti-windup bounds (|I| <= g tan(tilt) horizontally, g
         # vertically), horizontally plus the prior itself (drag/mass |v|, added in step).

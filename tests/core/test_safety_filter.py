@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.core import _filter_kernels as fk
+from companion.core.bias_tube import velocity_bias_sensitivity
 from companion.core.cloud_memory import voxel_point_error_m
 from companion.core.decision import Decision, Reason
 from companion.core.filter_config import FIELD_SPECS, FilterConfig
@@ -81,13 +82,14 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
 
 def brute_h(
     traj, dt_s, pts, clear_radius, tube=(0.0,) * 7, k_vel=0, int_bound=0.0, int_g=None,
-    int_bound_z=0.0, int_gz=None,
+    int_bound_z=0.0, int_gz=None, bias_vel=None, bias_hold=None,
 ):  # fmt: skip
     """The tightened h of every sample, by querying every sample against every point; the
     estimator tube (rho0, rate, rho_max, beta, window, age, point): min(rho0 + rate w,
-    rho_max) with w = age (+ the held time after k_vel steps, at most window) plus beta x the
-    velocity-controlled time up to the sample plus the cloud's point error, plus the integral
-    tube int_bound x int_g[k] + int_bound_z x int_gz[k], grows every sample k."""
+    rho_max) with w = age (+ the held time after k_vel steps, at most window) plus beta x
+    bias_vel[k] up to k_vel and beta x bias_hold[k] after it (the bias tube's tables) plus the
+    cloud's point error, plus the integral tube int_bound x int_g[k] + int_bound_z x
+    int_gz[k], grows every sample k."""
     rho0, rate, rho_max, beta, window, age, point = tube
     n = traj.shape[0] - 1
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
@@ -103,7 +105,10 @@ def brute_h(
     c = clear_radius + 0.5 * dt_s * vmax
     k = np.arange(n + 1)
     w = age + np.minimum(np.maximum(k - k_vel, 0) * dt_s, window)
-    c += np.minimum(rho0 + rate * w, rho_max) + point + beta * dt_s * np.minimum(k, k_vel)
+    c += np.minimum(rho0 + rate * w, rho_max) + point
+    if beta:
+        bias = np.where(k <= k_vel, np.asarray(bias_vel)[: n + 1], np.asarray(bias_hold)[: n + 1])
+        c += beta * bias
     if int_g is not None:
         c += int_bound * np.asarray(int_g)[: n + 1]
     if int_gz is not None:
@@ -175,13 +180,23 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube,
     int_g = np.maximum.accumulate(rng.uniform(0.0, 0.4, size=n + 1) * np.linspace(0, 1, n + 1))
     int_gz = np.maximum.accumulate(rng.uniform(0.0, 0.1, size=n + 1))
     int_bound_z = 2.0 * int_bound + 0.1
-    integral = dict(int_bound=int_bound, int_g=int_g, int_bound_z=int_bound_z, int_gz=int_gz)
+    # (and the bias tube: random tables, the hold's rising to a plateau like bias_tube's)
+    bias_vel = np.maximum.accumulate(rng.uniform(0.0, 2 * dt, size=n + 1)).cumsum()
+    bias_hold = np.minimum(bias_vel * rng.uniform(0.5, 1.0), rng.uniform(0.0, 1.3))
+    integral = dict(
+        int_bound=int_bound, int_g=int_g, int_bound_z=int_bound_z, int_gz=int_gz,
+        bias_vel=bias_vel, bias_hold=bias_hold,
+    )  # fmt: skip
     ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, tube, k_vel, **integral)
     h_ref = brute_h(traj, dt, pts, 0.45, tube, k_vel, **integral)
-    tube = np.concatenate([tube, [int_bound, int_bound_z, 10 + n + 1], int_g, int_gz])
-    assert (fk.TUBE_INT_BOUND, fk.TUBE_INT_BOUND_Z, fk.TUBE_INT_GZ_AT, fk.TUBE_INT_G) == (
-        7, 8, 9, 10,
+    rows = n + 1
+    tube = np.concatenate(
+        [tube, [int_bound, int_bound_z, 11 + rows, 11 + 2 * rows], int_g, int_gz, bias_vel,
+         bias_hold]
     )  # fmt: skip
+    assert (
+        fk.TUBE_INT_BOUND, fk.TUBE_INT_BOUND_Z, fk.TUBE_INT_GZ_AT, fk.TUBE_BIAS_AT, fk.TUBE_INT_G,
+    ) == (7, 8, 9, 10, 11)  # fmt: skip
     for tail_box_m in (0.0, 0.01):
         h_t, h_min, h_b, _, queries, k_enter = fk.trajectory_barrier(
             traj, n, dt, tree, 0.45, 0.3, 10.0, tube, k_vel, tail_box_m, 1e3, ck, box
@@ -250,17 +265,26 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
     # WHEN the filter steps with no command (h_T^Ω is the backup's from now)
     d = filt.step(VehicleState(0.0, x), wall_cloud(1.0), Command(0.0, (0.0, 0.0, 0.0)), 0.0)
     # THEN h(x0) is the exact geometry, and h_T^Ω is it less the tube's largest growth along
-    # the backup: the position error's change over the cloud's age (0) plus, while velocity-
-    # controlled, beta x that time. A hold begins after the link latency and its window runs
-    # on for window_s; a zero-velocity backup is velocity-controlled for all of T.
+    # the backup: the position error's change over the cloud's age (0) plus the bias's
+    # effect, beta x the bias tube's peak. A hold begins after the link latency, its window
+    # runs on for window_s, and the estimate settles up to beta / MPC_XY_P short of the point
+    # (plus the drift before it); a zero-velocity backup is velocity-controlled for all of T
+    # (beta x ~T).
     h_exact = 1.0 - (radius + filt.config.hard_margin_m)
     assert d.h_now_m == pytest.approx(h_exact, abs=1e-9)
+    n_total = filt.latency_steps + filt.n_backup
+    g_vel, g_hold = velocity_bias_sensitivity(
+        model.params, filt.dt_s, len(filt._ws["ck"]) - 1, filt.latency_steps + filt.commit_steps
+    )
     if model.params.backup == "position_hold":
-        t_vel, window = filt.latency_steps * filt.dt_s, e.window_s
+        window, g_peak = e.window_s, g_hold[n_total]
+        k_p = model.params.px4_loop.MPC_XY_P
+        assert 1.0 / k_p + filt.latency_steps * filt.dt_s <= g_peak <= 1.5 / k_p
     else:
-        t_vel, window = (filt.latency_steps + filt.n_backup) * filt.dt_s, 0.0
+        window, g_peak = 0.0, g_vel[n_total]
+        assert g_peak == pytest.approx(n_total * filt.dt_s, rel=0.1)
     rho = min(e.position_error_m + e.position_drift_mps * window, e.position_error_max_m)
-    assert d.h_T_m == pytest.approx(h_exact - rho - e.velocity_bias_mps * t_vel, abs=1e-6)
+    assert d.h_T_m == pytest.approx(h_exact - rho - e.velocity_bias_mps * g_peak, abs=1e-6)
 
 
 def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_hold():
@@ -486,17 +510,21 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
         e.position_error_m, e.position_drift_mps, e.position_error_max_m, e.velocity_bias_mps,
         e.window_s, 0.0, 0.0,
     )  # fmt: skip
+    bias_vel, bias_hold = velocity_bias_sensitivity(
+        model.params, cfg.dt_s, len(filt._ws["ck"]) - 1, filt.latency_steps + filt.commit_steps
+    )
     ref_h = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
         cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel, int_bound=int_bound,
-        int_g=int_g,
+        int_g=int_g, bias_vel=bias_vel, bias_hold=bias_hold,
     )  # fmt: skip
     # THEN the filter's h_commit is that value (to the formulations' rounding)
     assert d.h_commit_m == pytest.approx(ref_h[0], abs=1e-7)
     # and the integral tube is in it: without, the samples' minimum would be higher
     ref_no_int = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
-        cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel,
+        cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel, bias_vel=bias_vel,
+        bias_hold=bias_hold,
     )  # fmt: skip
     if model.params.loop == "px4":
         assert ref_no_int[1] > ref_h[1] + 0.1 * int_bound * int_g.max()
@@ -662,7 +690,9 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         int_bound=ws_tube[fk.TUBE_INT_BOUND],
         int_g=ws_tube[fk.TUBE_INT_G : gz_at],
         int_bound_z=ws_tube[fk.TUBE_INT_BOUND_Z],
-        int_gz=ws_tube[gz_at:],
+        int_gz=ws_tube[gz_at : int(ws_tube[fk.TUBE_BIAS_AT])],
+        bias_vel=ws_tube[int(ws_tube[fk.TUBE_BIAS_AT]) :][: filt._ws["ck"].shape[0]],
+        bias_hold=ws_tube[int(ws_tube[fk.TUBE_BIAS_AT]) :][filt._ws["ck"].shape[0] :],
     )
     x0 = filt._x.copy()  # the step's model state (the loop's integral prior included)
     lat, hold, n_b = filt.latency_steps, filt.commit_steps, filt.n_backup
@@ -756,12 +786,14 @@ _SENT = {"zero": Reason.BACKUP_COMMIT_ZERO, "v_b": Reason.BACKUP_COMMIT}
         # px4-v1.16 commanded on along the wall: every plan enters on the same sample (the
         # estimator tube grows them alike), the hold dips least
         ("px4-v1.16", 0.6, 0.5, (0.5, 1.0, 0.0), "zero", "h_min"),
-        # both the hold and the kept 0.1 m/s push cross the wall's points (h saturates at the
-        # crossing), on the same sample: the hold crosses slower
-        ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), "zero", "h_min"),
+        # the hold and the kept 0.1 m/s push enter on the same sample (the bias tube grows
+        # every plan alike); the push, kept, ends further out
+        ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), "v_b", "h_min"),
         # outside the soft margin (v_b = 0), commanded on: v_perf still approaches, zero wins
         ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), "zero", "approach"),
-        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), "zero", "h_min"),
+        # px4-v1.16 there: v_perf is cut to 2.5 mm/s towards, and kept it dips less than the
+        # hold, whose overshoot from 1 m/s is larger (same entry sample)
+        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), "candidate", "h_min"),
         ("paper", 1.5, 3.0, (4.0, 1.0, 0.0), "zero", "entry"),
         # commanded away: the command is sent
         ("paper", 0.6, 1.0, (-1.0, 0.0, 0.0), "candidate", "h_min"),
@@ -804,11 +836,11 @@ def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_c
 
 
 def test_least_unsafe_ranks_past_saturation():
-    # GIVEN px4-v1.16 at 5 m/s towards a wall 1.5 m ahead, commanded away: every commit plan
+    # GIVEN px4-v1.16 at 4 m/s towards a wall 1.5 m ahead, commanded away: every commit plan
     # runs into the wall, the hold's h_T^Ω a little higher than the command away's (so the
     # old rule, by h_T^Ω, sent the hold); kept, the hold crosses the wall's points, where h
     # saturates at -(radius + hard margin + tube), the command away turns before
-    filt, d, cloud = _creeping_at_a_wall("px4-v1.16", 1.5, 5.0, (-1.0, 0.0, 0.0))
+    filt, d, cloud = _creeping_at_a_wall("px4-v1.16", 1.5, 4.0, (-1.0, 0.0, 0.0))
     plans = _brute_plans(filt, d, cloud)
     assert all(p["h_T"] < 0.0 for p in plans.values())
     assert plans["zero"]["h_T"] > plans["candidate"]["h_T"]  # ranking by h_T^Ω: zero
@@ -865,8 +897,11 @@ def test_creeping_at_a_wall_inside_the_stopping_distance_the_command_away_is_sen
     assert _ranks_above(plans["candidate"], plans["zero"])
 
 
-@pytest.mark.parametrize("v_away", [(-1.0, 0.0, 0.0), (-0.6, 0.8, 0.0)])
-def test_creeping_px4_v116_flown_in_closed_loop_turns_away_and_leaves(v_away):
+# Flight times: until the vehicle is far enough out that a hold passes again (its clearance
+# must cover the bias tube's ~1.25 m under a hold: 1.5 m at 1 m/s away after 3 s, at 0.6 m/s
+# after 5 s).
+@pytest.mark.parametrize(("v_away", "flight_s"), [((-1.0, 0.0, 0.0), 3.0), ((-0.6, 0.8, 0.0), 5.0)])
+def test_creeping_px4_v116_flown_in_closed_loop_turns_away_and_leaves(v_away, flight_s):
     # GIVEN px4-v1.16 (its hold backup and estimator tube, not an exact estimate) creeping at
     # 0.5 m/s (its setpoint in flight) towards a wall 0.5 m ahead: clearance 0.25 m, 5 cm
     # outside the hard margin, inside its 0.17 m stopping distance plus the tube
@@ -878,9 +913,9 @@ def test_creeping_px4_v116_flown_in_closed_loop_turns_away_and_leaves(v_away):
     x = model.hover_state(np.zeros(3))
     x[3] = v0
     cloud = wall_cloud(0.5)
-    # WHEN the planner commands away for 2 s, flown in closed loop on the model (latency, the
-    # holds the filter sends, PX4's integral)
-    decisions, trace, ts = _fly(filt, params, x, cloud, v_away, 2.0, sent=(v0, 0, 0, 0))
+    # WHEN the planner commands away for flight_s, flown in closed loop on the model (latency,
+    # the holds the filter sends, PX4's integral)
+    decisions, trace, ts = _fly(filt, params, x, cloud, v_away, flight_s, sent=(v0, 0, 0, 0))
     clearance = 0.5 - trace[:, 0] - radius  # the wall is the plane x = 0.5
     # THEN the first setpoint is the command away, as commanded (no plan passes)
     assert decisions[0].least_unsafe

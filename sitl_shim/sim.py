@@ -539,7 +539,11 @@ class Simulation:
     def _record_truth(self) -> None:
         phys = self.physics
         px, py, pz, vx, vy, vz = phys._x[0:6].tolist()
-        if phys.on_ground or self.airframe.ground_z_ned_m - pz < self._truth_floor_m:
+        # Resting on the ground, and the climb out of / descent into it (take-off, landing),
+        # are not clearance events. Any other flight that low is: a vehicle that sinks to
+        # the floor in offboard (a biased vertical estimate) is inside the margin.
+        low = self.airframe.ground_z_ned_m - pz < self._truth_floor_m
+        if phys.on_ground or (low and self.autopilot.mode in _GROUND_PHASES):
             self._last_truth_pos = None
             return
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
@@ -576,5 +580,9 @@ class Simulation:
     def landed(self) -> bool:
         return self.autopilot.landed_state() == LANDED_ON_GROUND
 
+
+# Modes in which the vehicle leaves or reaches the ground: below the truth floor (body radius +
+# hard margin) in them it is taking off or landing, not flying into the floor.
+_GROUND_PHASES = frozenset({FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RTL})
 
 __all__ = ["Scan", "Simulation", "VELOCITY_TYPE_MASK", "open_world"]

@@ -225,3 +225,29 @@ def test_in_process_link_faults_delay_and_drop_on_the_simulated_clock():
     client.command_long(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     assert not client.acks(m.MAV_CMD_REQUEST_MESSAGE, client.run(0.15))
     assert client.acks(m.MAV_CMD_REQUEST_MESSAGE, client.run(0.1))
+
+
+def test_sinking_to_the_floor_in_offboard_is_a_violation_and_landing_is_not(wall_world):
+    # GIVEN a vehicle that took off (the climb through the lowest 0.45 m, body radius + hard
+    # margin, is not a clearance event) and flies offboard
+    sim = _hovering(Simulation(wall_world))
+    assert sim.summary()["violations"] == 0
+    client = MavClient(sim)
+    client.run(0.3, setpoint=(0.0, 0.0, 0.5))
+    client.command_long(m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    # WHEN it descends at 0.5 m/s in offboard until it is 0.3 m above the ground
+    while sim.position_ned[2] < -0.3:
+        client.run(0.1, setpoint=(0.0, 0.0, 0.5))
+    # THEN the floor is inside its hard margin: a violation on the ground truth (not hidden
+    # as the landing phase)
+    s = sim.summary()
+    assert s["violations"] >= 1
+    assert s["min_clearance_m"] < 0.2
+    # AND once climbed back out, a landing (LAND mode) down to the ground adds none
+    while sim.position_ned[2] > -2.0:
+        client.run(0.1, setpoint=(0.0, 0.0, -0.5))
+    before = sim.summary()["violations"]
+    client.command_long(m.MAV_CMD_NAV_LAND, *([math.nan] * 7))
+    client.run(12.0)
+    assert sim.landed
+    assert sim.summary()["violations"] == before

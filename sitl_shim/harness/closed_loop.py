@@ -94,9 +94,13 @@ __all__ = [
 _FLIP = np.array([1.0, -1.0, -1.0])
 _TRACE_KEYS = (
     "t_s", "pos", "vel", "est_pos", "est_vel", "v_des", "v_safe", "hold", "reason", "commit",
-    "h_now_m", "h_T_m", "h_commit_m", "lambda", "clearance_m", "integral_true",
+    "h_now_m", "h_T_m", "h_commit_m", "lambda", "clearance_m", "integral_true", "v_b",
+    "v_perf", "nearest", "ranked_by",
 )  # fmt: skip
-_TRACE_VECTORS = ("pos", "vel", "est_pos", "est_vel", "v_des", "v_safe", "hold", "integral_true")
+_TRACE_VECTORS = (
+    "pos", "vel", "est_pos", "est_vel", "v_des", "v_safe", "hold", "integral_true", "v_b",
+    "v_perf", "nearest",
+)  # fmt: skip
 
 Planner = Callable[[float, np.ndarray], tuple[Sequence[float], float]]
 """planner(t_s since the guarded flight began, core state (16,)) -> (v_core (3,), yaw rate).
@@ -450,6 +454,10 @@ def run_closed_loop(
             trace["h_T_m"].append(decision.h_T_m)
             trace["h_commit_m"].append(decision.h_commit_m)
             trace["lambda"].append(decision.lambda_)
+            trace["v_b"].append(np.array(decision.v_b))
+            trace["v_perf"].append(np.array(decision.v_perf))
+            trace["nearest"].append(np.array(decision.nearest_point))
+            trace["ranked_by"].append(decision.least_unsafe_by if decision.least_unsafe else "")
             truth_now = sim.truth.clearance.clearance_m(sim.position_ned) if sim.truth else math.nan
             trace["clearance_m"].append(truth_now)
             # The autopilot's true velocity integral (px4-v1.16 only; core frame): what the

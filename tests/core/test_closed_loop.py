@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from companion.core.bias_tube import velocity_bias_sensitivity
 from companion.core.filter_config import FilterConfig
 from companion.core.model import STOPPED_SPEED_MPS, PredictionModel
 from companion.core.params import PRESETS, get_preset
@@ -246,7 +247,8 @@ def test_head_on_with_the_px4_v116_preset():
     # most that times dSD/dv (the model's stopping distance per m/s up to the peak speed),
     # and the estimator tube keeps its largest growth along a plan in hand: the position
     # error's change over the cloud's age (0 here) plus the hold window, and the velocity
-    # bias over the velocity-controlled latency and commit hold.
+    # bias's effect once the hold has begun (the bias tube's peak: the estimate settles
+    # b / MPC_XY_P short of the hold point, after the drift before it).
     model = PredictionModel(params)
     speed = np.linalg.norm(f.vel_mps, axis=1)
     a_max = float(np.abs(np.diff(f.vel_mps[:, 0])).max() / cfg.dt_s)
@@ -256,7 +258,11 @@ def test_head_on_with_the_px4_v116_preset():
     dsd_dv = float(np.max(np.diff(sd)) / 0.25)
     e = cfg.resolved_estimate_error(params)
     rho = min(e.position_error_m + e.position_drift_mps * e.window_s, e.position_error_max_m)
-    tube_m = rho + e.velocity_bias_mps * hold_s
+    filt = SafetyFilter(cfg, params)
+    _, g_hold = velocity_bias_sensitivity(
+        params, cfg.dt_s, len(filt._ws["ck"]) - 1, filt.latency_steps + filt.commit_steps
+    )
+    tube_m = rho + e.velocity_bias_mps * float(g_hold.max())
     room_left_m = a_max * hold_s * dsd_dv + tube_m
     assert rest_x >= boundary_x - room_left_m, (rest_x, boundary_x, room_left_m)
 

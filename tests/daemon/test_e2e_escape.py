@@ -154,7 +154,7 @@ def test_a_vehicle_creeping_at_a_wall_is_sent_away_and_leaves(tmp_path):
         f"escape: released at clearance {c_release:.3f} m, {v_release:.2f} m/s north; "
         f"min clearance {min(clear):.3f} m, last {clear[-1]:.3f} m; {len(away)} of "
         f"{len(escape)} steps without a passing zero sent away; {len(sent)} setpoints after the "
-        f"release, {sum(sp[1] < 0.0 for sp in sent)} away"
+        f"release, {sum(sp[1] < 0.0 for sp in sent)} of them velocities away"
     )
     # THEN it was creeping in, inside its stopping distance, when Backstop got it back
     assert v_release > 0.3, at
@@ -164,10 +164,16 @@ def test_a_vehicle_creeping_at_a_wall_is_sent_away_and_leaves(tmp_path):
     # time from 0.5 m/s under the hold is 1.97 s, under the command away shorter)
     assert min(clear) > 0.0, min(clear)
     assert clear[-1] > c_release + 0.5 * AWAY_MPS * (AWAY_S - 1.0), (clear[-1], c_release)
+    # AND while the planner commanded away, the filter's own steps mostly sent the vehicle
+    # away: the command, or a hold of a point farther from the wall than the vehicle (a moving
+    # hold's point runs ahead of it; the bias tube keeps ~1.5 m around a held vehicle, so the
+    # hold continues well after the release); the others are holds that pass the commit check
+    commanded_away = [
+        d for d in steps if d["reason"] not in FAILSAFE and d["v_des"][0] < -0.5 * AWAY_MPS
+    ]
+    assert sum(_sends_away(d) for d in commanded_away) > 0.5 * len(commanded_away)
     # AND after the release Backstop kept sending setpoints (the measured defect: fewer since
-    # the observer, while no plan passes each step ranks three more plans), mostly away (the
-    # others are the fail-safe's holds and, once clear, holds that pass the commit check)
-    assert sum(sp[1] < 0.0 for sp in sent) > 0.5 * len(sent)
+    # the observer, while no plan passes each step ranks three more plans)
     if len(sent) <= 0.8 * AWAY_S / 0.02:
         pytest.xfail(f"{RATE_REASON}; here {len(sent)} setpoints in {AWAY_S} s")
     # AND whenever zero (the hold) could not stop it, the filter sent the command away, not

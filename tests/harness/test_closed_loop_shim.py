@@ -173,11 +173,14 @@ def test_close_to_wall_commanding_away_px4_moves_away():
     r = run_closed_loop(
         "wall", ConstantVelocity([-2.0, 0.0, 0.0]), duration_s=3.0, start_ned=(9.3, 0.0, 0.0)
     )
-    # THEN the truth keeps the margin and the vehicle moves away (no trap near the wall)
+    # THEN the truth keeps the margin and the vehicle moves away (no trap near the wall), and
+    # is still moving away at the end. Not at the commanded speed: 1.5 m up, the floor the
+    # lidar sees ~2 m ahead-down is within the estimator tube's reach under a hold (radius +
+    # hard margin + ~1.25 m of bias tube + rho), so the filter slows the flight towards it
     _assert_safe(r)
     moved = r["start_position_core_m"][0] - r["final_position_core_m"][0]
     assert moved > 2.0, r
-    assert r["final_velocity_core_mps"][0] < -1.0, r
+    assert r["final_velocity_core_mps"][0] < 0.0, r
 
 
 @pytest.mark.parametrize("preset", ["px4-v1.16", "paper"])

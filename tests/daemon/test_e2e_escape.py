@@ -30,11 +30,11 @@ from sitl_shim.harness.planner import Planner
 from tests.daemon._e2e_helpers import log_tails, relayed_system, wait_for
 
 ESCAPE_REASON = (
-    "measured after the integral observer merged (issue 8, open): in 2 of 2 runs a few of ~100 "
-    "escape steps (zero failing, the planner commanding away) sent the hold, ranked above "
-    "the command away, while the relay's override had carried the vehicle past the hold "
-    "under way; it passed 4 of 4 before (escape ranking alone). Checked after the safety "
-    "assertions, which stay hard"
+    "measured with the bias tube (issue 8, open): 138 of 298 escape steps (zero failing, the "
+    "planner commanding away) sent a hold that does not lead away, ranked above the command "
+    "away; the bias tube keeps every plan failing until ~1.5 m out, so the ranking decides "
+    "for seconds, and why it puts those holds first is not yet measured. Before the observer "
+    "4 of 4 runs passed. Checked after the safety assertions, which stay hard"
 )
 
 RATE_REASON = (

@@ -43,16 +43,17 @@ DIAG = 5.0 / math.sqrt(2.0)
 
 PX4_SLIDE_REASON = (
     "found by this harness, open in issue 9 (direction-aware blend): with px4-v1.16, its hold "
-    "backup and estimator tube the barrier engages ~1 m out and the blend (eq. 22) removes the "
-    "parallel speed with the approach: 0.15 m/s along the wall (wanted > 0.5 x 3.54 m/s), "
-    "retention 0.34, min clearance 0.64 m, no violation"
+    "backup and estimator tube the barrier engages far out (the bias tube keeps ~1.5 m around "
+    "a held vehicle) and the blend (eq. 22) removes the parallel speed with the approach: "
+    "re-measured with the bias tube, retention 0.14, min clearance 1.19 m (the floor), no "
+    "violation"
 )
 PX4_CORRIDOR_REASON = (
     "found by this harness, open in issue 9 (corridor retention >= 0.9): radius 0.25 + hard "
-    "margin 0.2 + the estimator tube (0.13 m + 0.21 m of velocity bias over the commit hold + "
-    "the integral's interval) on each side leave no room in the 1.5 m corridor, so px4-v1.16 "
-    "stops at its mouth: x = -0.6 m after 8 s (wanted > 15 m), retention 0.08, min clearance "
-    "0.52 m, no violation"
+    "margin 0.2 + the estimator tube (rho 0.13 m + the bias tube, ~1.25 m once a hold begins, "
+    "+ the integral's interval) on each side leave no room in the 1.5 m corridor, so "
+    "px4-v1.16 stops at its mouth: re-measured with the bias tube x = -2.0 m after 8 s "
+    "(wanted > 15 m), retention 0.09, no violation"
 )
 
 

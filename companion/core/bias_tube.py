@@ -42,7 +42,7 @@ import numpy as np
 from companion.core import _model_kernels as mk
 from companion.core.integral_tube import cached_tables, steady_operating_points
 
-__all__ = ["velocity_bias_sensitivity"]
+__all__ = ["biased_rollout", "velocity_bias_sensitivity"]
 
 # Central-difference step (m/s): small enough that no limit is touched, large enough that
 # rounding stays far below 1e-6 m per m/s.

@@ -84,8 +84,8 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "estimate_velocity_bias_mps": FieldSpec(
         0.0,
         5.0,
-        "estimator tube: velocity-bias bound beta, integrated over the velocity-controlled "
-        "time; None = the preset's",
+        "estimator tube: velocity-bias bound beta (its effect: integrated while "
+        "velocity-controlled, b / MPC_XY_P under a hold; bias_tube); None = the preset's",
     ),
     "estimate_window_s": FieldSpec(
         0.0,

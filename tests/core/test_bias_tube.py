@@ -31,8 +31,9 @@ def test_the_hold_settles_the_estimate_bias_over_k_p_short_of_its_point(tables):
     # answer to that takes back at most drag / (drag + K_v) of the drift (~0.37) for the
     # integral's time constant; and under the hold it levels off: at least 1 / K_p (PX4
     # regulates its estimate to the point, the true vehicle b / K_p away; with the drift
-    # before the hold ~0.2 m more), and by 6 s no more than 1.5 / K_p (the transient's
-    # overshoot is small: a damped loop)
+    # before the hold ~0.2 m more), and by 6 s no more than 1.5 / K_p: a ceiling chosen, not
+    # derived (the offset, the <= 0.21 m of drift before the hold, and ~0.3 m for a damped
+    # transient's overshoot); levelled off by 3 s is likewise a chosen 10 %
     t = np.arange(N + 1) * DT_S
     assert np.all(g_vel <= t + 1e-9)
     assert np.all(g_vel[1:] >= (1.0 - 0.37) * t[1:])

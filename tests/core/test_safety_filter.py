@@ -279,6 +279,8 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
     if model.params.backup == "position_hold":
         window, g_peak = e.window_s, g_hold[n_total]
         k_p = model.params.px4_loop.MPC_XY_P
+        # at least the offset plus the latency's drift; 1.5 / K_p is a chosen ceiling (as in
+        # test_bias_tube), not derived
         assert 1.0 / k_p + filt.latency_steps * filt.dt_s <= g_peak <= 1.5 / k_p
     else:
         window, g_peak = 0.0, g_vel[n_total]

@@ -121,7 +121,7 @@ F_VDES_COMMAND = 0x080
 F_DECISION_TIME = 0x100
 
 REASON_CODES: tuple[str, ...] = tuple(r.value for r in Reason)
-COMMIT_CODES: tuple[str, ...] = ("candidate", "v_b", "zero", "none")
+COMMIT_CODES: tuple[str, ...] = ("candidate", "v_b", "zero", "none", "escape")
 _REASON_INDEX = {r: REASON_CODES.index(r.value) for r in Reason}
 _COMMIT_INDEX = {c: i for i, c in enumerate(COMMIT_CODES)}
 

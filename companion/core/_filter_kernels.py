@@ -106,7 +106,7 @@ O_I_NOW = 13
 O_H_T = 14
 O_H_B = 15
 O_H_COMMIT = 16
-O_COMMIT = 17  # C_CANDIDATE, C_V_B or C_ZERO
+O_COMMIT = 17  # C_CANDIDATE, C_V_B, C_ZERO or C_ESCAPE
 O_PERF_LIMITED = 18
 O_N_DIRS = 19
 O_H_MIN = 20
@@ -115,7 +115,8 @@ O_LEAST_UNSAFE = 22  # RANK_* when no plan passed the commit check (least unsafe
 O_RECOVERING = 23  # 1.0 when h(x0) < 0 and plans were judged by the recovery rule
 O_ANCHOR = 24  # (3,) the point the backup holds (position-hold backups; see rollout)
 O_T_ENTRY = 27  # s, when the sent command, kept, enters the hard margin (inf: not within T)
-OUT_DIM = 28
+O_V_ESC = 28  # (3,) the escape, away from the nearest point (zero unless tried: _escape_velocity)
+OUT_DIM = 31
 # The estimator tube's packed parameters (see _tightening), one float64 array.
 TUBE_RHO0 = 0  # m, position-error change at a zero window
 TUBE_RHO_RATE = 1  # m/s, its growth with the window
@@ -134,10 +135,12 @@ TUBE_BIAS_AT = 10  # where g_bias_vel's entries begin (TUBE_INT_G + 2 rows; make
 # then g_bias_vel(t_k) and g_bias_hold(t_k), m per m/s of velocity-estimate bias while
 # velocity-controlled and once the hold has begun (companion.core.bias_tube).
 TUBE_INT_G = 11
-# Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity.
+# Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity, the escape (away
+# from the nearest point at push_max, through the performance filter; tried last).
 C_CANDIDATE = 0
 C_V_B = 1
 C_ZERO = 2
+C_ESCAPE = 3
 # When no plan passes (_rank): minima of h within this (m) tie, above the integration noise
 # (one period of v_b's push gains millimetres to centimetres); so do approach speeds within
 # LEAST_UNSAFE_TOL_MPS (m/s), above rounding; a complete tie keeps zero, then v_b.
@@ -152,8 +155,8 @@ ENTER_H_M = -LEAST_UNSAFE_TOL_M
 RANK_ENTRY = 1  # it enters the hard margin later
 RANK_H_MIN = 2  # same entry sample: its minimum of h is higher
 RANK_APPROACH = 3  # and that ties too: its command approaches the nearest point slower
-RANK_ORDER = 4  # a complete tie: the order zero, v_b, candidate
-RANK_ONLY = 5  # the only plan ranked (v_b and v_perf are zero)
+RANK_ORDER = 4  # a complete tie: the order zero, v_b, candidate, escape
+RANK_ONLY = 5  # the only plan ranked (v_b, v_perf and the escape are zero)
 # Recovery rule (h(x0) < 0): a plan passes if no sample's tightened h is below that of sample
 # 0 by more than this (m) and it stops (h_b >= 0). It absorbs the tightening's growth while a
 # push-out accelerates from rest (the speed of the next sample enters it before the distance
@@ -955,6 +958,11 @@ def filter_core(
         abs(v_perf[0] - v_b[0]) + abs(v_perf[1] - v_b[1]) + abs(v_perf[2] - v_b[2]) <= _SAME_MPS
     )
     blend_is_vb = cmd[0] == v_b[0] and cmd[1] == v_b[1] and cmd[2] == v_b[2] and cmd[3] == 0.0
+    v_esc = out[O_V_ESC : O_V_ESC + 3]
+    for i in range(3):
+        v_esc[i] = 0.0
+    have_e = False
+    h_e = -math.inf
     h_p = -math.inf  # h_T^Ω of v_perf's plan (p) and v_b's (v) in the commit check
     h_v = -math.inf
     commit = -1
@@ -993,6 +1001,23 @@ def filter_core(
         if commit < 0 and h_min >= d_now - ck0_zero - RECOVER_TOL_M and h_b >= 0.0:
             commit = C_ZERO
             h_c = h_t
+        if commit < 0 and h_min < 0.0:
+            have_e = _escape_velocity(
+                tree, i_now, d_now, px, py, pz, v_b, v_perf, dirs, clear, n_dirs, soft_m,
+                band_m, band_table, band_dv, planes, approach_tol, push_gain, push_max, b0,
+                push, bvec, cmd, v_esc,
+            )  # fmt: skip
+            if have_e:
+                _load(cmd, v_esc)
+                h_e, hm_e, hb_e, _, q, _ = plan_barrier(
+                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
+                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
+                    upper_m, ck, box, -1,
+                )  # fmt: skip
+                queries += q
+                if hm_e >= d_now - ck[0] - RECOVER_TOL_M and hb_e >= 0.0:
+                    commit = C_ESCAPE
+                    h_c = h_e
     else:
         h_k, _, _, _, q, _ = plan_barrier(
             x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
@@ -1032,6 +1057,28 @@ def filter_core(
                 commit = C_CANDIDATE
                 send_perf = True
                 h_c = h_p
+        if commit < 0 and h_min < 0.0:
+            # The escape: away from the nearest point. v_b is zero outside the soft margin and
+            # v_perf is the planner's wish, so without it a vehicle that no plan can stop (a
+            # biased estimate sinking it to a floor, say) would be sent only holds and wishes.
+            # Only where the backup itself enters the hard margin (h_min < 0): a plan that
+            # fails only at T (h_b, not stopped) is not fled from a point far away.
+            have_e = _escape_velocity(
+                tree, i_now, d_now, px, py, pz, v_b, v_perf, dirs, clear, n_dirs, soft_m,
+                band_m, band_table, band_dv, planes, approach_tol, push_gain, push_max, b0,
+                push, bvec, cmd, v_esc,
+            )  # fmt: skip
+            if have_e:
+                _load(cmd, v_esc)
+                h_e, _, _, _, q, _ = plan_barrier(
+                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
+                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
+                    upper_m, ck, box, -1,
+                )  # fmt: skip
+                queries += q
+                if h_e >= 0.0:
+                    commit = C_ESCAPE
+                    h_c = h_e
     out[O_LEAST_UNSAFE] = 0.0
     out[O_T_ENTRY] = math.inf
     if commit < 0:
@@ -1066,15 +1113,27 @@ def filter_core(
             have_p, v_perf, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj,
             tree, clear_radius, tail_box_m, upper_m, ck, box, k_rank,
         )  # fmt: skip
-        queries += q_z + q_v + q_p
+        k_e, hm_e, q_e = _kept_plan(
+            have_e, v_esc, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj,
+            tree, clear_radius, tail_box_m, upper_m, ck, box, k_rank,
+        )  # fmt: skip
+        queries += q_z + q_v + q_p + q_e
         ux, uy, uz = _unit_towards(tree, i_now, d_now, px, py, pz)
         ap_v = v_b[0] * ux + v_b[1] * uy + v_b[2] * uz
         ap_p = v_perf[0] * ux + v_perf[1] * uy + v_perf[2] * uz
+        ap_e = v_esc[0] * ux + v_esc[1] * uy + v_esc[2] * uz
         commit, by, k_sent = _least_unsafe(
-            k_z, hm_z, have_v, k_v, hm_v, ap_v, have_p, k_p, hm_p, ap_p
+            k_z, hm_z, have_v, k_v, hm_v, ap_v, have_p, k_p, hm_p, ap_p, have_e, k_e, hm_e, ap_e
         )
         send_perf = commit == C_CANDIDATE
-        h_c = h_t if commit == C_ZERO else (h_v if commit == C_V_B else h_p)
+        if commit == C_ZERO:
+            h_c = h_t
+        elif commit == C_V_B:
+            h_c = h_v
+        elif commit == C_ESCAPE:
+            h_c = h_e
+        else:
+            h_c = h_p
         out[O_LEAST_UNSAFE] = by
         if k_sent <= lat_steps + keep:
             out[O_T_ENTRY] = k_sent * dt_s
@@ -1084,6 +1143,8 @@ def filter_core(
             cmd[i] = 0.0
     elif commit == C_V_B:
         _load(cmd, v_b)
+    elif commit == C_ESCAPE:
+        _load(cmd, v_esc)
     elif send_perf:
         _load(cmd, v_perf)
     else:
@@ -1162,11 +1223,42 @@ def _rank(k_a, hm_a, ap_a, k_b, hm_b, ap_b):
 
 
 @njit(cache=True)
-def _least_unsafe(k_z, hm_z, have_v, k_v, hm_v, ap_v, have_p, k_p, hm_p, ap_p):
+def _escape_velocity(
+    tree, i_near, d_near, px, py, pz, v_b, v_perf, dirs, clear, n_dirs, soft_m, band_m,
+    band_table, band_dv, bw, approach_tol, push_gain, push_max, b0, push, bvec, scratch, out,
+):  # fmt: skip
+    """The escape into out (3,): push_max away from the nearest point, through the performance
+    filter (so that it does not run into another surface it sees); True if it is a command of
+    its own (not zero, not v_b, not v_perf), else out is zeroed. scratch: (>= 3,),
+    overwritten."""
+    ux, uy, uz = _unit_towards(tree, i_near, d_near, px, py, pz)
+    scratch[0] = -push_max * ux
+    scratch[1] = -push_max * uy
+    scratch[2] = -push_max * uz
+    constrain_velocity(
+        scratch[0:3], dirs, clear, n_dirs, soft_m, band_m, band_table, band_dv, bw,
+        approach_tol, push_gain, push_max, b0, push, bvec, out,
+    )  # fmt: skip
+    own = (
+        abs(out[0]) + abs(out[1]) + abs(out[2]) > _SAME_MPS
+        and abs(out[0] - v_b[0]) + abs(out[1] - v_b[1]) + abs(out[2] - v_b[2]) > _SAME_MPS
+        and abs(out[0] - v_perf[0]) + abs(out[1] - v_perf[1]) + abs(out[2] - v_perf[2])
+        > _SAME_MPS
+    )
+    if not own:
+        for i in range(3):
+            out[i] = 0.0
+    return own
+
+
+@njit(cache=True)
+def _least_unsafe(
+    k_z, hm_z, have_v, k_v, hm_v, ap_v, have_p, k_p, hm_p, ap_p, have_e, k_e, hm_e, ap_e
+):  # fmt: skip
     """(commit code, RANK_* that decided, entry sample of the sent plan): the first by _rank
-    of zero (z, approach 0), v_b (v, if have_v) and v_perf (p, if have_p), a tie keeping the
-    earlier. The RANK_* is the deepest criterion needed to separate the sent plan from every
-    other (RANK_ONLY if it was the only one)."""
+    of zero (z, approach 0), v_b (v, if have_v), v_perf (p, if have_p) and the escape (e, if
+    have_e), a tie keeping the earlier. The RANK_* is the deepest criterion needed to
+    separate the sent plan from every other (RANK_ONLY if it was the only one)."""
     best = C_ZERO
     k_b = k_z
     hm_b = hm_z
@@ -1181,6 +1273,11 @@ def _least_unsafe(k_z, hm_z, have_v, k_v, hm_v, ap_v, have_p, k_p, hm_p, ap_p):
         k_b = k_p
         hm_b = hm_p
         ap_b = ap_p
+    if have_e and _rank(k_e, hm_e, ap_e, k_b, hm_b, ap_b)[1]:
+        best = C_ESCAPE
+        k_b = k_e
+        hm_b = hm_e
+        ap_b = ap_e
     by = 0
     if best != C_ZERO:
         by = max(by, _rank(k_b, hm_b, ap_b, k_z, hm_z, 0.0)[0])
@@ -1188,6 +1285,8 @@ def _least_unsafe(k_z, hm_z, have_v, k_v, hm_v, ap_v, have_p, k_p, hm_p, ap_p):
         by = max(by, _rank(k_b, hm_b, ap_b, k_v, hm_v, ap_v)[0])
     if have_p and best != C_CANDIDATE:
         by = max(by, _rank(k_b, hm_b, ap_b, k_p, hm_p, ap_p)[0])
+    if have_e and best != C_ESCAPE:
+        by = max(by, _rank(k_b, hm_b, ap_b, k_e, hm_e, ap_e)[0])
     return best, (by if by > 0 else RANK_ONLY), k_b
 
 

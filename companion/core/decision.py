@@ -218,12 +218,14 @@ class Decision:
         nearest_distance_m: distance from the body centre to it (inf if none).
         reason: the most severe :class:`Reason`.
         commit: which command passed the discrete-time commit check: "candidate", "v_b",
-            "zero", or "none" (fail-safe, filter not run). "candidate" is the blend, or
-            v_perf itself (yaw rate 0) when recovering or in the escape (blend, v_b and zero
-            failed, v_perf's plan passed). With least_unsafe, the one sent.
+            "zero", "escape", or "none" (fail-safe, filter not run). "candidate" is the
+            blend, or v_perf itself (yaw rate 0) when recovering or in the escape (blend, v_b
+            and zero failed, v_perf's plan passed). "escape": push_max straight away from
+            the nearest point through the performance filter (everything else failed, its
+            plan passed, or it ranked first). With least_unsafe, the one sent.
         least_unsafe: no plan passed the commit check (nor, when recovering, the recovery
-            rule); commit names the one sent, ranked first of v_perf ("candidate"), v_b and
-            zero by what each does when kept (see safety_filter, step 4): the one that enters
+            rule); commit names the one sent, ranked first of v_perf ("candidate"), v_b,
+            zero and the escape by what each does when kept (see safety_filter, step 4): the one that enters
             the hard margin (tightened h < -1 mm) at the latest sample, never being latest;
             on the same sample the highest minimum of h (by > 1 mm); then the command
             approaching the nearest point slowest (by > 1 mm/s, so a command away beats

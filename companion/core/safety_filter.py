@@ -20,15 +20,23 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    hold, then the backup for T" must have h_T^Ω ≥ 0. Otherwise try ``v_b`` as candidate.
    If that fails too, zero (the pure backup) if its plan passes. If that fails too (then
    h_T^Ω < 0, so λ = 0 and the blend is ``v_b``), try ``v_perf`` itself, yaw rate 0: the
-   escape, the planner's command through the performance filter (commit "candidate"). If no
-   plan passes, send the least unsafe of ``v_perf``, ``v_b`` and zero, each judged by what it
+   escape, the planner's command through the performance filter (commit "candidate"). If
+   that fails too and the backup's own plan enters the hard margin (not only h_b failing at
+   T), try the escape proper (commit "escape"): ``push_max_mps`` straight away from the
+   nearest point, through the performance filter (so that it respects the other surfaces it
+   sees). Without it a vehicle that no plan can stop, outside the soft margin (where
+   ``v_b`` is zero) and wished along or in, is offered only holds and the wish: a biased
+   vertical estimate then sinks it to a floor hold by hold (found in the 500-run campaign). If
+   no plan passes, send the least unsafe of ``v_perf``, ``v_b``, zero and the escape, each
+   judged by what it
    does when kept (after the setpoint in flight, the command for the commit hold and the
    horizon; zero: the backup from x0), ranked by, in turn: (a) the first sample whose
    tightened h is more than ``LEAST_UNSAFE_TOL_M`` (1 mm) below 0, when the plan enters the
    hard margin: later is better, never best; (b) on the same sample, the minimum of h over
    the samples (not combined with h_b), higher by more than 1 mm; (c) the command's speed
    towards the nearest point, lower by more than ``LEAST_UNSAFE_TOL_MPS`` (1 mm/s): zero
-   does not beat a command away on a tie. A complete tie keeps zero, then ``v_b``. Not
+   does not beat a command away on a tie. A complete tie keeps zero, then ``v_b``, then
+   ``v_perf``. Not
    h_T^Ω: it saturates (every plan through an obstacle ends near −(radius + hard margin)
    whatever it does, and h_b of a plan still moving at T can dominate it), so ties sent
    zero, and zero does not stop a vehicle that creeps on; the entry time does not saturate
@@ -50,8 +58,8 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    of sample 0 (h(x0) less its own inter-sample tightening: the interval around now, which
    no command changes) by more than ``RECOVER_TOL_M`` (0.1 mm, for a push-out starting from
    rest), and h_b >= 0. Candidates in order: ``v_perf`` (inside the soft margin it pushes
-   out of the nearest obstacle; a command pointing away passes unchanged), ``v_b``, zero; if
-   none passes, the least-unsafe ranking of step 4 (all plans enter at sample 0 there, so
+   out of the nearest obstacle; a command pointing away passes unchanged), ``v_b``, zero, the
+   escape; if none passes, the least-unsafe ranking of step 4 (all plans enter at sample 0 there, so
    (b)-(c) decide). ``Decision.recovering`` says so; λ = 0. At h(x0) >= 0 (including
    exactly 0) step 4 applies; a vehicle outside the margin that cannot stop in time (every
    plan fails) gets its escape and ranking: a command whose plan passes is sent, else the
@@ -177,7 +185,7 @@ _PITCH_LIMIT_RAD = 0.5 * math.pi - 1e-3
 _MAX_ABS_RATE_RADPS = 100.0
 _MAX_ABS_MOTOR_RADPS = 1.0e5
 _MAX_ABS_YAW_RAD = 1.0e6
-_COMMIT_NAMES = ("candidate", "v_b", "zero")
+_COMMIT_NAMES = ("candidate", "v_b", "zero", "escape")
 # Decision.least_unsafe_by for the kernel's RANK_* codes (index = code).
 _RANK_NAMES = ("", "entry", "h_min", "approach", "order", "only")
 
@@ -533,7 +541,7 @@ class SafetyFilter:
             return cmd_reason
         if commit == 2:
             return Reason.BACKUP_COMMIT_ZERO
-        if commit == 1 or least_unsafe:
+        if commit in (1, 3) or least_unsafe:
             return Reason.BACKUP_COMMIT
         if lam <= 0.0:
             return Reason.BACKUP_BARRIER

@@ -13,7 +13,9 @@ Per run:
    (as the daemon does: ``cloud_ingest`` takes the pose from ``state_ingest.PoseHistory``,
    i.e. from the autopilot's ODOMETRY, interpolated at the stamp) -> core z-up, and inserted
    into a :class:`CloudMemory`; the memory's snapshot around the vehicle is re-indexed
-   (``CloudSnapshot.from_points``) once per scan. ``true_scan_pose=True`` uses the true pose
+   (``CloudSnapshot.from_points``) once per scan. Each scan goes in with its field of view
+   (``scan_view``), as the daemon's, so the floor hidden in the lidar's blind cone is kept
+   for ``memory_blind_age_s``; the take-off's scans go in too. ``true_scan_pose=True`` uses the true pose
    instead (the harness's behaviour before; see "Scan pose" below).
 3. At 50 Hz (``command_period_s``): the shim's estimate (what the autopilot reports; equal
    to the truth unless the pairing has an estimator model, as ``px4-v1.16`` has, or
@@ -65,7 +67,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.codecs.mavlink_codec import POSITION_TYPE_MASK_YAW_RATE
-from companion.core.cloud_memory import CloudMemory
+from companion.core.cloud_memory import CloudMemory, SensorView
 from companion.core.decision import CloudSnapshot, Command, VehicleState
 from companion.core.filter_config import FilterConfig
 from companion.core.params import ModelParams, get_preset
@@ -132,6 +134,29 @@ def scan_to_core(
     body = pts @ R_SENSOR_TO_BODY.T + np.asarray(mount_offset_frd_m, dtype=np.float64)
     ned = body @ np.asarray(rotation, dtype=np.float64).T + np.asarray(position, dtype=np.float64)
     return np.ascontiguousarray(ned * _FLIP)
+
+
+def scan_view(
+    lidar: LidarConfig, pose_ned: tuple[np.ndarray, np.ndarray]
+) -> SensorView:
+    """What a scan taken from ``pose_ned`` (position NED, R body FRD -> NED) could have seen,
+    in the core frame: as the daemon's ``cloud_ingest`` gives every scan to its memory, so that
+    the floor that the lidar's blind cone hides under the vehicle is remembered (up to the
+    memory's blind age) instead of forgotten after ``memory_age_s``."""
+    position, rotation = pose_ned
+    rotation = np.asarray(rotation, dtype=np.float64)
+    origin_ned = np.asarray(position, dtype=np.float64) + rotation @ np.asarray(
+        lidar.mount_offset_frd_m, dtype=np.float64
+    )
+    low_deg, high_deg = lidar.vertical_fov_deg
+    return SensorView(
+        origin_m=ned_to_core(origin_ned),
+        rotation_world_from_sensor=np.diag(_FLIP) @ rotation @ R_SENSOR_TO_BODY,
+        elevation_min_rad=math.radians(low_deg),
+        elevation_max_rad=math.radians(high_deg),
+        azimuth_half_width_rad=math.radians(lidar.horizontal_fov_deg) / 2.0,
+        max_range_m=lidar.max_range_m,
+    )
 
 
 def estimated_scan_pose(sim: Simulation, scan: Scan) -> tuple[np.ndarray, np.ndarray]:
@@ -294,6 +319,7 @@ def run_closed_loop(
     altitude_m: float = 1.5,
     speed_mps: float = 5.0,
     memory_age_s: float = 3.0,
+    memory_blind_age_s: float = 30.0,
     crop_radius_m: float = 15.0,
     estimator_noise: tuple[float, float] = (0.0, 0.0),
     shim_airframe: AirframeParams | None = None,
@@ -315,6 +341,8 @@ def run_closed_loop(
     ``shim_airframe``: the simulated airframe instead of the pairing's. ``estimator_noise``:
     an isotropic estimator instead of the pairing's. ``true_motor_speeds``: give the filter the
     shim's true motor speeds instead of hover speeds (a diagnostic: the daemon cannot).
+    ``memory_age_s`` / ``memory_blind_age_s``: the cloud memory's age and its age for what
+    later scans could not see (``CloudMemory``; the daemon's defaults are 2 s and 30 s).
     ``true_scan_pose``: transform scans with the true pose at their stamp instead of the
     estimated one (a diagnostic: the daemon has only the estimate; module docstring).
     ``autopilot_integral``: give the filter the shim autopilot's true velocity integral with
@@ -354,7 +382,7 @@ def run_closed_loop(
     )
     filt = SafetyFilter(cfg, mp)
     filt.warm_up()
-    memory = CloudMemory(voxel_m=0.1, max_age_s=memory_age_s)
+    memory = CloudMemory(voxel_m=0.1, max_age_s=memory_age_s, blind_max_age_s=memory_blind_age_s)
     pending: list[tuple[Scan, tuple[np.ndarray, np.ndarray]]] = []
 
     def on_scan(scan: Scan) -> None:
@@ -381,10 +409,11 @@ def run_closed_loop(
         nonlocal cloud
         if not pending:
             return
+        # In stamp order, the take-off's scans too: as the daemon, which runs from before
+        # take-off, the memory keeps what they saw of the floor while later scans cannot see it.
         for scan, pose in pending:
-            if now_s - scan.stamp_s > memory_age_s:
-                continue  # taken during take-off: it would only age out of the memory
-            memory.insert(scan_to_core(scan, mount, pose), scan.stamp_s, ned_to_core(pose[0]))
+            view = scan_view(lidar_cfg, pose)
+            memory.insert(scan_to_core(scan, mount, pose), scan.stamp_s, view.origin_m, view=view)
         pending.clear()
         pts, newest, _ = memory.snapshot(now_s, center, crop_radius_m)
         stamp = newest if math.isfinite(newest) else now_s

@@ -197,10 +197,11 @@ def test_no_command_near_a_wall_inside_the_soft_margin_pushes_out(rig):
     d = rig.step(v=None, cloud=PointIndex.build(_worlds.wall(0.55).points(0.05)))
     # THEN v_des = 0 and the backup target v_b moves it away from the wall: through the
     # blend, or (px4-v1.16: its tube grows 0.2 m over the commit hold, so no plan passes this
-    # close, the hold's neither) as the least unsafe, v_b's push dipping less than the hold
+    # close, the hold's neither) as the least unsafe, the escape (push_max straight back)
+    # dipping less than v_b's push and the hold
     np.testing.assert_array_equal(d.v_des, (0.0, 0.0, 0.0))
     if d.least_unsafe:
-        assert d.commit == "v_b"
+        assert d.commit == "escape"
         assert d.reason is Reason.BACKUP_COMMIT
         assert d.hold_position_m is None
     else:

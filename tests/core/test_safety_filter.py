@@ -447,6 +447,11 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
         elif d.commit == "v_b":
             np.testing.assert_array_equal(d.v_safe, d.v_b)
             assert d.reason is Reason.BACKUP_COMMIT
+        elif d.commit == "escape":
+            # (everything else failed where the backup enters the hard margin: push_max
+            # straight back from the wall)
+            np.testing.assert_allclose(d.v_safe, (-filt.config.push_max_mps, 0.0, 0.0))
+            assert d.reason is Reason.BACKUP_COMMIT
         else:
             np.testing.assert_array_equal(d.v_safe, (0.0, 0.0, 0.0))
             assert d.reason is Reason.BACKUP_COMMIT_ZERO
@@ -717,6 +722,9 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         plans["v_b"] = d.v_b
     if np.any(d.v_perf != 0.0) and np.abs(d.v_perf - d.v_b).sum() > fk._SAME_MPS:
         plans["candidate"] = d.v_perf
+    escape = filt._ws["out"][fk.O_V_ESC : fk.O_V_ESC + 3].copy()  # zero unless it was tried
+    if np.any(escape != 0.0):
+        plans["escape"] = escape
     out = {}
     for name, v in plans.items():
         if name == "zero":
@@ -736,6 +744,7 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
             "h_min": float(h_kept.min()),
             "never": n + 1,
             "approach": float(np.dot(v, towards)),
+            "v": v,
         }
     return out
 
@@ -751,7 +760,7 @@ def _ranks_above(a: dict, b: dict) -> bool:
 
 def _least_unsafe_by_the_rule(plans: dict) -> str:
     best = "zero"
-    for name in ("v_b", "candidate"):  # a complete tie keeps the earlier
+    for name in ("v_b", "candidate", "escape"):  # a complete tie keeps the earlier
         if name in plans and _ranks_above(plans[name], plans[best]):
             best = name
     return best
@@ -777,41 +786,49 @@ def _creeping_at_a_wall(preset: str, wall_m: float, speed: float, v_cmd, cfg=Non
 _SENT = {"zero": Reason.BACKUP_COMMIT_ZERO, "v_b": Reason.BACKUP_COMMIT}
 
 
+_NO_ESCAPE = FilterConfig(push_max_mps=0.0)  # no push-outs: v_b and the escape are zero
+
+
 @pytest.mark.parametrize(
-    ("preset", "wall_m", "speed", "v_cmd", "sent", "by"),
+    ("preset", "wall_m", "speed", "v_cmd", "cfg", "sent", "by"),
     [
-        # inside the soft margin, commanded on: v_perf is v_b's push-out, which enters later
-        # or dips less than zero
-        ("paper", 0.5, 0.2, (0.2, 0.0, 0.0), "v_b", "entry"),
-        ("paper", 0.55, 0.5, (0.5, 0.0, 0.0), "v_b", "h_min"),
-        ("paper", 0.6, 1.0, (0.5, 1.0, 0.0), "v_b", "h_min"),
+        # inside the soft margin, commanded on: v_perf is v_b's push-out; the escape (1 m/s
+        # straight back) dips less than it and than zero
+        ("paper", 0.55, 0.5, (0.5, 0.0, 0.0), None, "escape", "h_min"),
+        ("paper", 0.6, 1.0, (0.5, 1.0, 0.0), None, "escape", "h_min"),
         # px4-v1.16 commanded on along the wall: every plan enters on the same sample (the
-        # estimator tube grows them alike), the hold dips least
-        ("px4-v1.16", 0.6, 0.5, (0.5, 1.0, 0.0), "zero", "h_min"),
-        # the hold and the kept 0.1 m/s push enter on the same sample (the bias tube grows
-        # every plan alike); the push, kept, ends further out
-        ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), "v_b", "h_min"),
-        # outside the soft margin (v_b = 0), commanded on: v_perf still approaches, zero wins
-        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), "zero", "approach"),
+        # estimator tube grows them alike), the escape dips least; without it, the hold
+        ("px4-v1.16", 0.6, 0.5, (0.5, 1.0, 0.0), None, "escape", "h_min"),
+        ("px4-v1.16", 0.6, 0.5, (0.5, 1.0, 0.0), _NO_ESCAPE, "zero", "h_min"),
+        ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), None, "escape", "h_min"),
+        # outside the soft margin (v_b = 0), commanded on: the escape enters later; without
+        # it v_perf still approaches, zero wins
+        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), None, "escape", "entry"),
+        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), _NO_ESCAPE, "zero", "approach"),
         # px4-v1.16 there: v_perf is cut to 2.5 mm/s towards, and kept it dips less than the
-        # hold, whose overshoot from 1 m/s is larger (same entry sample)
-        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), "candidate", "h_min"),
-        ("paper", 1.5, 3.0, (4.0, 1.0, 0.0), "zero", "entry"),
-        # commanded away: the command is sent
-        ("paper", 0.6, 1.0, (-1.0, 0.0, 0.0), "candidate", "h_min"),
-        ("paper", 0.7, 2.0, (-0.7, 0.7, 0.0), "candidate", "h_min"),
-        ("px4-v1.16", 0.6, 1.0, (-0.7, 0.7, 0.0), "candidate", "h_min"),
-        ("px4-v1.16", 0.7, 0.5, (-1.0, 0.0, 0.0), "candidate", "h_min"),
-        ("px4-v1.16", 0.75, 1.0, (-1.0, 0.0, 0.0), "candidate", "h_min"),
+        # hold, whose overshoot from 1 m/s is larger (same entry sample); the escape less still
+        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), None, "escape", "h_min"),
+        ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), _NO_ESCAPE, "candidate", "h_min"),
+        ("paper", 1.5, 3.0, (4.0, 1.0, 0.0), None, "escape", "h_min"),
+        ("paper", 1.5, 3.0, (4.0, 1.0, 0.0), _NO_ESCAPE, "zero", "entry"),
+        # commanded away: the command is sent (straight away, it is the escape: one plan),
+        # or the escape where it dips less (px4-v1.16's tube: 1 m/s straight back gains more
+        # than 0.7 m/s back and 0.7 along)
+        ("paper", 0.6, 1.0, (-1.0, 0.0, 0.0), None, "candidate", "h_min"),
+        ("paper", 0.7, 2.0, (-0.7, 0.7, 0.0), None, "candidate", "h_min"),
+        ("px4-v1.16", 0.6, 1.0, (-0.7, 0.7, 0.0), None, "escape", "h_min"),
+        ("px4-v1.16", 0.7, 0.5, (-1.0, 0.0, 0.0), None, "candidate", "h_min"),
+        ("px4-v1.16", 0.75, 1.0, (-1.0, 0.0, 0.0), None, "candidate", "h_min"),
     ],
 )  # fmt: skip
-def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_cmd, sent, by):
+def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_cmd, cfg, sent, by):
     # GIVEN the vehicle too fast too close to a wall, outside the hard margin (each preset
     # with its estimator tube)
-    filt, d, cloud = _creeping_at_a_wall(preset, wall_m, speed, v_cmd)
+    filt, d, cloud = _creeping_at_a_wall(preset, wall_m, speed, v_cmd, cfg)
     assert d.h_now_m >= 0.0
     assert not d.recovering
-    # WHEN every plan (v_perf, v_b, zero; recomputed by brute force) fails the commit check
+    # WHEN every plan (v_perf, v_b, zero, the escape; recomputed by brute force) fails the
+    # commit check
     plans = _brute_plans(filt, d, cloud)
     assert all(p["h_T"] < 0.0 for p in plans.values())
     # THEN the decision says so and sends the plan that ranks first by the rule (each command
@@ -823,7 +840,9 @@ def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_c
     assert d.h_commit_m == pytest.approx(plans[sent]["h_T"], abs=1e-9)
     k = plans[sent]["enter"]
     assert d.t_entry_s == (math.inf if k == plans[sent]["never"] else k * filt.dt_s)
-    expected_v = {"zero": np.zeros(3), "v_b": d.v_b, "candidate": d.v_perf}[sent]
+    expected_v = {"zero": np.zeros(3), "v_b": d.v_b, "candidate": d.v_perf}.get(sent)
+    if sent == "escape":
+        expected_v = plans["escape"]["v"]
     np.testing.assert_array_equal(d.v_safe, expected_v)
     assert d.yaw_rate_safe == 0.0
     assert d.reason is _SENT.get(sent, Reason.BACKUP_COMMIT)
@@ -858,19 +877,22 @@ def test_least_unsafe_ranks_past_saturation():
 
 def test_least_unsafe_on_a_tie_sends_the_slower_approach_not_zero():
     # GIVEN the paper preset at 3 m/s at a wall 0.6 m ahead, commanded on: v_perf is v_b's
-    # push-out (-0.1 m/s), too weak to change the entry sample or the minimum of h (both
-    # plans cross the wall's points) by a millimetre
+    # push-out (-0.1 m/s), and the escape is 1 m/s back; both too weak to change the entry
+    # sample or the minimum of h (every plan crosses the wall's points) by a millimetre
     filt, d, cloud = _creeping_at_a_wall("paper", 0.6, 3.0, (3.0, 0.0, 0.0))
     plans = _brute_plans(filt, d, cloud)
     np.testing.assert_allclose(d.v_perf, d.v_b, atol=1e-12)
-    assert set(plans) == {"zero", "v_b"}
-    assert plans["v_b"]["enter"] == plans["zero"]["enter"] < plans["zero"]["never"]
-    assert abs(plans["v_b"]["h_min"] - plans["zero"]["h_min"]) <= fk.LEAST_UNSAFE_TOL_M
-    # THEN the push-out, which approaches the wall slower than zero, is sent
+    assert set(plans) == {"zero", "v_b", "escape"}
+    for name in ("v_b", "escape"):
+        assert plans[name]["enter"] == plans["zero"]["enter"] < plans["zero"]["never"]
+        assert abs(plans[name]["h_min"] - plans["zero"]["h_min"]) <= fk.LEAST_UNSAFE_TOL_M
+    # THEN the slowest approach is sent: the escape, then the push-out, each above zero
     assert d.least_unsafe
     assert d.least_unsafe_by == "approach"
-    assert d.commit == "v_b"
-    assert d.v_safe[0] == pytest.approx(-0.1)
+    assert d.commit == "escape"
+    np.testing.assert_allclose(d.v_safe, (-filt.config.push_max_mps, 0.0, 0.0), atol=1e-12)
+    assert _ranks_above(plans["v_b"], plans["zero"])
+    assert _ranks_above(plans["escape"], plans["v_b"])
 
 
 @pytest.mark.parametrize("v_away", [(-1.0, 0.0, 0.0), (-0.6, 0.8, 0.0)])
@@ -886,17 +908,24 @@ def test_creeping_at_a_wall_inside_the_stopping_distance_the_command_away_is_sen
     # WHEN no plan passes: zero (the hold for position-hold presets), v_b and the command
     # away all fail the commit check (brute force)
     plans = _brute_plans(filt, d, cloud)
-    assert set(plans) == {"zero", "v_b", "candidate"}
+    assert set(plans) >= {"zero", "v_b", "candidate"}
     assert all(p["h_T"] < 0.0 for p in plans.values())
     assert d.least_unsafe
-    # THEN the command away is sent as commanded: its direction and speed, not zero, not a
-    # hold, not v_b's push
-    assert d.commit == "candidate"
-    np.testing.assert_allclose(d.v_safe, v_away, atol=1e-12)
+    # THEN a command away is sent, not zero, not a hold, not v_b's push: the command as
+    # commanded, or the escape (1 m/s straight back) where that ranks above it (an oblique
+    # command away gains less clearance)
+    assert d.commit in ("candidate", "escape")
+    if d.commit == "candidate":
+        np.testing.assert_allclose(d.v_safe, v_away, atol=1e-12)
+    else:
+        np.testing.assert_allclose(d.v_safe, (-filt.config.push_max_mps, 0.0, 0.0), atol=1e-12)
+        assert _ranks_above(plans["escape"], plans["candidate"])
+    assert d.v_safe[0] < 0.0
     assert d.hold_position_m is None
     assert d.reason is Reason.BACKUP_COMMIT
-    # AND it ranks above zero, the old rule's choice
+    # AND both the command away and what was sent rank above zero, the old rule's choice
     assert _ranks_above(plans["candidate"], plans["zero"])
+    assert _ranks_above(plans[d.commit], plans["zero"])
 
 
 # Flight times: until the vehicle is far enough out that a hold passes again (its clearance
@@ -919,9 +948,12 @@ def test_creeping_px4_v116_flown_in_closed_loop_turns_away_and_leaves(v_away, fl
     # the holds the filter sends, PX4's integral)
     decisions, trace, ts = _fly(filt, params, x, cloud, v_away, flight_s, sent=(v0, 0, 0, 0))
     clearance = 0.5 - trace[:, 0] - radius  # the wall is the plane x = 0.5
-    # THEN the first setpoint is the command away, as commanded (no plan passes)
+    # THEN the first setpoint is the command away, as commanded, or the escape straight back
+    # (no plan passes)
     assert decisions[0].least_unsafe
-    np.testing.assert_allclose(decisions[0].v_safe, v_away, atol=1e-12)
+    first = decisions[0].v_safe
+    escape_v = (-filt.config.push_max_mps, 0.0, 0.0)
+    assert np.allclose(first, v_away, atol=1e-12) or np.allclose(first, escape_v, atol=1e-12)
     # AND while no plan passes (the escape), every setpoint sent points away from the wall by
     # at least v_b's push: never zero, never a hold (the planner's command, or v_b's
     # push-out where that ranks first)
@@ -948,6 +980,26 @@ def test_creeping_px4_v116_flown_in_closed_loop_turns_away_and_leaves(v_away, fl
     # AND it leaves the hard margin, where a plan passes again
     assert decisions[-1].h_now_m > 0.0
     assert not decisions[-1].least_unsafe
+
+
+def test_when_every_other_plan_fails_and_the_escape_passes_it_is_sent():
+    # GIVEN the paper preset at 0.2 m/s towards a wall 0.5 m ahead, inside the soft margin,
+    # commanded on: the blend, v_b's push-out (-0.3 m/s), zero and v_perf all fail the commit
+    # check (brute force)
+    filt, d, cloud = _creeping_at_a_wall("paper", 0.5, 0.2, (0.2, 0.0, 0.0))
+    plans = _brute_plans(filt, d, cloud)
+    assert d.h_now_m >= 0.0
+    for name in ("zero", "v_b"):
+        assert plans[name]["h_T"] < 0.0, name
+    # THEN the escape, 1 m/s straight back from the wall, whose plan passes, is sent: not
+    # least unsafe, its commit plan's h_T^Ω >= 0
+    assert plans["escape"]["h_T"] >= 0.0
+    assert d.commit == "escape"
+    assert not d.least_unsafe
+    np.testing.assert_allclose(d.v_safe, (-filt.config.push_max_mps, 0.0, 0.0), atol=1e-12)
+    assert d.h_commit_m == pytest.approx(plans["escape"]["h_T"], abs=1e-9)
+    assert d.reason is Reason.BACKUP_COMMIT
+    assert d.hold_position_m is None
 
 
 def test_when_zero_fails_and_the_command_away_passes_it_is_sent():

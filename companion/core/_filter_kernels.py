@@ -121,19 +121,21 @@ OUT_DIM = 31
 TUBE_RHO0 = 0  # m, position-error change at a zero window
 TUBE_RHO_RATE = 1  # m/s, its growth with the window
 TUBE_RHO_MAX = 2  # m, its bound
-TUBE_BETA = 3  # m/s, velocity-bias bound
+TUBE_BETA = 3  # m/s, horizontal velocity-bias bound (for reference: the radii tables carry it)
 TUBE_WINDOW = 4  # s, the longest stretch of a hold counted into the window
 TUBE_AGE = 5  # s, the cloud's age at this step
 TUBE_POINT = 6  # m, how far an indexed point may be from the surface it stands for (voxels)
 TUBE_INT_BOUND = 7  # m/s^2, horizontal half-width of the initial integral at this step
 TUBE_INT_BOUND_Z = 8  # m/s^2, its vertical half-width
 TUBE_INT_GZ_AT = 9  # where g_z's entries begin (TUBE_INT_G + rows; make_workspace sets it)
-TUBE_BIAS_AT = 10  # where g_bias_vel's entries begin (TUBE_INT_G + 2 rows; make_workspace)
+TUBE_BIAS_AT = 10  # where r_h_vel's entries begin (TUBE_INT_G + 2 rows; make_workspace)
 # From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
 # half-width (the peak position deviation an initial-integral error causes, both horizontal
 # axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's,
-# then g_bias_vel(t_k) and g_bias_hold(t_k), m per m/s of velocity-estimate bias while
-# velocity-controlled and once the hold has begun (companion.core.bias_tube).
+# then the velocity-estimate bias's cylinder (companion.core.bias_tube.bias_radii, m, the
+# bounds beta_h and beta_v in them): r_h_vel(t_k), r_h_hold(t_k), r_v_vel(t_k), r_v_hold(t_k),
+# its horizontal radius and vertical half-height while velocity-controlled and once the hold
+# has begun.
 TUBE_INT_G = 11
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity, the escape (away
 # from the nearest point at push_max, through the performance filter; tried last).
@@ -587,20 +589,24 @@ def _speed(traj, k):
 
 @njit(cache=True)
 def _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck):
-    """ck[k] = radius + hard margin + dt/2 * vmax_k + the estimator tube.
+    """ck[0, k] = radius + hard margin + dt/2 * vmax_k + the estimator tube's round part;
+    ck[1, k], ck[2, k] = the radius and half-height of its cylinder (the velocity bias's).
+    Sample k's tightened h is the distance from the cylinder around it to the cloud
+    (``nearest_to_cylinder``) less ck[0, k].
 
     The tube (see safety_filter, "Estimator error"): the cloud lives in the estimate frame, so
     what separates the true clearance from the planned one is the change of the position
     estimate's error since a point was scanned, rho(w) = min(TUBE_RHO0 + TUBE_RHO_RATE w,
-    TUBE_RHO_MAX) over the window w, plus the velocity bias's effect, TUBE_BETA x
-    g_bias_vel(t_k) while velocity-controlled (k <= k_vel: ~ the bias integrated, t_k) and
-    TUBE_BETA x g_bias_hold(t_k) once the hold has begun (the estimate settles bias / K_p
-    short of the point, after the drift before it; companion.core.bias_tube, the envelope
-    over the plans' switch times up to latency + commit steps). While velocity-controlled the
-    window ends at the state's time (w = the cloud's age); under a position hold the estimate
-    is regulated to the point, so the window runs on to the sample (w = age + t_k, counted up
-    to TUBE_WINDOW: later samples are checked again against newer clouds before they come).
-    TUBE_POINT adds the cloud's own quantisation (CloudSnapshot.point_error_m).
+    TUBE_RHO_MAX) over the window w, plus the velocity bias's effect, a cylinder of radius
+    r_h and half-height r_v (its horizontal and vertical bounds apart): r_*_vel(t_k) while
+    velocity-controlled (k <= k_vel: ~ the bias integrated, t_k) and r_*_hold(t_k) once the
+    hold has begun (the estimate settles bias / K_p short of the point, after the drift
+    before it; companion.core.bias_tube, the envelope over the plans' switch times up to
+    latency + commit steps). While velocity-controlled the window ends at the state's time
+    (w = the cloud's age); under a position hold the estimate is regulated to the point, so
+    the window runs on to the sample (w = age + t_k, counted up to TUBE_WINDOW: later samples
+    are checked again against newer clouds before they come). TUBE_POINT adds the cloud's own
+    quantisation (CloudSnapshot.point_error_m).
     Plus the initial integral's interval: TUBE_INT_BOUND x g_xy(t_k) (tube[TUBE_INT_G + k])
     + TUBE_INT_BOUND_Z x g_z(t_k) (tube[tube[TUBE_INT_GZ_AT] + k]), the most an integral
     error inside the box can move sample k (integral_tube, per column by the triangle
@@ -612,28 +618,35 @@ def _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck):
     gz_at = int(tube[TUBE_INT_GZ_AT])
     bias_at = int(tube[TUBE_BIAS_AT])
     rows = gz_at - TUBE_INT_G
-    beta = tube[TUBE_BETA]
     window = tube[TUBE_WINDOW]
     s_prev = _speed(traj, 0)
     s_here = s_prev
     for k in range(n + 1):
         s_next = _speed(traj, k + 1) if k < n else s_here
         w = age
-        bias = beta * tube[bias_at + k]
+        r_h = tube[bias_at + k]
+        r_v = tube[bias_at + 2 * rows + k]
         if k > k_vel:
             w += min((k - k_vel) * dt_s, window)
-            bias = beta * tube[bias_at + rows + k]
+            r_h = tube[bias_at + rows + k]
+            r_v = tube[bias_at + 3 * rows + k]
         rho = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE] * w, tube[TUBE_RHO_MAX])
-        grow = (
-            rho
-            + tube[TUBE_POINT]
-            + bias
-            + int_bound * tube[TUBE_INT_G + k]
-            + int_bound_z * tube[gz_at + k]
-        )
-        ck[k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
+        grow = rho + tube[TUBE_POINT]
+        grow += int_bound * tube[TUBE_INT_G + k] + int_bound_z * tube[gz_at + k]
+        ck[0, k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
+        ck[1, k] = r_h
+        ck[2, k] = r_v
         s_prev = s_here
         s_here = s_next
+
+
+@njit(cache=True)
+def _sample_h(tree, ck, k, x, y, z, bound_m):
+    """(tightened h of a sample at (x, y, z) with ck's column k, its cylinder's distance to the
+    cloud, index): the distance query bounded by bound_m (the distance returned is then a
+    lower bound, index -1)."""
+    d, i = ik.nearest_to_cylinder(tree, x, y, z, ck[1, k], ck[2, k], bound_m)
+    return d - ck[0, k], d, i
 
 
 @njit(cache=True)
@@ -647,7 +660,12 @@ def trajectory_barrier(
     h_min is the tightened minimum of h over the samples (upper_m - clear_radius_m if no
     point is within upper_m); h_b is the end-set term; k_enter is the first sample whose
     tightened h is below ENTER_H_M (the plan enters the hard margin there), n + 1 if none. A
-    non-finite sample gives -inf and k_enter = -1. ck (>= n + 1,) and box (6,) are scratch.
+    non-finite sample gives -inf and k_enter = -1. ck (3, >= n + 1) and box (6,) are scratch.
+    Each sample's h is its tube cylinder's distance to the cloud less its round tightening
+    (_tightening); boxes are grown by the largest cylinder among their samples, and the
+    triangle-inequality bound is carried as a Euclidean lower bound (a cylinder's distance
+    plus its inscribed radius min(r_h, r_v); less its circumradius sqrt(r_h^2 + r_v^2) at the
+    next sample).
 
     Exact except for the stationary tail: the last samples that all fit in a box of diagonal
     <= tail_box_m are bounded together by one box query, so h_min is never above the exact
@@ -676,7 +694,9 @@ def trajectory_barrier(
     for c in range(3):
         box[c] = traj[n, c]
         box[3 + c] = traj[n, c]
-    c_tail = ck[n]
+    c_tail = ck[0, n]
+    rh_tail = ck[1, n]
+    rv_tail = ck[2, n]
     k_tail = n
     k = n - 1
     while k >= 0:
@@ -687,13 +707,22 @@ def trajectory_barrier(
             diag2 += (hi - lo) ** 2
         if diag2 > tail_box_m * tail_box_m:
             break
+        # One sample must have the tail's largest tightening and cylinder both (it is
+        # dominated, or dominates): then the box's bound is that sample's, and exact for a
+        # one-point box; the tables' running peaks make this the usual case.
+        below = ck[0, k] <= c_tail and ck[1, k] <= rh_tail and ck[2, k] <= rv_tail
+        above = ck[0, k] >= c_tail and ck[1, k] >= rh_tail and ck[2, k] >= rv_tail
+        if not (below or above):
+            break
         for c in range(3):
             box[c] = min(box[c], traj[k, c])
             box[3 + c] = max(box[3 + c], traj[k, c])
-        c_tail = max(c_tail, ck[k])
+        c_tail = max(c_tail, ck[0, k])
+        rh_tail = max(rh_tail, ck[1, k])
+        rv_tail = max(rv_tail, ck[2, k])
         k_tail = k
         k -= 1
-    d, i = ik.nearest_to_box(tree, box[0:3], box[3:6], upper_m)
+    d, i = ik.nearest_to_box_cylinder(tree, box[0:3], box[3:6], rh_tail, rv_tail, upper_m)
     queries += 1
     d_tail = d if i >= 0 else math.inf  # a lower bound of every tail sample's distance
     if i >= 0:
@@ -704,14 +733,13 @@ def trajectory_barrier(
     ax = traj[0, 0]
     ay = traj[0, 1]
     az = traj[0, 2]
-    a_d = -math.inf
+    a_d = -math.inf  # a lower bound of the Euclidean distance from (ax, ay, az) to the cloud
     if k_tail > 0:
-        bound = min(max(best, level) + ck[0], upper_m)
-        d, i = ik.nearest_to_point(tree, ax, ay, az, bound)
+        bound = min(max(best, level) + ck[0, 0], upper_m)
+        h, d, i = _sample_h(tree, ck, 0, ax, ay, az, bound)
         queries += 1
-        a_d = d
+        a_d = d + min(ck[1, 0], ck[2, 0])  # the cylinder holds the ball of its smaller extent
         if i >= 0:
-            h = d - ck[0]
             if h < ENTER_H_M:
                 k_enter = 0
                 level = -math.inf
@@ -724,41 +752,46 @@ def trajectory_barrier(
     while start < k_tail:
         end = min(start + _CHUNK, k_tail)
         c_max = 0.0
+        rh_max = 0.0
+        rv_max = 0.0
         for c in range(3):
             box[c] = traj[start, c]
             box[3 + c] = traj[start, c]
         for k in range(start, end):
-            c_max = max(c_max, ck[k])
+            c_max = max(c_max, ck[0, k])
+            rh_max = max(rh_max, ck[1, k])
+            rv_max = max(rv_max, ck[2, k])
             for c in range(3):
                 box[c] = min(box[c], traj[k, c])
                 box[3 + c] = max(box[3 + c], traj[k, c])
-        box_d = -math.inf
+        box_d = -math.inf  # a lower bound of every chunk sample's cylinder distance
         if best < math.inf:
             bound = min(max(best, level) + c_max, upper_m)
-            d, i = ik.nearest_to_box(tree, box[0:3], box[3:6], bound)
+            d, i = ik.nearest_to_box_cylinder(tree, box[0:3], box[3:6], rh_max, rv_max, bound)
             queries += 1
             if i < 0:
                 start = end
                 continue  # every sample of the chunk is at least max(best, level) + c_max away
             box_d = d
         for k in range(start, end):
-            bound = min(max(best, level) + ck[k], upper_m)
+            bound = min(max(best, level) + ck[0, k], upper_m)
             if box_d >= bound:
                 continue
             x = traj[k, 0]
             y = traj[k, 1]
             z = traj[k, 2]
             lb = a_d - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2)
-            if lb >= bound:
+            # the cylinder's farthest point from its centre is sqrt(r_h^2 + r_v^2) away
+            if lb - math.sqrt(ck[1, k] ** 2 + ck[2, k] ** 2) >= bound:
                 continue
-            d, i = ik.nearest_to_point(tree, x, y, z, bound)
+            h, d, i = _sample_h(tree, ck, k, x, y, z, bound)
             queries += 1
             ax = x
             ay = y
             az = z
-            a_d = d  # exact, or == bound (a lower bound) when nothing is closer
+            # exact, or from == bound (a lower bound) when nothing is closer
+            a_d = d + min(ck[1, k], ck[2, k])
             if i >= 0:
-                h = d - ck[k]
                 if k_enter > n and h < ENTER_H_M:
                     k_enter = k
                     level = -math.inf
@@ -767,11 +800,19 @@ def trajectory_barrier(
                     k_min = k
         start = end
     # 4. An entry in the tail: the first tail sample whose bound (the box's distance less its
-    # own tightening) is below ENTER_H_M (exact for a one-point tail).
+    # own tightening) is below ENTER_H_M, its own cylinder's distance asked where that bound
+    # is not already it up to the box (a smaller cylinder than the tail's largest; exact for
+    # a one-point tail).
     k = k_tail
     while k_enter > n and k <= n:
-        if d_tail - ck[k] < ENTER_H_M:
-            k_enter = k
+        if d_tail - ck[0, k] < ENTER_H_M:
+            if ck[1, k] == rh_tail and ck[2, k] == rv_tail:
+                k_enter = k
+            else:
+                h, _, _ = _sample_h(tree, ck, k, traj[k, 0], traj[k, 1], traj[k, 2], upper_m)
+                queries += 1
+                if h < ENTER_H_M:
+                    k_enter = k
         k += 1
     if best == math.inf:
         best = upper_m - clear_radius_m
@@ -933,7 +974,10 @@ def filter_core(
     )  # fmt: skip
 
     # The blend (eqs. 22-23).
-    ck0_zero = ck[0]  # sample 0's tightening in the zero plan (the recovery rule needs it)
+    # sample 0's tightened h in the zero plan (the recovery rule needs it)
+    h0_zero = 0.0
+    if i_now >= 0 and d_now < clear_radius:
+        h0_zero = _sample_h(tree, ck, 0, px, py, pz, upper_m)[0]
     gap = soft_m - hard_m
     lam = 0.0
     if h_t > 0.0:
@@ -973,7 +1017,7 @@ def filter_core(
         # would reject all of them. Judge plans by "no worse than now, and stops" instead, in
         # the order v_perf (inside the soft margin it pushes out; an away command passes
         # unchanged), v_b, zero; if none passes, the least-unsafe ranking. "No worse": no
-        # sample's bound is below sample 0's (d(x0) - ck[0]: the sampling interval around
+        # sample's bound is below sample 0's (its tightened h: the sampling interval around
         # now, which no command can change) by more than RECOVER_TOL_M.
         _load(cmd, v_perf)
         h_p, hm_p, hb_p, _, q, _ = plan_barrier(
@@ -983,7 +1027,7 @@ def filter_core(
         )  # fmt: skip
         queries += q
         h_v = h_p  # v_b's own plan, if v_b is v_perf
-        if hm_p >= d_now - ck[0] - RECOVER_TOL_M and hb_p >= 0.0:
+        if hm_p >= _sample_h(tree, ck, 0, px, py, pz, upper_m)[0] - RECOVER_TOL_M and hb_p >= 0.0:
             commit = C_CANDIDATE
             send_perf = True
             h_c = h_p
@@ -995,10 +1039,11 @@ def filter_core(
                 upper_m, ck, box, -1,
             )  # fmt: skip
             queries += q
-            if hm_v >= d_now - ck[0] - RECOVER_TOL_M and hb_v >= 0.0:
+            h0 = _sample_h(tree, ck, 0, px, py, pz, upper_m)[0]
+            if hm_v >= h0 - RECOVER_TOL_M and hb_v >= 0.0:
                 commit = C_V_B
                 h_c = h_v
-        if commit < 0 and h_min >= d_now - ck0_zero - RECOVER_TOL_M and h_b >= 0.0:
+        if commit < 0 and h_min >= h0_zero - RECOVER_TOL_M and h_b >= 0.0:
             commit = C_ZERO
             h_c = h_t
         if commit < 0 and h_min < 0.0:
@@ -1015,7 +1060,8 @@ def filter_core(
                     upper_m, ck, box, -1,
                 )  # fmt: skip
                 queries += q
-                if hm_e >= d_now - ck[0] - RECOVER_TOL_M and hb_e >= 0.0:
+                h0 = _sample_h(tree, ck, 0, px, py, pz, upper_m)[0]
+                if hm_e >= h0 - RECOVER_TOL_M and hb_e >= 0.0:
                     commit = C_ESCAPE
                     h_c = h_e
     else:
@@ -1242,8 +1288,7 @@ def _escape_velocity(
     own = (
         abs(out[0]) + abs(out[1]) + abs(out[2]) > _SAME_MPS
         and abs(out[0] - v_b[0]) + abs(out[1] - v_b[1]) + abs(out[2] - v_b[2]) > _SAME_MPS
-        and abs(out[0] - v_perf[0]) + abs(out[1] - v_perf[1]) + abs(out[2] - v_perf[2])
-        > _SAME_MPS
+        and abs(out[0] - v_perf[0]) + abs(out[1] - v_perf[1]) + abs(out[2] - v_perf[2]) > _SAME_MPS
     )
     if not own:
         for i in range(3):
@@ -1306,7 +1351,7 @@ def state_is_sane(x, max_pos, max_vel, max_rate, max_motor, max_yaw, max_roll, m
 
 
 def _tube(n_traj_rows):
-    tube = np.zeros(TUBE_INT_G + 4 * n_traj_rows)
+    tube = np.zeros(TUBE_INT_G + 6 * n_traj_rows)
     tube[TUBE_INT_GZ_AT] = TUBE_INT_G + n_traj_rows
     tube[TUBE_BIAS_AT] = TUBE_INT_G + 2 * n_traj_rows
     return tube
@@ -1326,7 +1371,7 @@ def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> dict
         "anchor": np.zeros(4),
         "tube": _tube(n_traj_rows),
         "traj": np.zeros((n_traj_rows, mk.MODEL_DIM)),
-        "ck": np.zeros(n_traj_rows),
+        "ck": np.zeros((3, n_traj_rows)),
         "box": np.zeros(6),
         "cmd": np.zeros(mk.CMD_DIM),
         "out": np.zeros(OUT_DIM),

@@ -254,9 +254,40 @@ def _gap2(bounds, node, lox, loy, loz, hix, hiy, hiz):
     return gx * gx + gy * gy + gz * gz
 
 
+@njit(cache=True, inline="always")
+def _cyl2(gx, gy, gz, rh, rv):
+    """The search key, s |s|, of the signed distance s from a z-aligned cylinder (radius rh,
+    half-height rv) to a point at per-axis offsets (gx, gy, gz) >= 0 from its centre: with
+    e_h = |g_xy| - rh and e_v = gz - rv, s = sqrt(max(e_h, 0)^2 + max(e_v, 0)^2) outside and
+    max(e_h, e_v) <= 0 inside (minus the depth to its surface, down to -min(rh, rv) at the
+    centre). s grows with |g_xy| and gz, so the per-axis gaps of a box (the least offsets of
+    its points) give a lower bound for them all. rh = rv = 0: the squared Euclidean distance."""
+    if rh == 0.0 and rv == 0.0:
+        return gx * gx + gy * gy + gz * gz
+    e_h = math.sqrt(gx * gx + gy * gy) - rh
+    e_v = gz - rv
+    if e_h <= 0.0 and e_v <= 0.0:
+        s_in = max(e_h, e_v)
+        return -(s_in * s_in)
+    h = max(0.0, e_h)
+    v = max(0.0, e_v)
+    return h * h + v * v
+
+
+@njit(cache=True, inline="always")
+def _gap2_cyl(bounds, node, lox, loy, loz, hix, hiy, hiz, rh, rv):
+    """_gap2 for the query box grown by the cylinder (rh, rv) (_cyl2)."""
+    gx = max(0.0, bounds[node, 0] - hix, lox - bounds[node, 3])
+    gy = max(0.0, bounds[node, 1] - hiy, loy - bounds[node, 4])
+    gz = max(0.0, bounds[node, 2] - hiz, loz - bounds[node, 5])
+    return _cyl2(gx, gy, gz, rh, rv)
+
+
 @njit(cache=True)
-def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m):
-    """Nearest point to the box [lo, hi] strictly closer than ``upper_m``; see nearest_to_box."""
+def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
+    """Nearest point to the box [lo, hi] strictly closer than ``upper_m``; see nearest_to_box.
+    With a cylinder (rh, rv > 0; nearest_to_cylinder): the least signed distance from a
+    cylinder centred anywhere in the box, a lower bound (exact for a point box)."""
     points, bounds, node_start, node_end = tree
     if not (
         math.isfinite(lox)
@@ -266,17 +297,21 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m):
         and math.isfinite(hiy)
         and math.isfinite(hiz)
     ):
-        return 0.0, -1
-    if points.shape[0] == 0 or not (upper_m > 0.0):
+        return -min(rh, rv), -1
+    # The least distance there can be: 0, or a cylinder's -min(rh, rv) (a point at its centre).
+    floor_m = -min(rh, rv)
+    if points.shape[0] == 0 or not (upper_m > floor_m):
         return upper_m, -1
+    floor2 = -(floor_m * floor_m)
     # Search slightly beyond upper_m in squared space, then decide on the exact distance, so
     # the rounding of upper_m**2 can never hide a point that is strictly closer than upper_m
     # (the added smallest subnormal covers upper_m**2 underflowing to zero or a subnormal).
-    best2 = upper_m * upper_m * (1.0 + 1e-12) + 5e-324
+    # Keys are s |s| (signed inside a cylinder), so upper_m may be negative there.
+    best2 = upper_m * abs(upper_m) + upper_m * upper_m * 1e-12 + 5e-324
     best_i = -1
     n_nodes = bounds.shape[0]
     first_leaf = (n_nodes - 1) // 2
-    if _gap2(bounds, 0, lox, loy, loz, hix, hiy, hiz) >= best2:
+    if _gap2_cyl(bounds, 0, lox, loy, loz, hix, hiy, hiz, rh, rv) >= best2:
         return upper_m, -1
     # Stackless depth-first walk: bit d of ``pending`` says "the far child at depth d still
     # needs its (re)check when we climb back". A complete tree is never 63 levels deep.
@@ -288,8 +323,8 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m):
         if node < first_leaf:
             left = 2 * node + 1
             right = left + 1
-            dl = _gap2(bounds, left, lox, loy, loz, hix, hiy, hiz)
-            dr = _gap2(bounds, right, lox, loy, loz, hix, hiy, hiz)
+            dl = _gap2_cyl(bounds, left, lox, loy, loz, hix, hiy, hiz, rh, rv)
+            dr = _gap2_cyl(bounds, right, lox, loy, loz, hix, hiy, hiz, rh, rv)
             if dl <= dr:
                 near = left
                 d_near = dl
@@ -314,14 +349,14 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m):
                 dx = max(0.0, lox - px, px - hix)
                 dy = max(0.0, loy - py, py - hiy)
                 dz = max(0.0, loz - pz, pz - hiz)
-                d2 = dx * dx + dy * dy + dz * dz
+                d2 = _cyl2(dx, dy, dz, rh, rv)
                 if d2 < best2:
                     best2 = d2
                     best_i = i
         if descend:
             continue
         # Climb until a pending far sibling is still worth visiting (best2 may have shrunk).
-        while node != 0 and best2 > 0.0:
+        while node != 0 and best2 > floor2:
             child = node
             node = (node - 1) // 2
             depth -= 1
@@ -329,7 +364,7 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m):
             if pending & bit:
                 pending &= ~bit
                 far = child + 1 if child % 2 == 1 else child - 1
-                if _gap2(bounds, far, lox, loy, loz, hix, hiy, hiz) < best2:
+                if _gap2_cyl(bounds, far, lox, loy, loz, hix, hiy, hiz, rh, rv) < best2:
                     node = far
                     depth += 1
                     descend = True
@@ -338,7 +373,7 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m):
             break
     if best_i < 0:
         return upper_m, -1
-    dist = math.sqrt(best2)
+    dist = math.copysign(math.sqrt(abs(best2)), best2)
     if dist < upper_m:
         return dist, best_i
     return upper_m, -1
@@ -352,7 +387,7 @@ def nearest_to_point(tree, x, y, z, upper_m):
     empty tree). ``upper_m = inf`` gives the exact nearest. Pass a running minimum as
     ``upper_m`` to prune. ``index`` refers to ``tree[0]``.
     """
-    return _nearest_box_core(tree, x, y, z, x, y, z, upper_m)
+    return _nearest_box_core(tree, x, y, z, x, y, z, upper_m, 0.0, 0.0)
 
 
 @njit(cache=True)
@@ -364,7 +399,30 @@ def nearest_to_box(tree, lo, hi, upper_m):
     """
     if lo[0] > hi[0] or lo[1] > hi[1] or lo[2] > hi[2]:
         return 0.0, -1
-    return _nearest_box_core(tree, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2], upper_m)
+    return _nearest_box_core(tree, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2], upper_m, 0.0, 0.0)
+
+
+@njit(cache=True)
+def nearest_to_cylinder(tree, x, y, z, rh, rv, upper_m):
+    """The least signed distance from the z-aligned cylinder centred at (x, y, z), radius
+    ``rh`` and half-height ``rv`` (m, >= 0), to a point, and that point's index: for a point
+    q, sqrt(max(0, e_h)^2 + max(0, e_v)^2) outside, max(e_h, e_v) inside (negative: the
+    depth), e_h = |q_xy - c_xy| - rh, e_v = |q_z - c_z| - rv. Signed, so that a plan deeper
+    in still scores lower (the ranking needs it). Same ``upper_m`` semantics as
+    :func:`nearest_to_point` (which it is for rh = rv = 0), upper_m down to -min(rh, rv).
+    The safety filter's tube: where a sample can be when its horizontal and vertical errors
+    are bounded apart."""
+    return _nearest_box_core(tree, x, y, z, x, y, z, upper_m, rh, rv)
+
+
+@njit(cache=True)
+def nearest_to_box_cylinder(tree, lo, hi, rh, rv, upper_m):
+    """A lower bound of :func:`nearest_to_cylinder` for every cylinder (rh, rv) centred in the
+    box [lo, hi] (exact for a point box; see ``_cyl2``); the conservative ``(-min(rh, rv),
+    -1)`` for an inverted box."""
+    if lo[0] > hi[0] or lo[1] > hi[1] or lo[2] > hi[2]:
+        return -min(rh, rv), -1
+    return _nearest_box_core(tree, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2], upper_m, rh, rv)
 
 
 @njit(cache=True)

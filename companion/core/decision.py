@@ -225,11 +225,12 @@ class Decision:
             plan passed, or it ranked first). With least_unsafe, the one sent.
         least_unsafe: no plan passed the commit check (nor, when recovering, the recovery
             rule); commit names the one sent, ranked first of v_perf ("candidate"), v_b,
-            zero and the escape by what each does when kept (see safety_filter, step 4): the one that enters
-            the hard margin (tightened h < -1 mm) at the latest sample, never being latest;
-            on the same sample the highest minimum of h (by > 1 mm); then the command
-            approaching the nearest point slowest (by > 1 mm/s, so a command away beats
-            zero); a complete tie keeps "zero", then "v_b". h_commit_m is its commit plan's
+            zero and the escape by what each does when kept (see safety_filter, step 4): the
+            one that enters the hard margin (tightened h < -1 mm) at the latest sample, never
+            being latest; on the same sample the highest minimum of h (by > 1 mm); then the
+            command approaching the nearest point slowest (by > 1 mm/s, so a command away
+            beats zero); a complete tie keeps "zero", then "v_b", then "candidate". h_commit_m
+            is its commit plan's
             h_T^Ω. This holds at h(x0) >= 0 too (outside the margin but unable to stop in
             time: no plan passes).
         least_unsafe_by: with least_unsafe, the deepest criterion needed to separate the sent

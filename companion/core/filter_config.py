@@ -84,8 +84,14 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "estimate_velocity_bias_mps": FieldSpec(
         0.0,
         5.0,
-        "estimator tube: velocity-bias bound beta (its effect: integrated while "
-        "velocity-controlled, b / MPC_XY_P under a hold; bias_tube); None = the preset's",
+        "estimator tube: horizontal velocity-bias bound beta_h (its effect: integrated "
+        "while velocity-controlled, b / MPC_XY_P under a hold; bias_tube); None = the preset's",
+    ),
+    "estimate_velocity_bias_z_mps": FieldSpec(
+        0.0,
+        5.0,
+        "estimator tube: vertical velocity-bias bound beta_v (b / MPC_Z_P under a hold; the "
+        "tube is a cylinder, bias_tube); None = the preset's",
     ),
     "estimate_window_s": FieldSpec(
         0.0,
@@ -180,6 +186,7 @@ class FilterConfig:
     estimate_position_drift_mps: float | None = None
     estimate_position_error_max_m: float | None = None
     estimate_velocity_bias_mps: float | None = None
+    estimate_velocity_bias_z_mps: float | None = None
     estimate_window_s: float | None = None
     # The integral tube's fallback half-width (safety_filter, "PX4's velocity integral").
     integral_fallback_bound_mps2: float | None = None
@@ -307,6 +314,7 @@ class FilterConfig:
             "estimate_position_drift_mps": "position_drift_mps",
             "estimate_position_error_max_m": "position_error_max_m",
             "estimate_velocity_bias_mps": "velocity_bias_mps",
+            "estimate_velocity_bias_z_mps": "velocity_bias_z_mps",
             "estimate_window_s": "window_s",
         }
         changes = {f: getattr(self, k) for k, f in keys.items() if getattr(self, k) is not None}
@@ -323,6 +331,7 @@ _OPTIONAL = (
     "estimate_position_drift_mps",
     "estimate_position_error_max_m",
     "estimate_velocity_bias_mps",
+    "estimate_velocity_bias_z_mps",
     "estimate_window_s",
     "integral_fallback_bound_mps2",
 )

@@ -172,12 +172,14 @@ class EstimateErrorBounds:
     """Bounds on the state estimate's error that the safety filter's estimator tube covers
     (safety_filter, "Estimator error"): the change of the position error over a window w,
     min(position_error_m + position_drift_mps w, position_error_max_m), and the velocity
-    bias velocity_bias_mps. Zero: the estimate is exact (the paper's assumption)."""
+    bias, |b_h| <= velocity_bias_mps horizontally and |b_v| <= velocity_bias_z_mps
+    vertically. Zero: the estimate is exact (the paper's assumption)."""
 
     position_error_m: float = _f("m", 0.0, 5.0, "position-error change at w = 0", default=0.0)
     position_drift_mps: float = _f("m/s", 0.0, 5.0, "its growth with w", default=0.0)
     position_error_max_m: float = _f("m", 0.0, 10.0, "its bound", default=0.0)
-    velocity_bias_mps: float = _f("m/s", 0.0, 5.0, "velocity-bias bound", default=0.0)
+    velocity_bias_mps: float = _f("m/s", 0.0, 5.0, "horizontal velocity-bias bound", default=0.0)
+    velocity_bias_z_mps: float = _f("m/s", 0.0, 5.0, "vertical velocity-bias bound", default=0.0)
     window_s: float = _f("s", 0.0, 60.0, "longest stretch of a hold counted in w", default=0.0)
 
 
@@ -185,16 +187,20 @@ class EstimateErrorBounds:
 # ``python -m sitl_shim.px4_replay --estimate-errors``, horizontal; 1421 s of flight): the
 # position error's change over a window w is at most 0.039 m at 0.1 s, 0.157 m at 0.5 s,
 # 0.277 m at 1 s, 0.48 m at 2 s, 1.06 m over 8-16 s, under min(0.05 + 0.25 w, 1.1); the
-# velocity bias is at most 0.973 m/s. The window counts a hold up to 0.3 s, the filter's
+# velocity bias is at most 0.973 m/s horizontally, 0.598 m/s vertically (the tube is a
+# cylinder: bias_tube). The window counts a hold up to 0.3 s, the filter's
 # cloud_stale_soft_s: within it a newer cloud checks the later samples again (the lidar scans
 # at 10 Hz); past it the stale-cloud inflation (0.5 m/s, above the 0.25 m/s drift) grows the
-# margins until the cloud is stale and the fail-safe holds. Vertical errors are larger
-# (0.6 m/s, 1.6 m) and not covered: the tube is a sphere with the horizontal figures.
+# margins until the cloud is stale and the fail-safe holds. The vertical position error's
+# change is the horizontal one's up to w = 0.5 s (0.035 / 0.069 / 0.166 m at 0.1 / 0.2 /
+# 0.5 s), 0.31 m at 1 s and 1.51 m over 16 s: windows past ~0.9 s (the memory's points that
+# later scans could not see, e.g. the floor under a hover) are not covered vertically.
 PX4_SIH_ESTIMATE = EstimateErrorBounds(
     position_error_m=0.05,
     position_drift_mps=0.25,
     position_error_max_m=1.1,
     velocity_bias_mps=1.0,
+    velocity_bias_z_mps=0.6,
     window_s=0.3,
 )
 

@@ -93,14 +93,19 @@ assumes"):
      transformed with the estimated pose at its stamp, so what separates true from planned
      clearance is the change of the position error since the scan, min(ρ0 + ρ' w, ρmax) over
      the window w (the cloud's age, plus the held time up to ``window_s`` under a hold), plus
-     the velocity bias b (|b| ≤ β): velocity-controlled the vehicle drifts ~b t from the
-     plan; under a hold PX4 regulates its *estimate*, which the bias leaves b / MPC_XY_P
-     short of the point (1.05 m at 1 m/s), so those samples grow by β × the bias tube's
-     g_hold (``bias_tube``: the linearised loop's peak, ~1.25 m per m/s). The
-     px4-v1.16 defaults are the p99.9 figures of PX4 SIH's truth − estimate (0.05 m + 0.25
-     m/s·w, ≤ 1.1 m; β = 1.0 m/s). Not covered: the 0.1 % tail, vertical errors (the tube is
-     a sphere with the horizontal figures), PX4's attitude error (about 4° p99: a point at
-     range r moves by up to 0.07 r), an estimate stream that stops (stale-state fail-safe).
+     the velocity bias b (|b_h| ≤ β_h, |b_v| ≤ β_v): velocity-controlled the vehicle drifts
+     ~b t from the plan; under a hold PX4 regulates its *estimate*, which the bias leaves
+     b / MPC_XY_P short of the point (1.05 m at 1 m/s; vertically b / MPC_Z_P), so each
+     sample becomes a z-aligned cylinder, the bias tube's (``bias_tube``: the linearised
+     loop's blocks; ~1.25 m wide and ~0.72 m high under a hold), and h is the cylinder's
+     signed distance to the cloud (``_index_kernels.nearest_to_cylinder``) less the rest.
+     The px4-v1.16 defaults are the p99.9 figures of PX4 SIH's truth − estimate (0.05 m +
+     0.25 m/s·w, ≤ 1.1 m; β_h = 1.0 m/s, β_v = 0.6 m/s). Not covered: the 0.1 % tail; the
+     vertical position error's change over windows past ~0.9 s (0.31 m at 1 s, 1.5 m over
+     16 s: points the memory keeps out of view, e.g. the floor under a hover, are placed
+     with the pose of their scan up to 30 s earlier); PX4's attitude error (about 4° p99: a
+     point at range r moves by up to 0.07 r); an estimate stream that stops (stale-state
+     fail-safe).
 (A3) Cloud: static, and every surface near the vehicle is in it. Not covered: the voxel
      memory's shift (a point moves up to the 0.1 m voxel diagonal, 0.17 m; a snapshot given
      ``CloudSnapshot.point_error_m`` grows every sample by it, but the daemon does not pass it
@@ -161,7 +166,7 @@ import numpy as np
 
 from companion.core import _filter_kernels as fk
 from companion.core import _model_kernels as mk
-from companion.core.bias_tube import velocity_bias_sensitivity
+from companion.core.bias_tube import bias_radii, velocity_bias_blocks
 from companion.core.decision import (
     CloudSnapshot,
     Command,
@@ -252,13 +257,16 @@ class SafetyFilter:
         tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows] = g_xy
         gz_at = int(tube[fk.TUBE_INT_GZ_AT])
         tube[gz_at : gz_at + rows] = g_z
-        # The bias tube: g_bias_vel(t_k), g_bias_hold(t_k) (bias_tube.velocity_bias_sensitivity).
-        g_bias_vel, g_bias_hold = velocity_bias_sensitivity(
+        # The bias tube's cylinder, velocity-controlled and held (bias_tube.bias_radii).
+        blocks_vel, blocks_hold = velocity_bias_blocks(
             model_params, self.dt_s, rows - 1, self.latency_steps + self.commit_steps
         )
+        e = self.estimate_error
+        r_h_vel, r_v_vel = bias_radii(blocks_vel, e.velocity_bias_mps, e.velocity_bias_z_mps)
+        r_h_hold, r_v_hold = bias_radii(blocks_hold, e.velocity_bias_mps, e.velocity_bias_z_mps)
         bias_at = int(tube[fk.TUBE_BIAS_AT])
-        tube[bias_at : bias_at + rows] = g_bias_vel
-        tube[bias_at + rows : bias_at + 2 * rows] = g_bias_hold
+        for i, table in enumerate((r_h_vel, r_h_hold, r_v_vel, r_v_hold)):
+            tube[bias_at + i * rows : bias_at + (i + 1) * rows] = table
         # Without an observed interval: the configured half-width around the steady prior
         # on every axis, else PX4's anti-windup bounds (|I| <= g tan(tilt) horizontally, g
         # vertically), horizontally plus the prior itself (drag/mass |v|, added in step).

@@ -15,8 +15,8 @@ Per run:
    into a :class:`CloudMemory`; the memory's snapshot around the vehicle is re-indexed
    (``CloudSnapshot.from_points``) once per scan. Each scan goes in with its field of view
    (``scan_view``), as the daemon's, so the floor hidden in the lidar's blind cone is kept
-   for ``memory_blind_age_s``; the take-off's scans go in too. ``true_scan_pose=True`` uses the true pose
-   instead (the harness's behaviour before; see "Scan pose" below).
+   for ``memory_blind_age_s``; the take-off's scans go in too. ``true_scan_pose=True`` uses
+   the true pose instead (the harness's behaviour before; see "Scan pose" below).
 3. At 50 Hz (``command_period_s``): the shim's estimate (what the autopilot reports; equal
    to the truth unless the pairing has an estimator model, as ``px4-v1.16`` has, or
    ``estimator_noise`` is set) becomes a core ``VehicleState`` from kinematics only (motor
@@ -136,9 +136,7 @@ def scan_to_core(
     return np.ascontiguousarray(ned * _FLIP)
 
 
-def scan_view(
-    lidar: LidarConfig, pose_ned: tuple[np.ndarray, np.ndarray]
-) -> SensorView:
+def scan_view(lidar: LidarConfig, pose_ned: tuple[np.ndarray, np.ndarray]) -> SensorView:
     """What a scan taken from ``pose_ned`` (position NED, R body FRD -> NED) could have seen,
     in the core frame: as the daemon's ``cloud_ingest`` gives every scan to its memory, so that
     the floor that the lidar's blind cone hides under the vehicle is remembered (up to the

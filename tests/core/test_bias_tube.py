@@ -1,5 +1,6 @@
 """The bias tube: the peak deviation of the true vehicle from a plan per m/s of PX4's
-velocity-estimate bias, against the nonlinear model kernel flown with biased estimates."""
+velocity-estimate bias, horizontally and vertically apart (a cylinder), against the nonlinear
+model kernel flown with biased estimates."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from companion.core import _model_kernels as mk
-from companion.core.bias_tube import biased_rollout, velocity_bias_sensitivity
+from companion.core.bias_tube import bias_radii, biased_rollout, velocity_bias_blocks
 from companion.core.model import PredictionModel
 from companion.core.params import get_preset
 
@@ -19,13 +20,15 @@ P116 = get_preset("px4-v1.16")
 
 @pytest.fixture(scope="module")
 def tables():
-    return velocity_bias_sensitivity(P116, DT_S, N, VEL_STEPS)
+    return velocity_bias_blocks(P116, DT_S, N, VEL_STEPS)
 
 
-def test_the_hold_settles_the_estimate_bias_over_k_p_short_of_its_point(tables):
-    # GIVEN the px4-v1.16 tables (hold after <= 21 velocity-controlled steps)
-    g_vel, g_hold = tables
-    k_p = P116.px4_loop.MPC_XY_P
+@pytest.mark.parametrize(("block", "gain"), [(0, "MPC_XY_P"), (3, "MPC_Z_P")])
+def test_the_hold_settles_the_estimate_bias_over_k_p_short_of_its_point(tables, block, gain):
+    # GIVEN the px4-v1.16 tables (hold after <= 21 velocity-controlled steps), horizontal
+    # (per m/s of horizontal bias) and vertical (per m/s of vertical bias)
+    g_vel, g_hold = tables[0][:, block], tables[1][:, block]
+    k_p = getattr(P116.px4_loop, gain)
     # THEN velocity-controlled the deviation is at most the bias integrated (t) and not
     # much less: the plan charges the drag to the estimated speed, and its velocity loop's
     # answer to that takes back at most drag / (drag + K_v) of the drift (~0.37) for the
@@ -42,9 +45,22 @@ def test_the_hold_settles_the_estimate_bias_over_k_p_short_of_its_point(tables):
     assert g_hold[-1] - g_hold[300] < 0.1 * g_hold[-1]  # levelled off by 3 s
     # and without a hold (the paper's zero-velocity backup) the plan is velocity-controlled
     # throughout: both tables are the integrated bias
-    gv, gh = velocity_bias_sensitivity(get_preset("paper"), 0.02, 100, 5)
+    gv, gh = velocity_bias_blocks(get_preset("paper"), 0.02, 100, 5)
     np.testing.assert_array_equal(gv, gh)
-    assert gv[-1] == pytest.approx(100 * 0.02, rel=0.1)
+    assert gv[-1, block] == pytest.approx(100 * 0.02, rel=0.1)
+
+
+def test_the_cross_terms_are_small_under_the_hold(tables):
+    # GIVEN the px4-v1.16 hold tables: THEN a horizontal bias barely moves the vehicle
+    # vertically and a vertical one barely horizontally (a few cm per m/s: the thrust's
+    # coupling through the tilt), so the cylinder's extents are the diagonal blocks' ...
+    _, g_hold = tables
+    assert g_hold[:, 1].max() < 0.05
+    assert g_hold[:, 2].max() < 0.05
+    # ... and with PX4 SIH's bounds (1.0 m/s horizontally, 0.6 vertically) the vertical
+    # half-height is about 0.6 of the horizontal radius, not the sphere's 1.0
+    r_h, r_v = bias_radii(g_hold, 1.0, 0.6)
+    assert 0.5 * r_h[-1] < r_v[-1] < 0.65 * r_h[-1]
 
 
 def _steady(speed_mps):
@@ -67,7 +83,7 @@ def test_the_nonlinear_model_with_a_biased_estimate_stays_inside_it(tables, spee
     plan = np.zeros((N + 1, mk.MODEL_DIM))
     flown = np.zeros((N + 1, mk.MODEL_DIM))
     k = np.arange(N + 1)
-    bound = np.where(k <= steps_vel, g_vel, g_hold)
+    blocks = np.where((k <= steps_vel)[:, None], g_vel, g_hold)
     for cmd_speed in {0.0, speed_mps}:
         cmd = np.array([cmd_speed, 0.0, 0.0, 0.0])
         biased_rollout(p, x, cmd, steps_vel, N, DT_S, np.zeros(3), plan)
@@ -78,10 +94,14 @@ def test_the_nonlinear_model_with_a_biased_estimate_stays_inside_it(tables, spee
             for u in dirs:
                 b = size * u / np.linalg.norm(u)
                 biased_rollout(p, x, cmd, steps_vel, N, DT_S, b, flown)
-                dp = np.linalg.norm(flown[:, 0:3] - plan[:, 0:3], axis=1)
-                # THEN every sample is within |b| x the table (2 % + 1 mm for the limits the
-                # larger bias touches when braking from 5 m/s)
-                assert np.all(dp <= 1.02 * size * bound + 1e-3)
+                off = flown[:, 0:3] - plan[:, 0:3]
+                dp = np.linalg.norm(off, axis=1)
+                # THEN every sample is inside the cylinder of the bias's own horizontal and
+                # vertical sizes (2 % + 1 mm for the limits the larger bias touches when
+                # braking from 5 m/s)
+                r_h, r_v = bias_radii(blocks, np.linalg.norm(b[0:2]), abs(b[2]))
+                assert np.all(np.linalg.norm(off[:, 0:2], axis=1) <= 1.02 * r_h + 1e-3)
+                assert np.all(np.abs(off[:, 2]) <= 1.02 * r_v + 1e-3)
                 # and the hold really leaves it b / K_p off its point (it is not slack)
                 if size == 1.0 and abs(u[0]) == 1.0 and steps_vel == 0 and speed_mps == 0.0:
                     assert dp[-1] == pytest.approx(1.0 / P116.px4_loop.MPC_XY_P, rel=0.05)

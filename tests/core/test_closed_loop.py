@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from companion.core.bias_tube import velocity_bias_sensitivity
+from companion.core.bias_tube import bias_radii, velocity_bias_blocks
 from companion.core.filter_config import FilterConfig
 from companion.core.model import STOPPED_SPEED_MPS, PredictionModel
 from companion.core.params import PRESETS, get_preset
@@ -259,10 +259,11 @@ def test_head_on_with_the_px4_v116_preset():
     e = cfg.resolved_estimate_error(params)
     rho = min(e.position_error_m + e.position_drift_mps * e.window_s, e.position_error_max_m)
     filt = SafetyFilter(cfg, params)
-    _, g_hold = velocity_bias_sensitivity(
-        params, cfg.dt_s, len(filt._ws["ck"]) - 1, filt.latency_steps + filt.commit_steps
+    _, g_hold = velocity_bias_blocks(
+        params, cfg.dt_s, filt._ws["ck"].shape[1] - 1, filt.latency_steps + filt.commit_steps
     )
-    tube_m = rho + e.velocity_bias_mps * float(g_hold.max())
+    r_h_hold = bias_radii(g_hold, e.velocity_bias_mps, e.velocity_bias_z_mps)[0]
+    tube_m = rho + float(r_h_hold.max())
     room_left_m = a_max * hold_s * dsd_dv + tube_m
     assert rest_x >= boundary_x - room_left_m, (rest_x, boundary_x, room_left_m)
 

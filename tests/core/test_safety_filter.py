@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.core import _filter_kernels as fk
-from companion.core.bias_tube import velocity_bias_sensitivity
+from companion.core.bias_tube import bias_radii, velocity_bias_blocks
 from companion.core.cloud_memory import voxel_point_error_m
 from companion.core.decision import Decision, Reason
 from companion.core.filter_config import FIELD_SPECS, FilterConfig
@@ -53,6 +53,7 @@ EXACT_ESTIMATE = FilterConfig(
     estimate_position_drift_mps=0.0,
     estimate_position_error_max_m=0.0,
     estimate_velocity_bias_mps=0.0,
+    estimate_velocity_bias_z_mps=0.0,
     integral_fallback_bound_mps2=0.0,  # the steady prior is PX4's integral at hover
 )
 
@@ -82,38 +83,57 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
 
 def brute_h(
     traj, dt_s, pts, clear_radius, tube=(0.0,) * 7, k_vel=0, int_bound=0.0, int_g=None,
-    int_bound_z=0.0, int_gz=None, bias_vel=None, bias_hold=None,
+    int_bound_z=0.0, int_gz=None, bias=None,
 ):  # fmt: skip
     """The tightened h of every sample, by querying every sample against every point; the
-    estimator tube (rho0, rate, rho_max, beta, window, age, point): min(rho0 + rate w,
-    rho_max) with w = age (+ the held time after k_vel steps, at most window) plus beta x
-    bias_vel[k] up to k_vel and beta x bias_hold[k] after it (the bias tube's tables) plus the
-    cloud's point error, plus the integral tube int_bound x int_g[k] + int_bound_z x
-    int_gz[k], grows every sample k."""
-    rho0, rate, rho_max, beta, window, age, point = tube
+    estimator tube (rho0, rate, rho_max, beta, window, age, point; beta unused: the radii
+    carry it): min(rho0 + rate w, rho_max) with w = age (+ the held time after k_vel steps,
+    at most window) plus the cloud's point error, plus the integral tube int_bound x int_g[k]
+    + int_bound_z x int_gz[k], grows every sample k; the bias tube, ``bias`` = (r_h_vel,
+    r_h_hold, r_v_vel, r_v_hold) (the velocity-controlled tables up to k_vel, the held ones
+    after), makes each sample a z-aligned cylinder: a point's signed distance to it is
+    sqrt(max(0, e_h)^2 + max(0, e_v)^2) outside, max(e_h, e_v) inside, e_h = |dxy| - r_h,
+    e_v = |dz| - r_v."""
+    rho0, rate, rho_max, _beta, window, age, point = tube
     n = traj.shape[0] - 1
+    k = np.arange(n + 1)
+    r_h = np.zeros(n + 1)
+    r_v = np.zeros(n + 1)
+    if bias is not None:
+        h_vel, h_hold, v_vel, v_hold = (np.asarray(t)[: n + 1] for t in bias)
+        r_h = np.where(k <= k_vel, h_vel, h_hold)
+        r_v = np.where(k <= k_vel, v_vel, v_hold)
     speeds = np.linalg.norm(traj[:, 3:6], axis=1)
-    d = np.concatenate(
-        [
-            np.sqrt(((chunk[:, None, 0:3] - pts[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
-            for chunk in np.array_split(traj, max(1, len(traj) // 64))
-        ]
-    )
+    parts = []
+    for idx in np.array_split(k, max(1, len(traj) // 64)):
+        off = traj[idx, None, 0:3] - pts[None, :, :]
+        dxy = np.sqrt(off[:, :, 0] ** 2 + off[:, :, 1] ** 2)
+        e_h = dxy - r_h[idx, None]
+        e_v = np.abs(off[:, :, 2]) - r_v[idx, None]
+        outside = np.sqrt(np.maximum(e_h, 0.0) ** 2 + np.maximum(e_v, 0.0) ** 2)
+        inside = np.maximum(e_h, e_v)  # <= 0: minus the depth to the surface
+        parts.append(np.where((e_h <= 0.0) & (e_v <= 0.0), inside, outside).min(axis=1))
+    d = np.concatenate(parts)
     vmax = np.maximum(
         speeds, np.maximum(np.r_[speeds[0], speeds[:-1]], np.r_[speeds[1:], speeds[-1]])
     )
     c = clear_radius + 0.5 * dt_s * vmax
-    k = np.arange(n + 1)
     w = age + np.minimum(np.maximum(k - k_vel, 0) * dt_s, window)
     c += np.minimum(rho0 + rate * w, rho_max) + point
-    if beta:
-        bias = np.where(k <= k_vel, np.asarray(bias_vel)[: n + 1], np.asarray(bias_hold)[: n + 1])
-        c += beta * bias
     if int_g is not None:
         c += int_bound * np.asarray(int_g)[: n + 1]
     if int_gz is not None:
         c += int_bound_z * np.asarray(int_gz)[: n + 1]
     return d - c
+
+
+def filter_bias_radii(filt: SafetyFilter) -> tuple:
+    """The bias tube's four radius tables in a filter's tube (r_h_vel, r_h_hold, r_v_vel,
+    r_v_hold; bias_tube.bias_radii of its preset's bounds)."""
+    tube = filt._ws["tube"]
+    rows = filt._ws["ck"].shape[1]
+    at = int(tube[fk.TUBE_BIAS_AT])
+    return tuple(tube[at + i * rows : at + (i + 1) * rows].copy() for i in range(4))
 
 
 def brute_barrier(
@@ -172,7 +192,7 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube,
         traj[stop_at:, 0:3] = traj[stop_at, 0:3]  # a stationary tail
         traj[stop_at:, 3:6] = 0.0
     tree = PointIndex.build(pts).tree
-    ck = np.zeros(n + 1)
+    ck = np.zeros((3, n + 1))
     box = np.zeros(6)
     # WHEN the kernel evaluates it (with pruning) and the definition is evaluated directly
     # (the integral tube: a random per-sample g, as integral_tube's, rising to ~0.4 m/(m/s^2))
@@ -180,19 +200,20 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube,
     int_g = np.maximum.accumulate(rng.uniform(0.0, 0.4, size=n + 1) * np.linspace(0, 1, n + 1))
     int_gz = np.maximum.accumulate(rng.uniform(0.0, 0.1, size=n + 1))
     int_bound_z = 2.0 * int_bound + 0.1
-    # (and the bias tube: random tables, the hold's rising to a plateau like bias_tube's)
-    bias_vel = np.maximum.accumulate(rng.uniform(0.0, 2 * dt, size=n + 1)).cumsum()
-    bias_hold = np.minimum(bias_vel * rng.uniform(0.5, 1.0), rng.uniform(0.0, 1.3))
+    # (and the bias tube: random radius tables, the hold's rising to a plateau like
+    # bias_tube's, the vertical ones a random fraction of the horizontal, or above them)
+    h_vel = np.maximum.accumulate(rng.uniform(0.0, 2 * dt, size=n + 1)).cumsum()
+    h_hold = np.minimum(h_vel * rng.uniform(0.5, 1.0), rng.uniform(0.0, 1.3))
+    ratio = rng.uniform(0.0, 1.5)
+    bias = (h_vel, h_hold, ratio * h_vel, ratio * h_hold)
     integral = dict(
-        int_bound=int_bound, int_g=int_g, int_bound_z=int_bound_z, int_gz=int_gz,
-        bias_vel=bias_vel, bias_hold=bias_hold,
-    )  # fmt: skip
+        int_bound=int_bound, int_g=int_g, int_bound_z=int_bound_z, int_gz=int_gz, bias=bias
+    )
     ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, tube, k_vel, **integral)
     h_ref = brute_h(traj, dt, pts, 0.45, tube, k_vel, **integral)
     rows = n + 1
     tube = np.concatenate(
-        [tube, [int_bound, int_bound_z, 11 + rows, 11 + 2 * rows], int_g, int_gz, bias_vel,
-         bias_hold]
+        [tube, [int_bound, int_bound_z, 11 + rows, 11 + 2 * rows], int_g, int_gz, *bias]
     )  # fmt: skip
     assert (
         fk.TUBE_INT_BOUND, fk.TUBE_INT_BOUND_Z, fk.TUBE_INT_GZ_AT, fk.TUBE_BIAS_AT, fk.TUBE_INT_G,
@@ -254,6 +275,7 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
         estimate_position_drift_mps=sih.position_drift_mps,
         estimate_position_error_max_m=sih.position_error_max_m,
         estimate_velocity_bias_mps=0.5 * sih.velocity_bias_mps,
+        estimate_velocity_bias_z_mps=0.5 * sih.velocity_bias_z_mps,
         estimate_window_s=sih.window_s,
     )
     exact = get_preset(name).estimate_error.position_error_max_m == 0.0
@@ -266,27 +288,30 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
     d = filt.step(VehicleState(0.0, x), wall_cloud(1.0), Command(0.0, (0.0, 0.0, 0.0)), 0.0)
     # THEN h(x0) is the exact geometry, and h_T^Ω is it less the tube's largest growth along
     # the backup: the position error's change over the cloud's age (0) plus the bias's
-    # effect, beta x the bias tube's peak. A hold begins after the link latency, its window
-    # runs on for window_s, and the estimate settles up to beta / MPC_XY_P short of the point
-    # (plus the drift before it); a zero-velocity backup is velocity-controlled for all of T
-    # (beta x ~T).
+    # effect, the bias tube's horizontal radius at its peak (the wall is straight ahead at
+    # the vehicle's height). A hold begins after the link latency, its window runs on for
+    # window_s, and the estimate settles up to beta / MPC_XY_P short of the point (plus the
+    # drift before it); a zero-velocity backup is velocity-controlled for all of T (beta x
+    # ~T).
     h_exact = 1.0 - (radius + filt.config.hard_margin_m)
     assert d.h_now_m == pytest.approx(h_exact, abs=1e-9)
     n_total = filt.latency_steps + filt.n_backup
-    g_vel, g_hold = velocity_bias_sensitivity(
-        model.params, filt.dt_s, len(filt._ws["ck"]) - 1, filt.latency_steps + filt.commit_steps
-    )
+    g_vel, g_hold = velocity_bias_blocks(
+        model.params, filt.dt_s, filt._ws["ck"].shape[1] - 1,
+        filt.latency_steps + filt.commit_steps,
+    )  # fmt: skip
     if model.params.backup == "position_hold":
-        window, g_peak = e.window_s, g_hold[n_total]
+        window, g = e.window_s, g_hold
         k_p = model.params.px4_loop.MPC_XY_P
         # at least the offset plus the latency's drift; 1.5 / K_p is a chosen ceiling (as in
         # test_bias_tube), not derived
-        assert 1.0 / k_p + filt.latency_steps * filt.dt_s <= g_peak <= 1.5 / k_p
+        assert 1.0 / k_p + filt.latency_steps * filt.dt_s <= g_hold[n_total, 0] <= 1.5 / k_p
     else:
-        window, g_peak = 0.0, g_vel[n_total]
-        assert g_peak == pytest.approx(n_total * filt.dt_s, rel=0.1)
+        window, g = 0.0, g_vel
+        assert g_vel[n_total, 0] == pytest.approx(n_total * filt.dt_s, rel=0.1)
+    r_h_peak = bias_radii(g, e.velocity_bias_mps, e.velocity_bias_z_mps)[0][n_total]
     rho = min(e.position_error_m + e.position_drift_mps * window, e.position_error_max_m)
-    assert d.h_T_m == pytest.approx(h_exact - rho - e.velocity_bias_mps * g_peak, abs=1e-6)
+    assert d.h_T_m == pytest.approx(h_exact - rho - r_h_peak, abs=1e-6)
 
 
 def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_hold():
@@ -517,21 +542,18 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
         e.position_error_m, e.position_drift_mps, e.position_error_max_m, e.velocity_bias_mps,
         e.window_s, 0.0, 0.0,
     )  # fmt: skip
-    bias_vel, bias_hold = velocity_bias_sensitivity(
-        model.params, cfg.dt_s, len(filt._ws["ck"]) - 1, filt.latency_steps + filt.commit_steps
-    )
+    bias = filter_bias_radii(filt)
     ref_h = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
         cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel, int_bound=int_bound,
-        int_g=int_g, bias_vel=bias_vel, bias_hold=bias_hold,
+        int_g=int_g, bias=bias,
     )  # fmt: skip
     # THEN the filter's h_commit is that value (to the formulations' rounding)
     assert d.h_commit_m == pytest.approx(ref_h[0], abs=1e-7)
     # and the integral tube is in it: without, the samples' minimum would be higher
     ref_no_int = brute_barrier(
         np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
-        cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel, bias_vel=bias_vel,
-        bias_hold=bias_hold,
+        cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel, bias=bias,
     )  # fmt: skip
     if model.params.loop == "px4":
         assert ref_no_int[1] > ref_h[1] + 0.1 * int_bound * int_g.max()
@@ -698,8 +720,7 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         int_g=ws_tube[fk.TUBE_INT_G : gz_at],
         int_bound_z=ws_tube[fk.TUBE_INT_BOUND_Z],
         int_gz=ws_tube[gz_at : int(ws_tube[fk.TUBE_BIAS_AT])],
-        bias_vel=ws_tube[int(ws_tube[fk.TUBE_BIAS_AT]) :][: filt._ws["ck"].shape[0]],
-        bias_hold=ws_tube[int(ws_tube[fk.TUBE_BIAS_AT]) :][filt._ws["ck"].shape[0] :],
+        bias=filter_bias_radii(filt),
     )
     x0 = filt._x.copy()  # the step's model state (the loop's integral prior included)
     lat, hold, n_b = filt.latency_steps, filt.commit_steps, filt.n_backup
@@ -857,19 +878,19 @@ def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_c
 
 
 def test_least_unsafe_ranks_past_saturation():
-    # GIVEN px4-v1.16 at 4 m/s towards a wall 1.5 m ahead, commanded away: every commit plan
+    # GIVEN px4-v1.16 at 5 m/s towards a wall 2.5 m ahead, commanded away: every commit plan
     # runs into the wall, the hold's h_T^Ω a little higher than the command away's (so the
-    # old rule, by h_T^Ω, sent the hold); kept, the hold crosses the wall's points, where h
-    # saturates at -(radius + hard margin + tube), the command away turns before
-    filt, d, cloud = _creeping_at_a_wall("px4-v1.16", 1.5, 4.0, (-1.0, 0.0, 0.0))
+    # old rule, by h_T^Ω, sent the hold); kept, the hold runs deeper into the tube's
+    # cylinder, the command away turns before and enters it a sample later
+    filt, d, cloud = _creeping_at_a_wall("px4-v1.16", 2.5, 5.0, (-1.0, 0.0, 0.0))
     plans = _brute_plans(filt, d, cloud)
     assert all(p["h_T"] < 0.0 for p in plans.values())
     assert plans["zero"]["h_T"] > plans["candidate"]["h_T"]  # ranking by h_T^Ω: zero
-    assert plans["zero"]["enter"] == plans["candidate"]["enter"]
+    assert plans["candidate"]["enter"] > plans["zero"]["enter"]
     assert plans["candidate"]["h_min"] > plans["zero"]["h_min"] + fk.LEAST_UNSAFE_TOL_M
     # THEN the command away is sent, not the hold
     assert d.least_unsafe
-    assert d.least_unsafe_by == "h_min"
+    assert d.least_unsafe_by == "entry"
     assert d.commit == "candidate"
     np.testing.assert_array_equal(d.v_safe, (-1.0, 0.0, 0.0))
     assert d.hold_position_m is None
@@ -1027,14 +1048,18 @@ def test_when_zero_fails_and_the_command_away_passes_it_is_sent():
 def test_a_failing_blend_with_a_passing_zero_plan_is_not_least_unsafe(name):
     # GIVEN a fine scan towards a wall across the distance where the blend starts failing:
     # from where h_T^Ω of the backup from 3 m/s is 0 (h_T^Ω moves 1:1 with a wall straight
-    # ahead, so one step at the level-flight stopping distance locates it), 15 cm on
+    # ahead once the wall is outside the tube's cylinder, so a few steps from the
+    # level-flight stopping distance locate it), 15 cm on
     filt, model = preset_rig(name)
     radius = model.params.airframe.vehicle_radius_m
     x = model.hover_state(np.zeros(3))
     x[3] = 3.0
     probe_m = radius + filt.config.hard_margin_m + stop_distance_m(name, 3.0)
     go = Command(0.0, (5.0, 0.0, 0.0))
-    wall_h0_m = probe_m - filt.step(VehicleState(0.0, x), wall_cloud(probe_m), go, 0.0).h_T_m
+    wall_h0_m = probe_m
+    for _ in range(4):
+        filt.reset()
+        wall_h0_m -= filt.step(VehicleState(0.0, x), wall_cloud(wall_h0_m), go, 0.0).h_T_m
     seen = 0
     for dist in np.linspace(wall_h0_m - 0.01, wall_h0_m + 0.14, 31):
         filt.reset()

@@ -158,6 +158,69 @@ def test_nearest_box_matches_brute_force(cloud, q, half, frac):
         assert (d, i) == (upper, -1)
 
 
+def brute_cylinder(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, rh: float, rv: float):
+    """The least signed distance from a cylinder (rh, rv) centred anywhere in [lo, hi] to each
+    point: per-axis gaps to the box, then sqrt(max(e_h, 0)^2 + max(e_v, 0)^2) outside and
+    max(e_h, e_v) inside, e_h = |gap_xy| - rh, e_v = gap_z - rv."""
+    gap = np.maximum(0.0, np.maximum(lo - points, points - hi))
+    e_h = np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) - rh
+    e_v = gap[:, 2] - rv
+    outside = np.sqrt(np.maximum(e_h, 0.0) ** 2 + np.maximum(e_v, 0.0) ** 2)
+    return np.where((e_h <= 0.0) & (e_v <= 0.0), np.maximum(e_h, e_v), outside)
+
+
+@SETTINGS
+@given(
+    cloud=clouds,
+    q=queries,
+    half=st.one_of(st.just(np.zeros(3)), st.tuples(*[st.floats(0.0, 1.0)] * 3).map(np.array)),
+    rh=st.floats(0.0, 3.0),
+    rv=st.floats(0.0, 3.0),
+    frac=st.one_of(st.just(math.inf), st.floats(-0.5, 2.0)),
+)
+def test_nearest_to_a_cylinder_matches_brute_force(cloud, q, half, rh, rv, frac):
+    # GIVEN a random cylinder (radius rh, half-height rv), centred at a point or anywhere in
+    # a box, and an optional bound (negative ones too: the distance is signed inside)
+    index = PointIndex.build(cloud)
+    lo, hi = q - half, q + half
+    ref = brute_cylinder(index.points, lo, hi, rh, rv)
+    true_d = ref.min() if index.size else math.inf
+    upper = math.inf if math.isinf(frac) else frac * (abs(true_d) if index.size else 1.0)
+    # WHEN the kernel is asked
+    if not half.any():
+        d, i = k.nearest_to_cylinder(index.tree, q[0], q[1], q[2], rh, rv, upper)
+    else:
+        d, i = k.nearest_to_box_cylinder(index.tree, lo, hi, rh, rv, upper)
+    # THEN it matches brute force under the same upper-bound semantics
+    if index.size and true_d < upper:
+        assert d == pytest.approx(true_d, abs=1e-9)
+        assert ref[i] == pytest.approx(true_d, abs=1e-9)
+    else:
+        assert (d, i) == (upper, -1)
+    # AND a distance found is never below the cylinder's centre depth, -min(rh, rv)
+    if i >= 0:
+        assert d >= -min(rh, rv) - 1e-12
+
+
+def test_a_cylinder_of_zero_size_is_the_point_query():
+    # GIVEN a cloud WHEN asked with rh = rv = 0 THEN the Euclidean nearest, bit for bit
+    index = PointIndex.build(make_cloud("uniform", 300, 7))
+    for q in np.random.default_rng(1).uniform(-6, 6, size=(50, 3)):
+        assert k.nearest_to_cylinder(index.tree, *q, 0.0, 0.0, math.inf) == index.nearest(q)
+
+
+def test_a_cylinder_sees_a_floor_by_its_half_height_and_a_wall_by_its_radius():
+    # GIVEN a floor 1 m below and a wall 1 m ahead, and a cylinder 1.2 m wide, 0.6 m high
+    grid = np.linspace(-3, 3, 25)
+    floor = np.array([[x, y, -1.0] for x in np.linspace(-3, 0.5, 15) for y in grid])
+    wall = np.array([[1.0, y, z] for y in grid for z in np.linspace(-0.5, 3, 15)])
+    tree = PointIndex.build(floor).tree
+    # THEN the floor is 1 - 0.6 away, the wall 1 - 1.2 (inside: 0.2 m deep)
+    assert k.nearest_to_cylinder(tree, 0.0, 0.0, 0.0, 1.2, 0.6, math.inf)[0] == pytest.approx(0.4)
+    tree = PointIndex.build(wall).tree
+    assert k.nearest_to_cylinder(tree, 0.0, 0.0, 0.0, 1.2, 0.6, math.inf)[0] == pytest.approx(-0.2)
+
+
 @SETTINGS
 @given(cloud=clouds.filter(lambda c: c.shape[0] > 0), q=queries)
 def test_degenerate_box_equals_point_query(cloud, q):

@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 
 from companion.codecs.mavlink_codec import POSITION_TYPE_MASK_YAW_RATE
+from companion.core.bias_tube import bias_radii, velocity_bias_blocks
 from companion.core.filter_config import FilterConfig
 from companion.core.model import STOPPED_SPEED_MPS
 from companion.core.params import get_preset
+from companion.core.safety_filter import SafetyFilter
 from sitl_shim.autopilot import FRAME_LOCAL_NED
 from sitl_shim.harness import crosscheck as cc
 from sitl_shim.harness.campaign import LongestFreeRayPlanner
@@ -84,11 +86,18 @@ def _assert_stopped_before_wall(r: dict) -> None:
     assert r["final_position_core_m"][0] < WALL_X_M - RADIUS_M - HARD_M, r
     # it did fly up to the wall: it ends inside the performance band (soft margin + band_m),
     # where the performance filter removes the approach, widened by the estimator tube's
-    # largest growth (the window's position error, beta over the latency and commit hold):
-    # stopping farther out wastes room
+    # largest growth (the window's position error, and the bias's: beta over the latency and
+    # commit hold, or the hold's cylinder radius, which a held vehicle must keep to the wall,
+    # ~1.25 m): stopping farther out wastes room
     e = params.estimate_error
     tube_m = min(e.position_error_m + e.position_drift_mps * e.window_s, e.position_error_max_m)
-    tube_m += e.velocity_bias_mps * (CFG.link_latency_s + CFG.commit_hold_s)
+    filt = SafetyFilter(CFG, params)
+    _, g_hold = velocity_bias_blocks(
+        params, CFG.dt_s, filt._ws["ck"].shape[1] - 1, filt.latency_steps + filt.commit_steps
+    )
+    r_h_hold = bias_radii(g_hold, e.velocity_bias_mps, e.velocity_bias_z_mps)[0]
+    held = float(r_h_hold.max()) if filt.holds_position else 0.0
+    tube_m += max(e.velocity_bias_mps * (CFG.link_latency_s + CFG.commit_hold_s), held)
     reach_m = CFG.soft_margin_m + CFG.band_m + tube_m
     assert r["final_position_core_m"][0] > WALL_X_M - RADIUS_M - reach_m, r
     assert r["filter"]["interventions"] > 0

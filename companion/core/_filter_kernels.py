@@ -1065,33 +1065,57 @@ def filter_core(
                     commit = C_ESCAPE
                     h_c = h_e
     else:
-        h_k, _, _, _, q, _ = plan_barrier(
-            x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-            tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
-            box, -1,
-        )  # fmt: skip
-        queries += q
-        if h_k >= 0.0:
-            commit = C_CANDIDATE
-            h_c = h_k
-        elif not vb_is_zero:
-            h_v = h_k  # λ = 0: the blend is v_b, whose plan was just judged
-            if not blend_is_vb:
-                _load(cmd, v_b)
-                h_v, _, _, _, q, _ = plan_barrier(
-                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                    upper_m, ck, box, -1,
-                )  # fmt: skip
-                queries += q
-            if h_v >= 0.0:
-                commit = C_V_B
-                h_c = h_v
+        p_checked = False
+        ux, uy, uz = _unit_towards(tree, i_now, d_now, px, py, pz)
+        leaves = v_perf[0] * ux + v_perf[1] * uy + v_perf[2] * uz <= 0.0
+        if lam == 0.0 and vb_is_zero and not vp_is_zero and leaves:
+            # At λ = 0 outside the soft margin the blend is v_b = 0, a zero velocity, which
+            # does not stop PX4 and would block a wish that leaves the nearest point (measured
+            # through processes: zero sent while the planner commanded away). Judge the wish
+            # first (yaw rate 0, as λ = 0 gives).
+            _load(cmd, v_perf)
+            h_p, _, _, _, q, _ = plan_barrier(
+                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
+                traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
+                box, -1,
+            )  # fmt: skip
+            queries += q
+            p_checked = True
+            if h_p >= 0.0:
+                commit = C_CANDIDATE
+                send_perf = True
+                h_c = h_p
+            for i in range(3):
+                cmd[i] = 0.0  # the blend again: v_b = 0, yaw rate 0
+            cmd[3] = 0.0
+        if commit < 0:
+            h_k, _, _, _, q, _ = plan_barrier(
+                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
+                traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
+                box, -1,
+            )  # fmt: skip
+            queries += q
+            if h_k >= 0.0:
+                commit = C_CANDIDATE
+                h_c = h_k
+            elif not vb_is_zero:
+                h_v = h_k  # λ = 0: the blend is v_b, whose plan was just judged
+                if not blend_is_vb:
+                    _load(cmd, v_b)
+                    h_v, _, _, _, q, _ = plan_barrier(
+                        x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor,
+                        tube, traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
+                        upper_m, ck, box, -1,
+                    )  # fmt: skip
+                    queries += q
+                if h_v >= 0.0:
+                    commit = C_V_B
+                    h_c = h_v
         # Zero: its plan is the backup from x0 (prev_cmd still in flight), h_T^Ω.
         if commit < 0 and h_t >= 0.0:
             commit = C_ZERO
             h_c = h_t
-        if commit < 0 and not vp_is_zero and not vp_is_vb:
+        if commit < 0 and not vp_is_zero and not vp_is_vb and not p_checked:
             _load(cmd, v_perf)  # the escape (yaw rate 0, as λ = 0 gives)
             h_p, _, _, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,

@@ -17,7 +17,10 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    hard margin; ``v_safe = λ v_perf + (1 − λ) v_b``, yaw rate ``λ · yaw_rate_des``.
 4. Discrete-time commit (DESIGN §3.5, beyond the paper): the plan "the previously sent
    command for the link latency (it is still in flight), then the candidate for the commit
-   hold, then the backup for T" must have h_T^Ω ≥ 0. Otherwise try ``v_b`` as candidate.
+   hold, then the backup for T" must have h_T^Ω ≥ 0. At λ = 0 outside the soft margin the
+   blend is ``v_b`` = 0, a zero velocity: a ``v_perf`` that does not approach the nearest
+   point is judged before it, so a wish that leaves is not sent as zero (measured through
+   processes). Otherwise try ``v_b`` as candidate.
    If that fails too, zero (the pure backup) if its plan passes. If that fails too (then
    h_T^Ω < 0, so λ = 0 and the blend is ``v_b``), try ``v_perf`` itself, yaw rate 0: the
    escape, the planner's command through the performance filter (commit "candidate"). If

@@ -30,11 +30,13 @@ from sitl_shim.harness.planner import Planner
 from tests.daemon._e2e_helpers import log_tails, relayed_system, wait_for
 
 ESCAPE_REASON = (
-    "measured with the bias tube (issue 8, open): 138 of 298 escape steps (zero failing, the "
-    "planner commanding away) sent a hold that does not lead away, ranked above the command "
-    "away; the bias tube keeps every plan failing until ~1.5 m out, so the ranking decides "
-    "for seconds, and why it puts those holds first is not yet measured. Before the observer "
-    "4 of 4 runs passed. Checked after the safety assertions, which stay hard"
+    "measured with the bias cylinder and the escape (issue 8): 247 of 258 escape steps (zero "
+    "failing, the planner commanding away) sent the vehicle away (the last stop: 160 of 298); "
+    "of the 11 others, 8 were holds sent inside the hard margin in the 0.6 s after the "
+    "release, whose points the decision log does not record (it has no hold position, so "
+    "_sends_away cannot tell a hold of a point behind the vehicle from one ahead), and 3 a "
+    "zero velocity whose plan passed where the command away's did not. Checked after the "
+    "safety assertions, which stay hard"
 )
 
 RATE_REASON = (
@@ -54,9 +56,13 @@ HARD_MARGIN_M = 0.2
 
 
 def _sends_away(d: dict) -> bool:
-    """The decision sends the vehicle away from the wall: a command away (not zero), or a
-    hold of a point farther from the nearest obstacle point than the vehicle is (a hold
-    under way that the creep carried the vehicle past: the relay overrode it)."""
+    """The decision sends the vehicle away from the wall: a command away (not zero), the
+    escape (straight away from the nearest point: the wall, or the floor the lidar sees
+    ahead-down), or a hold of a point farther from the nearest obstacle point than the
+    vehicle is (a hold under way that the creep carried the vehicle past: the relay overrode
+    it)."""
+    if d["commit"] == "escape":
+        return True
     if d.get("hold") is not None and d.get("near") is not None:
         gap = sum((h - n) ** 2 for h, n in zip(d["hold"], d["near"], strict=True)) ** 0.5
         return gap > d["d"]

@@ -100,7 +100,7 @@ assumes"):
      ~b t from the plan; under a hold PX4 regulates its *estimate*, which the bias leaves
      b / MPC_XY_P short of the point (1.05 m at 1 m/s; vertically b / MPC_Z_P), so each
      sample becomes a z-aligned cylinder, the bias tube's (``bias_tube``: the linearised
-     loop's blocks; ~1.25 m wide and ~0.72 m high under a hold), and h is the cylinder's
+     loop's blocks; radius ~1.25 m, half-height ~0.72 m under a hold), and h is the cylinder's
      signed distance to the cloud (``_index_kernels.nearest_to_cylinder``) less the rest.
      The px4-v1.16 defaults are the p99.9 figures of PX4 SIH's truth − estimate (0.05 m +
      0.25 m/s·w, ≤ 1.1 m; β_h = 1.0 m/s, β_v = 0.6 m/s). Not covered: the 0.1 % tail; the

@@ -1046,24 +1046,6 @@ def filter_core(
         if commit < 0 and h_min >= h0_zero - RECOVER_TOL_M and h_b >= 0.0:
             commit = C_ZERO
             h_c = h_t
-        if commit < 0 and h_min < 0.0:
-            have_e = _escape_velocity(
-                tree, i_now, d_now, px, py, pz, v_b, v_perf, dirs, clear, n_dirs, soft_m,
-                band_m, band_table, band_dv, planes, approach_tol, push_gain, push_max, b0,
-                push, bvec, cmd, v_esc,
-            )  # fmt: skip
-            if have_e:
-                _load(cmd, v_esc)
-                h_e, hm_e, hb_e, _, q, _ = plan_barrier(
-                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                    upper_m, ck, box, -1,
-                )  # fmt: skip
-                queries += q
-                h0 = _sample_h(tree, ck, 0, px, py, pz, upper_m)[0]
-                if hm_e >= h0 - RECOVER_TOL_M and hb_e >= 0.0:
-                    commit = C_ESCAPE
-                    h_c = h_e
     else:
         p_checked = False
         ux, uy, uz = _unit_towards(tree, i_now, d_now, px, py, pz)
@@ -1127,28 +1109,34 @@ def filter_core(
                 commit = C_CANDIDATE
                 send_perf = True
                 h_c = h_p
-        if commit < 0 and h_min < 0.0:
-            # The escape: away from the nearest point. v_b is zero outside the soft margin and
-            # v_perf is the planner's wish, so without it a vehicle that no plan can stop (a
-            # biased estimate sinking it to a floor, say) would be sent only holds and wishes.
-            # Only where the backup itself enters the hard margin (h_min < 0): a plan that
-            # fails only at T (h_b, not stopped) is not fled from a point far away.
-            have_e = _escape_velocity(
-                tree, i_now, d_now, px, py, pz, v_b, v_perf, dirs, clear, n_dirs, soft_m,
-                band_m, band_table, band_dv, planes, approach_tol, push_gain, push_max, b0,
-                push, bvec, cmd, v_esc,
+    if commit < 0 and h_min < 0.0:
+        # The escape, last in either order: away from the nearest point. v_b is zero outside
+        # the soft margin and v_perf is the planner's wish, so without it a vehicle that no
+        # plan can stop (a biased estimate sinking it to a floor, say) would be sent only
+        # holds and wishes. Only where the backup itself enters the hard margin (h_min < 0):
+        # a plan that fails only at T (h_b, not stopped) is not fled from a point far away.
+        # Judged by the recovery rule when recovering, else by h_T^Ω >= 0.
+        have_e = _escape_velocity(
+            tree, i_now, d_now, px, py, pz, v_b, v_perf, dirs, clear, n_dirs, soft_m, band_m,
+            band_table, band_dv, planes, approach_tol, push_gain, push_max, b0, push, bvec,
+            cmd, v_esc,
+        )  # fmt: skip
+        if have_e:
+            _load(cmd, v_esc)
+            h_e, hm_e, hb_e, _, q, _ = plan_barrier(
+                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
+                tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box,
+                -1,
             )  # fmt: skip
-            if have_e:
-                _load(cmd, v_esc)
-                h_e, _, _, _, q, _ = plan_barrier(
-                    x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                    traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                    upper_m, ck, box, -1,
-                )  # fmt: skip
-                queries += q
-                if h_e >= 0.0:
-                    commit = C_ESCAPE
-                    h_c = h_e
+            queries += q
+            if recovering:
+                h0 = _sample_h(tree, ck, 0, px, py, pz, upper_m)[0]
+                passes = hm_e >= h0 - RECOVER_TOL_M and hb_e >= 0.0
+            else:
+                passes = h_e >= 0.0
+            if passes:
+                commit = C_ESCAPE
+                h_c = h_e
     out[O_LEAST_UNSAFE] = 0.0
     out[O_T_ENTRY] = math.inf
     if commit < 0:

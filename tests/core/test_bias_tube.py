@@ -52,13 +52,16 @@ def test_the_hold_settles_the_estimate_bias_over_k_p_short_of_its_point(tables, 
 
 def test_the_cross_terms_are_small_under_the_hold(tables):
     # GIVEN the px4-v1.16 hold tables: THEN a horizontal bias barely moves the vehicle
-    # vertically and a vertical one barely horizontally (a few cm per m/s: the thrust's
-    # coupling through the tilt), so the cylinder's extents are the diagonal blocks' ...
+    # vertically and a vertical one barely horizontally (the thrust's coupling through the
+    # tilt; 0.05 m per m/s, 5 % of the ~1 m diagonal blocks, is a chosen ceiling, not
+    # derived), so the cylinder's extents are the diagonal blocks' ...
     _, g_hold = tables
     assert g_hold[:, 1].max() < 0.05
     assert g_hold[:, 2].max() < 0.05
     # ... and with PX4 SIH's bounds (1.0 m/s horizontally, 0.6 vertically) the vertical
-    # half-height is about 0.6 of the horizontal radius, not the sphere's 1.0
+    # half-height is about beta_v / beta_h x MPC_XY_P / MPC_Z_P = 0.57 of the horizontal
+    # radius (the offsets b / K_p dominate), not the sphere's 1.0: the bracket 0.5-0.65 is
+    # chosen around that ratio
     r_h, r_v = bias_radii(g_hold, 1.0, 0.6)
     assert 0.5 * r_h[-1] < r_v[-1] < 0.65 * r_h[-1]
 

@@ -20,31 +20,47 @@ def _machine() -> dict:
 
 
 def run_bench(
-    target: str, *, sizes: list[int], repeats: int, as_json: bool, presets: list[str] | None = None
+    target: str,
+    *,
+    sizes: list[int],
+    repeats: int,
+    as_json: bool,
+    presets: list[str] | None = None,
+    scenes: list[str] | None = None,
 ) -> int:
-    """Time the filter step per preset: by default the default preset (what users run) and
-    the paper's, each with its recommended horizon and FilterConfig's defaults."""
+    """Time the filter step per preset and scene: by default the default preset (what users
+    run) and the paper's, each with its recommended horizon and FilterConfig's defaults, in
+    both rooms of ``_bench.SCENES``."""
     if target != "filter":
         raise ValueError(f"unknown bench target {target!r} (known: filter)")
-    from companion.core._bench import bench_filter
+    from companion.core._bench import SCENES, bench_filter
     from companion.core.params import DEFAULT_PRESET, get_preset
 
     names = presets or [DEFAULT_PRESET, "paper"]
     for name in names:
         get_preset(name)  # a clear error before minutes of timing
-    runs = [bench_filter(sizes=tuple(sizes), repeats=repeats, preset=name) for name in names]
+    rooms = scenes or list(SCENES)
+    for room in rooms:
+        if room not in SCENES:
+            raise ValueError(f"unknown scene {room!r} (known: {', '.join(SCENES)})")
+    runs = [
+        bench_filter(sizes=tuple(sizes), repeats=repeats, preset=name, scene=room)
+        for name in names
+        for room in rooms
+    ]
     result = {"default_preset": DEFAULT_PRESET, "runs": runs, "machine": _machine()}
     if as_json:
         print(json.dumps(result))
         return 0
     for run in runs:
         print(
-            f"filter step, preset {run['preset']}, horizon {run['horizon_s']} s, dt {run['dt_s']} s"
+            f"filter step, preset {run['preset']}, scene {run['scene']}, horizon"
+            f" {run['horizon_s']} s, dt {run['dt_s']} s"
         )
-        print(f"{'points':>8} {'p50 us':>8} {'p99 us':>8} {'build ms':>9}")
+        print(f"{'points':>8} {'p50 us':>8} {'p99 us':>8} {'build ms':>9} {'no plan':>8}")
         for row in run["sizes"]:
             print(
                 f"{row['points']:>8} {row['step_p50_us']:>8.1f} {row['step_p99_us']:>8.1f}"
-                f" {row['build_ms']:>9.2f}"
+                f" {row['build_ms']:>9.2f} {row['least_unsafe_share']:>8.2f}"
             )
     return 0

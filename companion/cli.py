@@ -43,6 +43,11 @@ def _build_parser() -> argparse.ArgumentParser:
         default=None,
         help="comma-separated model presets (default: the default preset, then paper)",
     )
+    bench.add_argument(
+        "--scenes",
+        default=None,
+        help="comma-separated rooms, room and/or hall (default: both; see companion.core._bench)",
+    )
     return parser
 
 
@@ -64,8 +69,14 @@ def main(argv: list[str] | None = None) -> int:
 
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
         presets = [p.strip() for p in (args.presets or "").split(",") if p.strip()] or None
+        scenes = [p.strip() for p in (args.scenes or "").split(",") if p.strip()] or None
         return run_bench(
-            args.target, sizes=sizes, repeats=args.repeats, as_json=args.json, presets=presets
+            args.target,
+            sizes=sizes,
+            repeats=args.repeats,
+            as_json=args.json,
+            presets=presets,
+            scenes=scenes,
         )
     return 2
 

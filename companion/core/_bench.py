@@ -1,13 +1,16 @@
 """Private benchmark of the safety-filter step (``backstop bench filter --json``).
 
 Not a test: it measures wall time and returns numbers. The scene is lidar-like: a 32-channel
-spinning sensor (±22.5° elevation) at the vehicle inside a room whose floor, ceiling and
-walls are 0.5–3 m away (plus a pillar), with 2 cm range noise; larger "clouds" are more
-azimuth samples (as a rolling memory of several scans would give). The vehicle flies at
-1–4 m/s in varying directions with a 5 m/s command, so the steps mix free passes, blending
-and commit fallbacks. Garbage collection stays enabled (a daemon has it too). Times are
-wall clock (``step_*``); ``step_cpu_p50_us`` is this thread's CPU time, which shows how much
-of the wall time other processes took on a shared machine.
+spinning sensor (±22.5° elevation) at the vehicle inside a room with a pillar, with 2 cm range
+noise; larger "clouds" are more azimuth samples (as a rolling memory of several scans would
+give). The vehicle flies at 1–4 m/s in varying directions with a 5 m/s command. Two rooms
+(SCENES): "room", floor, ceiling and walls 0.5–3 m away, where the paper preset's steps mix
+free passes, blending and commit fallbacks but px4-v1.16's estimator tube (a hold cylinder of
+~1.25 m radius) fits nowhere, so every step is its worst case (no plan passes, the ranking
+rolls out the kept commands); and "hall", the same three times larger (1.5–9 m), where
+px4-v1.16's steps mix passes, blending and fallbacks. Garbage collection stays enabled (a
+daemon has it too). Times are wall clock (``step_*``); ``step_cpu_p50_us`` is this thread's
+CPU time, which shows how much of the wall time other processes took on a shared machine.
 """
 
 from __future__ import annotations
@@ -23,10 +26,15 @@ _ROOM_LO = np.array([-6.0, -2.0, -0.5])
 _ROOM_HI = np.array([3.0, 1.2, 2.0])
 _PILLAR_XY = (1.5, -1.0)
 _PILLAR_R = 0.3
+SCENES = {"room": 1.0, "hall": 3.0}
+"""The benchmark's rooms: the scale of the room above (its pillar's position scales too)."""
 
 
-def lidar_room_cloud(n_points: int, seed: int = 0, noise_m: float = 0.02) -> np.ndarray:
-    """(n_points, 3) ray-cast points of a 32-channel lidar at the origin inside the room."""
+def lidar_room_cloud(
+    n_points: int, seed: int = 0, noise_m: float = 0.02, scale: float = 1.0
+) -> np.ndarray:
+    """(n_points, 3) ray-cast points of a 32-channel lidar at the origin inside the room,
+    scaled by ``scale`` (SCENES)."""
     rng = np.random.default_rng(seed)
     n = int(n_points)
     channels = 32
@@ -40,11 +48,11 @@ def lidar_room_cloud(n_points: int, seed: int = 0, noise_m: float = 0.02) -> np.
     ).reshape(-1, 3)[:n]
     # Distance to the room's box from inside, along each ray.
     with np.errstate(divide="ignore"):
-        t_hi = np.where(dirs > 0, _ROOM_HI / dirs, np.inf)
-        t_lo = np.where(dirs < 0, _ROOM_LO / dirs, np.inf)
+        t_hi = np.where(dirs > 0, scale * _ROOM_HI / dirs, np.inf)
+        t_lo = np.where(dirs < 0, scale * _ROOM_LO / dirs, np.inf)
     t = np.minimum(t_hi, t_lo).min(axis=1)
     # The pillar (vertical cylinder): smallest positive root of |o + t d - c|^2 = r^2 in xy.
-    cx, cy = _PILLAR_XY
+    cx, cy = scale * _PILLAR_XY[0], scale * _PILLAR_XY[1]
     a = dirs[:, 0] ** 2 + dirs[:, 1] ** 2
     b = -2.0 * (dirs[:, 0] * cx + dirs[:, 1] * cy)
     c = cx * cx + cy * cy - _PILLAR_R**2
@@ -99,11 +107,13 @@ def bench_filter(
     preset: str | None = None,
     perf_voxel_m: float = 0.1,
     seed: int = 0,
+    scene: str = "room",
 ) -> dict:
     """Time ``SafetyFilter.step`` on lidar-like clouds of the given sizes.
 
     Returns ``{"horizon_s", "dt_s", "preset", "repeats", "sizes": [{"points", "step_p50_us",
-    "step_p99_us", "step_max_us", "build_ms", "queries_mean", "intervening_share"}, ...]}``.
+    "step_p99_us", "step_max_us", "build_ms", "queries_mean", "intervening_share",
+    "least_unsafe_share"}, ...]}``, in the room ``scene`` (SCENES).
     The defaults are what users run: the default preset (``params.DEFAULT_PRESET``), its
     recommended horizon and FilterConfig's dt (``horizon_s`` / ``dt_s`` override them).
     ``build_ms`` is the full-resolution index (the barrier's); the performance filter's
@@ -116,6 +126,8 @@ def bench_filter(
     from companion.core.safety_filter import SafetyFilter
     from companion.core.spatial_index import PointIndex
 
+    if scene not in SCENES:
+        raise ValueError(f"scene = {scene!r}; known: {', '.join(SCENES)}")
     preset = DEFAULT_PRESET if preset is None else preset
     params = get_preset(preset)
     cfg = FilterConfig(horizon_s=horizon_s)
@@ -128,7 +140,7 @@ def bench_filter(
     scenes = _states(model, rng, 64)
     rows = []
     for n in sizes:
-        pts = lidar_room_cloud(int(n), seed=seed)
+        pts = lidar_room_cloud(int(n), seed=seed, scale=SCENES[scene])
         CloudSnapshot.from_points(0.0, pts[:64], perf_voxel_m=perf_voxel_m)  # warm kernels
         builds = []
         perf_builds = []
@@ -147,6 +159,7 @@ def bench_filter(
         cpu = np.empty(repeats)
         queries = 0
         intervening = 0
+        least_unsafe = 0
         for i in range(repeats):
             state, cmd = inputs[i % len(inputs)]
             filt.reset()
@@ -157,6 +170,7 @@ def bench_filter(
             cpu[i] = time.thread_time() - c0
             queries += filt.last_queries
             intervening += d.intervening
+            least_unsafe += d.least_unsafe
         us = times * 1e6
         rows.append(
             {
@@ -170,12 +184,14 @@ def bench_filter(
                 "perf_index_points": int(perf_index.size),
                 "queries_mean": round(queries / repeats, 1),
                 "intervening_share": round(intervening / repeats, 3),
+                "least_unsafe_share": round(least_unsafe / repeats, 3),
             }
         )
     return {
         "horizon_s": filt.horizon_s,
         "dt_s": filt.dt_s,
         "preset": preset,
+        "scene": scene,
         "perf_voxel_m": perf_voxel_m,
         "repeats": repeats,
         "sizes": rows,

@@ -129,14 +129,21 @@ TUBE_INT_BOUND = 7  # m/s^2, horizontal half-width of the initial integral at th
 TUBE_INT_BOUND_Z = 8  # m/s^2, its vertical half-width
 TUBE_INT_GZ_AT = 9  # where g_z's entries begin (TUBE_INT_G + rows; make_workspace sets it)
 TUBE_BIAS_AT = 10  # where r_h_vel's entries begin (TUBE_INT_G + 2 rows; make_workspace)
+# The rollout's two-rate schedule (mk.rollout): steps 0 .. K_FINE - 1 are the filter's dt_s,
+# later ones DT_COARSE; sample k's time t_k is tube[T_AT + k].
+TUBE_K_FINE = 11
+TUBE_DT_COARSE = 12  # s
+TUBE_T_AT = 13  # where t_k's entries begin (TUBE_INT_G + 6 rows; make_workspace)
+TUBE_ROLLOUT = 14  # m per m of path, the rollout's validated integration-error bound
+TUBE_CHORD = 15  # -, the path's distance from a chord per |dv| dt of its interval (validated)
 # From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
 # half-width (the peak position deviation an initial-integral error causes, both horizontal
 # axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's,
 # then the velocity-estimate bias's cylinder (companion.core.bias_tube.bias_radii, m, the
 # bounds beta_h and beta_v in them): r_h_vel(t_k), r_h_hold(t_k), r_v_vel(t_k), r_v_hold(t_k),
 # its horizontal radius and vertical half-height while velocity-controlled and once the hold
-# has begun.
-TUBE_INT_G = 11
+# has begun; then t_k (s).
+TUBE_INT_G = 16
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity, the escape (away
 # from the nearest point at push_max, through the performance filter; tried last).
 C_CANDIDATE = 0
@@ -573,13 +580,18 @@ def _node_gap2(bounds, node, x, y, z):
 
 
 @njit(cache=True)
-def plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj):
+def plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj, tube):
     """traj[0] = x0; steps_a steps with cmd_a, steps_b with cmd_b, n_backup with the backup
-    (the model's one rollout, ``_model_kernels.rollout``; anchor: see there).
+    (the model's one rollout, ``_model_kernels.rollout``; anchor: see there), on the tube's
+    two-rate schedule (TUBE_K_FINE steps of dt_s, then TUBE_DT_COARSE).
 
     Returns the number of steps taken (traj rows used = that + 1).
     """
-    return mk.rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj)
+    k_fine = int(tube[TUBE_K_FINE])
+    return mk.rollout(
+        x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj, k_fine,
+        tube[TUBE_DT_COARSE],
+    )  # fmt: skip
 
 
 @njit(cache=True)
@@ -588,11 +600,14 @@ def _speed(traj, k):
 
 
 @njit(cache=True)
-def _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck):
-    """ck[0, k] = radius + hard margin + dt/2 * vmax_k + the estimator tube's round part;
-    ck[1, k], ck[2, k] = the radius and half-height of its cylinder (the velocity bias's).
-    Sample k's tightened h is the distance from the cylinder around it to the cloud
-    (``nearest_to_cylinder``) less ck[0, k].
+def _tightening(traj, n, clear_radius_m, tube, k_vel, ck):
+    """ck[0, k] = radius + hard margin + the estimator tube's round part + the rollout's
+    error bound: TUBE_ROLLOUT x the path length to the far end of sample k's box (RK4's
+    error; _sample_box) + TUBE_CHORD x the larger |v_j+1 - v_j| (t_j+1 - t_j) of its two
+    intervals (the true path's distance from the chords the boxes cover; |dv| dt / 8 under a
+    constant acceleration); ck[1, k], ck[2, k] = the radius and half-height of its cylinder
+    (the velocity bias's). Sample k's tightened h is the distance from the cylinders centred in
+    its box to the cloud (``nearest_to_box_cylinder``) less ck[0, k].
 
     The tube (see safety_filter, "Estimator error"): the cloud lives in the estimate frame, so
     what separates the true clearance from the planned one is the change of the position
@@ -604,9 +619,9 @@ def _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck):
     before it; companion.core.bias_tube, the envelope over the plans' switch times up to
     latency + commit steps). While velocity-controlled the window ends at the state's time
     (w = the cloud's age); under a position hold the estimate is regulated to the point, so
-    the window runs on to the sample (w = age + t_k, counted up to TUBE_WINDOW: later samples
-    are checked again against newer clouds before they come). TUBE_POINT adds the cloud's own
-    quantisation (CloudSnapshot.point_error_m).
+    the window runs on to the sample (w = age + t_k - t_{k_vel}, counted up to TUBE_WINDOW:
+    later samples are checked again against newer clouds before they come; t_k: the tube's
+    times). TUBE_POINT adds the cloud's own quantisation (CloudSnapshot.point_error_m).
     Plus the initial integral's interval: TUBE_INT_BOUND x g_xy(t_k) (tube[TUBE_INT_G + k])
     + TUBE_INT_BOUND_Z x g_z(t_k) (tube[tube[TUBE_INT_GZ_AT] + k]), the most an integral
     error inside the box can move sample k (integral_tube, per column by the triangle
@@ -619,39 +634,106 @@ def _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck):
     bias_at = int(tube[TUBE_BIAS_AT])
     rows = gz_at - TUBE_INT_G
     window = tube[TUBE_WINDOW]
-    s_prev = _speed(traj, 0)
-    s_here = s_prev
+    t_at = int(tube[TUBE_T_AT])
+    t_vel = tube[t_at + max(0, min(k_vel, n))]
+    rollout_per_m = tube[TUBE_ROLLOUT]
+    chord = tube[TUBE_CHORD]
+    path_m = 0.0  # along the polyline of samples, to sample k
+    bend_prev = 0.0  # |dv| dt of the interval before sample k
     for k in range(n + 1):
-        s_next = _speed(traj, k + 1) if k < n else s_here
+        half_next = 0.0
+        bend_next = 0.0
+        if k < n:
+            half_next = 0.5 * _dist(traj, k, k + 1)
+            dv = math.sqrt(
+                (traj[k + 1, 3] - traj[k, 3]) ** 2
+                + (traj[k + 1, 4] - traj[k, 4]) ** 2
+                + (traj[k + 1, 5] - traj[k, 5]) ** 2
+            )
+            bend_next = dv * (tube[t_at + k + 1] - tube[t_at + k])
         w = age
         r_h = tube[bias_at + k]
         r_v = tube[bias_at + 2 * rows + k]
         if k > k_vel:
-            w += min((k - k_vel) * dt_s, window)
+            w += min(tube[t_at + k] - t_vel, window)
             r_h = tube[bias_at + rows + k]
             r_v = tube[bias_at + 3 * rows + k]
         rho = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE] * w, tube[TUBE_RHO_MAX])
-        grow = rho + tube[TUBE_POINT]
+        grow = rho + tube[TUBE_POINT] + rollout_per_m * (path_m + half_next)
+        grow += chord * max(bend_prev, bend_next)
         grow += int_bound * tube[TUBE_INT_G + k] + int_bound_z * tube[gz_at + k]
-        ck[0, k] = clear_radius_m + grow + 0.5 * dt_s * max(s_prev, max(s_here, s_next))
+        ck[0, k] = clear_radius_m + grow
         ck[1, k] = r_h
         ck[2, k] = r_v
-        s_prev = s_here
-        s_here = s_next
+        path_m += 2.0 * half_next
+        bend_prev = bend_next
 
 
 @njit(cache=True)
-def _sample_h(tree, ck, k, x, y, z, bound_m):
-    """(tightened h of a sample at (x, y, z) with ck's column k, its cylinder's distance to the
-    cloud, index): the distance query bounded by bound_m (the distance returned is then a
-    lower bound, index -1)."""
-    d, i = ik.nearest_to_cylinder(tree, x, y, z, ck[1, k], ck[2, k], bound_m)
+def _dist(traj, a, b):
+    return math.sqrt(
+        (traj[a, 0] - traj[b, 0]) ** 2
+        + (traj[a, 1] - traj[b, 1]) ** 2
+        + (traj[a, 2] - traj[b, 2]) ** 2
+    )
+
+
+@njit(cache=True)
+def _sample_box(traj, k, n):
+    """Sample k's box: the hull of it and the midpoints of its chords to samples k - 1 and
+    k + 1 (those that exist), as (lo x, y, z, hi x, y, z, its farthest point from sample k).
+    The boxes of a trajectory cover the polyline through its samples; the rollout's error
+    bound (TUBE_ROLLOUT) covers the true path's distance from it."""
+    lox = hix = traj[k, 0]
+    loy = hiy = traj[k, 1]
+    loz = hiz = traj[k, 2]
+    reach2 = 0.0
+    for j in (k - 1, k + 1):
+        if 0 <= j <= n:
+            mx = 0.5 * (traj[k, 0] + traj[j, 0])
+            my = 0.5 * (traj[k, 1] + traj[j, 1])
+            mz = 0.5 * (traj[k, 2] + traj[j, 2])
+            lox = min(lox, mx)
+            loy = min(loy, my)
+            loz = min(loz, mz)
+            hix = max(hix, mx)
+            hiy = max(hiy, my)
+            hiz = max(hiz, mz)
+            reach2 = max(
+                reach2, (mx - traj[k, 0]) ** 2 + (my - traj[k, 1]) ** 2 + (mz - traj[k, 2]) ** 2
+            )
+    return lox, loy, loz, hix, hiy, hiz, math.sqrt(reach2)
+
+
+@njit(cache=True)
+def _sample_h(tree, ck, traj, k, n, bound_m):
+    """(tightened h of sample k of traj[0..n] with ck's column k, its box's cylinder distance
+    to the cloud, index): the box query (_sample_box) bounded by bound_m (the distance
+    returned is then a lower bound, index -1)."""
+    lox, loy, loz, hix, hiy, hiz, _ = _sample_box(traj, k, n)
+    d, i = ik.box_cylinder_nearest(tree, lox, loy, loz, hix, hiy, hiz, ck[1, k], ck[2, k], bound_m)
     return d - ck[0, k], d, i
 
 
 @njit(cache=True)
+def _grow_box(box, traj, k):
+    for c in range(3):
+        box[c] = min(box[c], traj[k, c])
+        box[3 + c] = max(box[3 + c], traj[k, c])
+
+
+@njit(cache=True)
+def _grow_box_mid(box, traj, a, b):
+    """box grown to the midpoint of samples a and b."""
+    for c in range(3):
+        m = 0.5 * (traj[a, c] + traj[b, c])
+        box[c] = min(box[c], m)
+        box[3 + c] = max(box[3 + c], m)
+
+
+@njit(cache=True)
 def trajectory_barrier(
-    traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
+    traj, n, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
     tail_box_m, upper_m, ck, box,
 ):  # fmt: skip
     """h_T^Ω of traj[0..n] (eq. 9, tightened): returns (h_T, h_min, h_b, k_min, queries,
@@ -661,17 +743,18 @@ def trajectory_barrier(
     point is within upper_m); h_b is the end-set term; k_enter is the first sample whose
     tightened h is below ENTER_H_M (the plan enters the hard margin there), n + 1 if none. A
     non-finite sample gives -inf and k_enter = -1. ck (3, >= n + 1) and box (6,) are scratch.
-    Each sample's h is its tube cylinder's distance to the cloud less its round tightening
-    (_tightening); boxes are grown by the largest cylinder among their samples, and the
-    triangle-inequality bound is carried as a Euclidean lower bound (a cylinder's distance
-    plus its inscribed radius min(r_h, r_v); less its circumradius sqrt(r_h^2 + r_v^2) at the
-    next sample).
+    Sample k's h is the distance to the cloud from the tube cylinders centred in its box
+    (_sample_box: the path between samples, half a chord either side) less its round
+    tightening (_tightening); boxes of several samples are their boxes' hull grown by the
+    largest cylinder among them, and the triangle-inequality bound is carried as a Euclidean
+    lower bound (a cylinder's distance plus its inscribed radius min(r_h, r_v); less, at the
+    next sample, the reach of its box and its circumradius sqrt(r_h^2 + r_v^2)).
 
-    Exact except for the stationary tail: the last samples that all fit in a box of diagonal
-    <= tail_box_m are bounded together by one box query, so h_min is never above the exact
-    value and at most tail_box_m below it, and an entry in the tail is never found later than
-    it is (exact for tail_box_m = 0). Then sample 0 is queried, then chunks of _CHUNK samples,
-    in order: a chunk whose bounding box is already too far to matter is skipped whole;
+    Exact except for the stationary tail: the last samples whose boxes all fit in a box of
+    diagonal <= tail_box_m are bounded together by one box query, so h_min is never above the
+    exact value and at most tail_box_m below it, and an entry in the tail is never found later
+    than it is (exact for tail_box_m = 0). Then sample 0 is queried, then chunks of _CHUNK
+    samples, in order: a chunk whose box is already too far to matter is skipped whole;
     otherwise its samples are queried one by one, each skipped if a triangle-inequality bound
     from the last queried sample proves it does not matter, and each query is bounded
     (upper_m). A sample matters if it could lower the running minimum or, until the entry is
@@ -683,14 +766,15 @@ def trajectory_barrier(
         for i in range(6):
             if not math.isfinite(traj[k, i]):
                 return -math.inf, -math.inf, -math.inf, k, 0, -1
-    _tightening(traj, n, dt_s, clear_radius_m, tube, k_vel, ck)
+    _tightening(traj, n, clear_radius_m, tube, k_vel, ck)
     best = math.inf  # running minimum of the (lower bounds of) h_k
     k_min = -1
     k_enter = n + 1  # not (yet) found: every sample so far is >= ENTER_H_M
     level = ENTER_H_M  # the entry level while it is sought, then -inf
     queries = 0
 
-    # 1. The stationary tail, as one box.
+    # 1. The stationary tail, as one box: the samples' boxes from k_tail on are inside the
+    # hull of those samples and the midpoint towards k_tail - 1.
     for c in range(3):
         box[c] = traj[n, c]
         box[3 + c] = traj[n, c]
@@ -702,8 +786,13 @@ def trajectory_barrier(
     while k >= 0:
         diag2 = 0.0
         for c in range(3):
-            lo = min(box[c], traj[k, c])
-            hi = max(box[3 + c], traj[k, c])
+            m = (
+                0.5 * (traj[k, c] + traj[k + 1, c])
+                if k == 0
+                else 0.5 * (traj[k, c] + traj[k - 1, c])
+            )
+            lo = min(box[c], traj[k, c], m)
+            hi = max(box[3 + c], traj[k, c], m)
             diag2 += (hi - lo) ** 2
         if diag2 > tail_box_m * tail_box_m:
             break
@@ -714,15 +803,19 @@ def trajectory_barrier(
         above = ck[0, k] >= c_tail and ck[1, k] >= rh_tail and ck[2, k] >= rv_tail
         if not (below or above):
             break
-        for c in range(3):
-            box[c] = min(box[c], traj[k, c])
-            box[3 + c] = max(box[3 + c], traj[k, c])
+        _grow_box(box, traj, k)
         c_tail = max(c_tail, ck[0, k])
         rh_tail = max(rh_tail, ck[1, k])
         rv_tail = max(rv_tail, ck[2, k])
         k_tail = k
         k -= 1
-    d, i = ik.nearest_to_box_cylinder(tree, box[0:3], box[3:6], rh_tail, rv_tail, upper_m)
+    if k_tail > 0:
+        _grow_box_mid(box, traj, k_tail, k_tail - 1)
+    else:
+        _grow_box_mid(box, traj, 0, min(1, n))
+    d, i = ik.box_cylinder_nearest(
+        tree, box[0], box[1], box[2], box[3], box[4], box[5], rh_tail, rv_tail, upper_m
+    )
     queries += 1
     d_tail = d if i >= 0 else math.inf  # a lower bound of every tail sample's distance
     if i >= 0:
@@ -736,7 +829,7 @@ def trajectory_barrier(
     a_d = -math.inf  # a lower bound of the Euclidean distance from (ax, ay, az) to the cloud
     if k_tail > 0:
         bound = min(max(best, level) + ck[0, 0], upper_m)
-        h, d, i = _sample_h(tree, ck, 0, ax, ay, az, bound)
+        h, d, i = _sample_h(tree, ck, traj, 0, n, bound)
         queries += 1
         a_d = d + min(ck[1, 0], ck[2, 0])  # the cylinder holds the ball of its smaller extent
         if i >= 0:
@@ -761,13 +854,15 @@ def trajectory_barrier(
             c_max = max(c_max, ck[0, k])
             rh_max = max(rh_max, ck[1, k])
             rv_max = max(rv_max, ck[2, k])
-            for c in range(3):
-                box[c] = min(box[c], traj[k, c])
-                box[3 + c] = max(box[3 + c], traj[k, c])
+            _grow_box(box, traj, k)
+        _grow_box_mid(box, traj, start, start - 1)
+        _grow_box_mid(box, traj, end - 1, min(end, n))
         box_d = -math.inf  # a lower bound of every chunk sample's cylinder distance
         if best < math.inf:
             bound = min(max(best, level) + c_max, upper_m)
-            d, i = ik.nearest_to_box_cylinder(tree, box[0:3], box[3:6], rh_max, rv_max, bound)
+            d, i = ik.box_cylinder_nearest(
+                tree, box[0], box[1], box[2], box[3], box[4], box[5], rh_max, rv_max, bound
+            )
             queries += 1
             if i < 0:
                 start = end
@@ -780,16 +875,18 @@ def trajectory_barrier(
             x = traj[k, 0]
             y = traj[k, 1]
             z = traj[k, 2]
-            lb = a_d - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2)
+            reach = 0.5 * max(_dist(traj, k, k - 1), _dist(traj, k, min(k + 1, n)))
+            lb = a_d - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2) - reach
             # the cylinder's farthest point from its centre is sqrt(r_h^2 + r_v^2) away
             if lb - math.sqrt(ck[1, k] ** 2 + ck[2, k] ** 2) >= bound:
                 continue
-            h, d, i = _sample_h(tree, ck, k, x, y, z, bound)
+            h, d, i = _sample_h(tree, ck, traj, k, n, bound)
             queries += 1
             ax = x
             ay = y
             az = z
-            # exact, or from == bound (a lower bound) when nothing is closer
+            # exact, or from == bound (a lower bound) when nothing is closer; for the sample
+            # itself, which its box holds
             a_d = d + min(ck[1, k], ck[2, k])
             if i >= 0:
                 if k_enter > n and h < ENTER_H_M:
@@ -800,16 +897,16 @@ def trajectory_barrier(
                     k_min = k
         start = end
     # 4. An entry in the tail: the first tail sample whose bound (the box's distance less its
-    # own tightening) is below ENTER_H_M, its own cylinder's distance asked where that bound
-    # is not already it up to the box (a smaller cylinder than the tail's largest; exact for
-    # a one-point tail).
+    # own tightening) is below ENTER_H_M, its own box and cylinder asked where that bound is
+    # not already it up to the box (a smaller cylinder than the tail's largest; exact for a
+    # one-sample tail).
     k = k_tail
     while k_enter > n and k <= n:
         if d_tail - ck[0, k] < ENTER_H_M:
             if ck[1, k] == rh_tail and ck[2, k] == rv_tail:
                 k_enter = k
             else:
-                h, _, _ = _sample_h(tree, ck, k, traj[k, 0], traj[k, 1], traj[k, 2], upper_m)
+                h, _, _ = _sample_h(tree, ck, traj, k, n, upper_m)
                 queries += 1
                 if h < ENTER_H_M:
                     k_enter = k
@@ -847,7 +944,7 @@ def plan_barrier(
 
     k_vel_rank >= 0: the estimator tube counts the plan velocity-controlled for that many
     steps (the ranking judges every plan with one tube); -1: the plan's own."""
-    n = plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj)
+    n = plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj, tube)
     # Velocity-controlled steps: all of them under a zero-velocity backup; up to the hold
     # otherwise (none if a hold is under way and no new candidate follows it).
     k_vel = n
@@ -858,7 +955,7 @@ def plan_barrier(
     if k_vel_rank >= 0:
         k_vel = min(k_vel_rank, n)
     return trajectory_barrier(
-        traj, n, dt_s, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
+        traj, n, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
         tail_box_m, upper_m, ck, box,
     )  # fmt: skip
 
@@ -907,7 +1004,7 @@ def filter_core(
     bvec,
     anchor,
     tube,
-    traj,
+    trajs,
     ck,
     box,
     cmd,
@@ -916,8 +1013,12 @@ def filter_core(
     """One safety-filter step on validated inputs; writes the O_* entries of ``out``.
 
     Plans are "prev_cmd for lat_steps (still in flight), candidate for per_steps, then the
-    backup for n_backup steps". h_T^Ω of x0 is that of the plan with the zero candidate.
+    backup for n_backup steps", on the tube's two-rate schedule. h_T^Ω of x0 is that of the
+    plan with the zero candidate: the backup from lat_steps on, to the same last sample.
+    trajs (2, rows, MODEL_DIM): [0] for the plans judged, [1] keeps the zero plan's.
     """
+    traj = trajs[0]
+    traj0 = trajs[1]
     px = x0[0]
     py = x0[1]
     pz = x0[2]
@@ -931,8 +1032,8 @@ def filter_core(
     for i in range(4):
         cmd[i] = 0.0
     h_t, h_min, h_b, _, q0, _ = plan_barrier(
-        x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, n_backup, anchor, tube, traj, tree,
-        clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box, -1,
+        x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, per_steps + n_backup, anchor, tube, traj0,
+        tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box, -1,
     )  # fmt: skip
     out[O_H_T] = h_t
     out[O_H_B] = h_b
@@ -940,7 +1041,7 @@ def filter_core(
     # The point a hold sent now would hold: the one under way, or where the backup of the
     # zero plan begins (after the setpoint still in flight).
     for i in range(3):
-        out[O_ANCHOR + i] = anchor[i] if anchor[3] > 0.5 else traj[lat_steps, i]
+        out[O_ANCHOR + i] = anchor[i] if anchor[3] > 0.5 else traj0[lat_steps, i]
     # Performance filter: v_perf for v_des, v_b for the zero command (DESIGN §3.4).
     # Reach: the widest band any direction can get, that of an approach at the full command.
     v_des_speed = math.sqrt(v_des[0] ** 2 + v_des[1] ** 2 + v_des[2] ** 2)
@@ -975,9 +1076,11 @@ def filter_core(
 
     # The blend (eqs. 22-23).
     # sample 0's tightened h in the zero plan (the recovery rule needs it)
+    # (sample 0's box reaches halfway to sample 1, which prev_cmd sets: the same in every plan,
+    # and so is ck's column 0)
     h0_zero = 0.0
     if i_now >= 0 and d_now < clear_radius:
-        h0_zero = _sample_h(tree, ck, 0, px, py, pz, upper_m)[0]
+        h0_zero = _sample_h(tree, ck, traj0, 0, lat_steps + per_steps + n_backup, upper_m)[0]
     gap = soft_m - hard_m
     lam = 0.0
     if h_t > 0.0:
@@ -1027,7 +1130,7 @@ def filter_core(
         )  # fmt: skip
         queries += q
         h_v = h_p  # v_b's own plan, if v_b is v_perf
-        if hm_p >= _sample_h(tree, ck, 0, px, py, pz, upper_m)[0] - RECOVER_TOL_M and hb_p >= 0.0:
+        if hm_p >= h0_zero - RECOVER_TOL_M and hb_p >= 0.0:
             commit = C_CANDIDATE
             send_perf = True
             h_c = h_p
@@ -1039,8 +1142,7 @@ def filter_core(
                 upper_m, ck, box, -1,
             )  # fmt: skip
             queries += q
-            h0 = _sample_h(tree, ck, 0, px, py, pz, upper_m)[0]
-            if hm_v >= h0 - RECOVER_TOL_M and hb_v >= 0.0:
+            if hm_v >= h0_zero - RECOVER_TOL_M and hb_v >= 0.0:
                 commit = C_V_B
                 h_c = h_v
         if commit < 0 and h_min >= h0_zero - RECOVER_TOL_M and h_b >= 0.0:
@@ -1130,8 +1232,7 @@ def filter_core(
             )  # fmt: skip
             queries += q
             if recovering:
-                h0 = _sample_h(tree, ck, 0, px, py, pz, upper_m)[0]
-                passes = hm_e >= h0 - RECOVER_TOL_M and hb_e >= 0.0
+                passes = hm_e >= h0_zero - RECOVER_TOL_M and hb_e >= 0.0
             else:
                 passes = h_e >= 0.0
             if passes:
@@ -1155,11 +1256,12 @@ def filter_core(
         k_rank = lat_steps + keep
         if p[mk.P_BACKUP_HOLD] > 0.5:
             k_rank = lat_steps + per_steps
-        for i in range(4):
-            cmd[i] = 0.0
-        k_z, hm_z, q_z = _kept_plan(
-            True, cmd, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj, tree,
-            clear_radius, tail_box_m, upper_m, ck, box, k_rank,
+        # Zero's kept plan is the zero plan itself (the backup from lat_steps to the last
+        # sample): only its tube differs.
+        n_zero = lat_steps + keep
+        _, hm_z, _, _, q_z, k_z = trajectory_barrier(
+            traj0, n_zero, tree, clear_radius, 0.0, 0.0, tube, min(k_rank, n_zero),
+            tail_box_m, upper_m, ck, box,
         )  # fmt: skip
         have_v = not vb_is_zero
         k_v, hm_v, q_v = _kept_plan(
@@ -1194,7 +1296,7 @@ def filter_core(
             h_c = h_p
         out[O_LEAST_UNSAFE] = by
         if k_sent <= lat_steps + keep:
-            out[O_T_ENTRY] = k_sent * dt_s
+            out[O_T_ENTRY] = tube[int(tube[TUBE_T_AT]) + max(k_sent, 0)]  # -1: non-finite
     # Load the chosen command.
     if commit == C_ZERO:
         for i in range(4):
@@ -1363,9 +1465,11 @@ def state_is_sane(x, max_pos, max_vel, max_rate, max_motor, max_yaw, max_roll, m
 
 
 def _tube(n_traj_rows):
-    tube = np.zeros(TUBE_INT_G + 6 * n_traj_rows)
+    tube = np.zeros(TUBE_INT_G + 7 * n_traj_rows)
     tube[TUBE_INT_GZ_AT] = TUBE_INT_G + n_traj_rows
     tube[TUBE_BIAS_AT] = TUBE_INT_G + 2 * n_traj_rows
+    tube[TUBE_T_AT] = TUBE_INT_G + 6 * n_traj_rows
+    tube[TUBE_K_FINE] = mk.UNIFORM  # until the filter sets its schedule
     return tube
 
 
@@ -1382,7 +1486,8 @@ def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> dict
         "bvec": np.zeros(max_dirs),
         "anchor": np.zeros(4),
         "tube": _tube(n_traj_rows),
-        "traj": np.zeros((n_traj_rows, mk.MODEL_DIM)),
+        # [0]: the plan being judged; [1]: the zero plan's, kept for the ranking
+        "traj": np.zeros((2, n_traj_rows, mk.MODEL_DIM)),
         "ck": np.zeros((3, n_traj_rows)),
         "box": np.zeros(6),
         "cmd": np.zeros(mk.CMD_DIM),

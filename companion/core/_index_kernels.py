@@ -420,9 +420,16 @@ def nearest_to_box_cylinder(tree, lo, hi, rh, rv, upper_m):
     """A lower bound of :func:`nearest_to_cylinder` for every cylinder (rh, rv) centred in the
     box [lo, hi] (exact for a point box; see ``_cyl2``); the conservative ``(-min(rh, rv),
     -1)`` for an inverted box."""
-    if lo[0] > hi[0] or lo[1] > hi[1] or lo[2] > hi[2]:
+    return box_cylinder_nearest(tree, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2], rh, rv, upper_m)
+
+
+@njit(cache=True)
+def box_cylinder_nearest(tree, lox, loy, loz, hix, hiy, hiz, rh, rv, upper_m):
+    """:func:`nearest_to_box_cylinder` with the box's corners as scalars (kernels that build
+    boxes on the fly need no scratch array)."""
+    if lox > hix or loy > hiy or loz > hiz:
         return -min(rh, rv), -1
-    return _nearest_box_core(tree, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2], upper_m, rh, rv)
+    return _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv)
 
 
 @njit(cache=True)

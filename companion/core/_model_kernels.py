@@ -144,6 +144,8 @@ P_T_MAX = 44  # N, four motors' thrust at voltage_max_v (steady state of (16))
 P_TAN_TILT = 45  # tan(max_tilt_rad)
 PARAM_DIM = 46
 
+# rollout's k_fine for a rollout whose steps are all dt_s long.
+UNIFORM = 1 << 62
 # Floor of cos(phi) cos(theta) in the hover compensation (about 72.5 deg of combined tilt).
 MIN_TILT_COS = 0.3
 
@@ -601,10 +603,15 @@ def rk4_step(x, sp, p, force_w, dt_s):
 
 
 @njit(cache=True, error_model="numpy")
-def rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj):
+def rollout(
+    x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj, k_fine, dt_coarse_s
+):  # fmt: skip
     """Backup-flow rollout of a plan; the one rollout of the model (the filter's plans, the
     model's stopping distances and the fits all use it). Returns the number of steps n.
 
+    Steps 0 .. k_fine - 1 are dt_s long, later ones dt_coarse_s (the filter's two-rate
+    schedule: fine through the commands and the backup's attitude transient, coarse where
+    only the slow position and integral modes are left; k_fine >= n: uniform dt_s).
     traj[0] = x0 (MODEL_DIM,); then steps_a RK4 steps under velocity command cmd_a (4,),
     steps_b under cmd_b (4,), then n_backup steps of the backup, all with zero external force.
     The backup is zero velocity and yaw rate, or, with p[P_BACKUP_HOLD] = 1, a hold of the
@@ -637,7 +644,7 @@ def rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj)
             sp = sp_b
         else:
             sp = backup
-        s = _rk4_t(s, sp, p, 0.0, 0.0, 0.0, dt_s)
+        s = _rk4_t(s, sp, p, 0.0, 0.0, 0.0, dt_s if k < k_fine else dt_coarse_s)
         _store(s, traj[k + 1])
         if hold and k + 1 == k_b:
             if active and steps_b == 0:

@@ -97,13 +97,13 @@ def biased_rollout(p, x0, cmd, steps_vel, n_steps, dt_s, bias_mps, out):
     hold = p[mk.P_BACKUP_HOLD] > 0.5
     s = min(steps_vel, n_steps) if hold else n_steps
     off = np.zeros(4)
-    mk.rollout(x, c, s, c, 0, off, p, dt_s, 0, out)
+    mk.rollout(x, c, s, c, 0, off, p, dt_s, 0, out, mk.UNIFORM, dt_s)
     if s == n_steps:
         return
     anchor = np.zeros(4)
     anchor[0:3] = out[s, 0:3] - b / np.array([p[mk.P_XY_P], p[mk.P_XY_P], p[mk.P_Z_P]])
     anchor[3] = 1.0
-    mk.rollout(out[s].copy(), c, n_steps - s, c, 0, anchor, p, dt_s, 0, out[s:])
+    mk.rollout(out[s].copy(), c, n_steps - s, c, 0, anchor, p, dt_s, 0, out[s:], mk.UNIFORM, dt_s)
 
 
 def _deviation_blocks(p, x0, cmd, steps_vel, n, dt_s, plus, minus):

@@ -48,6 +48,12 @@ FIELD_SPECS: dict[str, FieldSpec] = {
         0.05, 30.0, "backup-flow horizon T; None = the model preset's recommended horizon"
     ),
     "dt_s": FieldSpec(0.001, 0.1, "integration and sampling step of the backup rollouts"),
+    "coarse_dt_s": FieldSpec(
+        0.001,
+        0.05,
+        "the rollouts' step once the backup's attitude transient is over (>= dt_s, rounded "
+        "to a multiple of it; validated to 0.05: RK4 on the fastest modes diverges at 0.1)",
+    ),
     "command_period_s": FieldSpec(
         0.001, 0.5, "period at which setpoints leave (50 Hz default); held before the backup"
     ),
@@ -176,6 +182,9 @@ class FilterConfig:
     band_stop_factor: float = 0.0
     horizon_s: float | None = None
     dt_s: float = 0.01
+    # Two-rate rollouts: dt_s through the commands and the backup's first 0.3 s, then this
+    # (safety_filter, "Rollout schedule"); dt_s itself: uniform steps.
+    coarse_dt_s: float = 0.05
     command_period_s: float = 0.02
     link_latency_s: float = 0.01
     stop_speed_mps: float = 0.3
@@ -246,6 +255,11 @@ class FilterConfig:
         if self.horizon_s is not None and self.horizon_s < 2 * self.dt_s:
             raise ValueError(
                 f"horizon_s = {self.horizon_s!r} must be >= 2 * dt_s = {2 * self.dt_s!r}"
+            )
+        if self.coarse_dt_s < self.dt_s:
+            raise ValueError(
+                f"coarse_dt_s = {self.coarse_dt_s!r} must be >= dt_s = {self.dt_s!r} "
+                "(set it to dt_s for uniform rollout steps)"
             )
         if self.command_period_s + self.link_latency_s < self.dt_s:
             raise ValueError(

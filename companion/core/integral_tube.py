@@ -158,8 +158,8 @@ def _sensitivity(p: np.ndarray, dt_s: float, n: int, max_velocity_steps: int):
                 xm = x0.copy()
                 xp[mk.S_INT + j] += _DELTA_MPS2
                 xm[mk.S_INT + j] -= _DELTA_MPS2
-                mk.rollout(xp, cmd, s, cmd, 0, anchor, p, dt_s, n - s, plus)
-                mk.rollout(xm, cmd, s, cmd, 0, anchor, p, dt_s, n - s, minus)
+                mk.rollout(xp, cmd, s, cmd, 0, anchor, p, dt_s, n - s, plus, mk.UNIFORM, dt_s)
+                mk.rollout(xm, cmd, s, cmd, 0, anchor, p, dt_s, n - s, minus, mk.UNIFORM, dt_s)
                 dp = (plus[:, 0:3] - minus[:, 0:3]) / (2.0 * _DELTA_MPS2)
                 cols.append(np.sqrt(np.sum(dp * dp, axis=1)))
             np.maximum(g, np.maximum.accumulate(cols[0] + cols[1] + cols[2]), out=g)

@@ -201,7 +201,9 @@ class PredictionModel:
             anchor[0:3] = _vector("anchor_m", anchor_m, 3)
             anchor[3] = 1.0
         traj = np.empty((n + 1, MODEL_DIM))
-        mk.rollout(xs, c, hold_steps, c, 0, anchor, self._p, dt, n - hold_steps, traj)
+        mk.rollout(
+            xs, c, hold_steps, c, 0, anchor, self._p, dt, n - hold_steps, traj, mk.UNIFORM, dt
+        )
         return traj[:, :n_cols].copy() if n_cols == STATE_DIM else traj
 
     def simulate(self, x0, cmd, duration_s: float, dt_s: float) -> np.ndarray:

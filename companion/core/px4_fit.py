@@ -315,7 +315,20 @@ def simulate_v116_phase(p: np.ndarray, ph: EstPhase) -> tuple[np.ndarray, np.nda
     t_end = max(ph.t_s[-1] if ph.t_s.size else 0.0, ph.int_t_s[-1] if ph.int_t_s.size else 0.0)
     n = int(math.ceil(t_end / DT_S)) + 1
     traj = np.empty((n + 1, mk.MODEL_DIM))
-    mk.rollout(v116_initial_state(p, ph), ph.cmd, n, ph.cmd, 0, np.zeros(4), p, DT_S, 0, traj)
+    mk.rollout(
+        v116_initial_state(p, ph),
+        ph.cmd,
+        n,
+        ph.cmd,
+        0,
+        np.zeros(4),
+        p,
+        DT_S,
+        0,
+        traj,
+        mk.UNIFORM,
+        DT_S,
+    )
     grid = np.arange(n + 1) * DT_S
     vel = _interp3(ph.t_s, grid, traj[:, 3:6])
     integral = _interp3(ph.int_t_s, grid, traj[:, mk.S_INT : mk.S_INT + 3])
@@ -560,7 +573,7 @@ def model_brake_trajectory(
     traj = np.empty((n + 1, mk.MODEL_DIM))
     anchor = np.array([case.hold_m[0], case.hold_m[1], case.hold_m[2], 1.0])
     zero = np.zeros(mk.CMD_DIM)
-    mk.rollout(x0, zero, n, zero, 0, anchor, p, DT_S, 0, traj)
+    mk.rollout(x0, zero, n, zero, 0, anchor, p, DT_S, 0, traj, mk.UNIFORM, DT_S)
     return np.arange(1, n + 1) * DT_S, traj[1:, 0:3], traj[1:, 3:6]
 
 
@@ -592,7 +605,7 @@ def hold_from_steady_flight(
     n = int(round(duration_s / DT_S))
     traj = np.empty((n + 1, mk.MODEL_DIM))
     zero = np.zeros(mk.CMD_DIM)
-    mk.rollout(x0, zero, 0, zero, 0, np.zeros(4), p, DT_S, n, traj)
+    mk.rollout(x0, zero, 0, zero, 0, np.zeros(4), p, DT_S, n, traj, mk.UNIFORM, DT_S)
     speed = np.linalg.norm(traj[:, 3:6], axis=1)
     at = [float(speed[int(round(t / DT_S))]) for t in times_s]
     fast = np.flatnonzero(speed >= 0.3)

@@ -10,8 +10,8 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    policy (the preset's: zero velocity and yaw rate for ``paper``, a hold of the position
    where it begins for ``px4-v1.16``) for the horizon T and evaluate, eq. (9),
    ``h_T^Ω = min(min_k h(x_k), h_b(x_T))`` with h = nearest cloud distance − (vehicle radius
-   + hard margin), tightened between samples and grown by the estimator tube (see
-   ``_filter_kernels``), and
+   + hard margin), each sample standing for the path halfway to its neighbours (a box),
+   grown by the estimator tube and the rollout's error bound (see ``_filter_kernels``), and
    ``h_b = (stop_speed − |v_T|) · stop_barrier_time`` (metres; ≥ 0 iff stopped at T).
 3. Blend, eqs. (22)–(23): ``λ = 1 − exp(−3 h_T^Ω / Δm)`` (0 where h_T^Ω ≤ 0), Δm = soft −
    hard margin; ``v_safe = λ v_perf + (1 − λ) v_b``, yaw rate ``λ · yaw_rate_des``.
@@ -69,6 +69,19 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    one ranked first, so zero or a hold is sent in place of a command away only if its own
    plan enters the margin later or dips less.
 
+Rollout schedule. A plan's rollout takes ``dt_s`` steps (10 ms) through the setpoint in
+flight, the commit hold and the backup's first FINE_BACKUP_S (0.3 s: the attitude and thrust
+transient of the new setpoint), then ``coarse_dt_s`` steps (50 ms) to T after the commit
+hold, where only the position, velocity and integral modes are left to follow (RK4 on the
+fastest, the derivative filter at 31 rad/s, diverges at 0.1 s). 166 steps instead of 621 for
+px4-v1.16's T = 6 s. Sample k stands for its box, the hull of it and the midpoints of its
+chords to its neighbours, so the boxes cover the polyline through the samples (a slide along
+a wall keeps its exact clearance, where a ball of dt/2 |v| around each sample would lose
+12 cm at 5 m/s over 50 ms); the rollout's distance from the true flow of the model, RK4's
+error and the path's from the chords, is bounded by ROLLOUT_ERROR_PER_M x the path flown +
+ROLLOUT_CHORD x |dv| dt, validated against 1 ms rollouts
+(``tests/core/test_rollout_schedule.py``) and counted in every sample.
+
 Guarantee. If the plan committed at step i is safe (tightened h ≥ 0 along it), the zero
 candidate at step i + 1 is exactly the tail of that plan (under a position-hold backup: the
 hold under way, continued), so some command always passes the commit check and the vehicle
@@ -77,9 +90,9 @@ start-up, or after an assumption below was violated) gets the escape and the lea
 ranking (step 4) and a decision that says so; recovery (step 5) acts only where h(x0) < 0.
 Both act only where the guarantee is already void. Under the assumptions the next step
 starts from the committed plan's sample one period in, so each recovering step loses at most
-``dt/2 · |v|`` + RECOVER_TOL_M of h (about 7 mm/s at the defaults). h_T^Ω over the samples is
-exact (pruning never changes it) with the default ``tail_box_m = 0``; a positive value makes
-it a lower bound within that much.
+half a chord (dt/2 · |v|) + RECOVER_TOL_M of h (about 7 mm/s at the defaults). h_T^Ω over
+the samples is exact (pruning never changes it) with the default ``tail_box_m = 0``; a
+positive value makes it a lower bound within that much.
 
 What the guarantee assumes, and what covers each assumption (README, "What the guarantee
 assumes"):
@@ -121,6 +134,9 @@ assumes"):
 (A5) Terminal set: the backup's end state is safe for ever. Covered only by h_b (speed ≤
      ``stop_speed_mps`` at T) and, under a hold, PX4's position loop converging to the point;
      no invariant set is certified (the next issue).
+(A6) Discretisation: the sampled rollout is the model's flow. Covered by the samples' boxes
+     and the validated error bound (Rollout schedule); a state outside the validated domain
+     (faster than 5 m/s, tilted more than 0.35 rad) is not.
 
 Under a hold under way, a command that does not approach the nearest point is sent as the
 held point moving at it (position + feed-forward): PX4's velocity-estimate bias would
@@ -140,13 +156,12 @@ per m/s^2 of initial-integral error of the linearised loop per column (``integra
 for the cascade loops), added to the estimator tube in ``_filter_kernels._tightening``.
 
 Cost: two rollouts (λ's backup and the commit plan; at most two more when the candidate
-fails: ``v_b`` unless it is the blend, ``v_perf`` when zero fails too; and the ranking's three
-when none passes, each kept command and zero's backup: for px4-v1.16 at T = 6 s about 8 ms
-against 2 ms for a passing step, on a shared 2-core machine) and about a hundred exact
-nearest-point queries per step at T = 2 s, dt = 10 ms (a failing plan is pruned less until
-its entry is found); see
-``companion.core._bench``. Give the cloud a voxel index for the performance filter
-(``CloudSnapshot.from_points``) so its direction search does not grow with density.
+fails: ``v_b`` unless it is the blend, ``v_perf`` when zero fails too, the escape; and the
+ranking's three when none passes, each kept command: zero's is λ's backup, judged again) of
+~80 µs each for px4-v1.16 (166 steps), and about a hundred exact box queries per step (a
+failing plan is pruned less until its entry is found); see ``companion.core._bench``. Give
+the cloud a voxel index for the performance filter (``CloudSnapshot.from_points``) so its
+direction search does not grow with density.
 
 Fail-safes (DESIGN §3.9, §5; ages are ``now_s − stamp_s`` on the vehicle time base, and an
 age exactly equal to its maximum still passes, ``max + ε`` fails; a stamp that far in the
@@ -186,6 +201,20 @@ __all__ = ["CloudSnapshot", "Command", "Decision", "Reason", "SafetyFilter", "Ve
 
 # Distances beyond this are irrelevant to any margin: the queries stop looking there.
 _UPPER_M = 1.0e3
+# The rollout schedule (module doc, "Rollout schedule"): the backup's first FINE_BACKUP_S at
+# dt_s (the attitude and thrust transient of a new setpoint), then coarse_dt_s.
+FINE_BACKUP_S = 0.3
+# The rollouts' error, counted in every sample's tightening (_filter_kernels._tightening):
+# ROLLOUT_ERROR_PER_M x the path flown to the sample's box + ROLLOUT_CHORD x |dv| dt of its
+# intervals, the 1 ms path's distance from the polyline through the samples, which the
+# samples' boxes cover. Validated against the same plans integrated at 1 ms, 1200 random
+# states, commands and plans of either preset (tests/core/test_rollout_schedule.py): RK4's
+# own error is at most 7.4e-4 of the path (across the model's kinks, the tilt limit and
+# anti-windup; the same with uniform 10 ms steps), a chord's at most ~|dv| dt / 8 (that of a
+# constant acceleration), and the two terms below bound the sum with a factor 1.7 to spare.
+# Both vanish at rest: a vehicle that stands still keeps its exact h.
+ROLLOUT_ERROR_PER_M = 1e-3
+ROLLOUT_CHORD = 0.25
 # |v_safe - v_perf| above this reports BLENDED rather than PASS / PERF_LIMITED.
 _BLEND_REPORT_MPS = 1e-3
 _PITCH_LIMIT_RAD = 0.5 * math.pi - 1e-3
@@ -200,6 +229,20 @@ _RANK_NAMES = ("", "entry", "h_min", "approach", "order", "only")
 
 def _steps(duration_s: float, dt_s: float) -> int:
     return int(math.ceil(duration_s / dt_s - 1e-9))
+
+
+def _per_sample(table: np.ndarray, fine_index: np.ndarray) -> np.ndarray:
+    """A fine-grid table at the samples f_k: the peak over the fine steps closer to f_k than
+    to its neighbours (the sampling term covers the path between samples; its tube must
+    too). Plans end at the last sample but one (the workspace's spare row repeats it)."""
+    used = fine_index[:-1]
+    out = np.empty(len(fine_index))
+    for k, f in enumerate(used):
+        lo = f - (f - used[k - 1]) // 2 if k > 0 else f
+        hi = f + -(-(used[k + 1] - f) // 2) if k + 1 < len(used) else f
+        out[k] = np.max(table[lo : hi + 1])
+    out[-1] = out[-2]
+    return out
 
 
 class SafetyFilter:
@@ -223,12 +266,22 @@ class SafetyFilter:
         self.vehicle_radius_m = float(model_params.airframe.vehicle_radius_m)
         self.horizon_s = config.resolved_horizon_s(model_params)
         self.dt_s = config.dt_s
-        self.n_backup = max(1, int(round(self.horizon_s / self.dt_s)))
         self.latency_steps = _steps(config.link_latency_s, self.dt_s)
         # A committed candidate must stay safe as long as it can stay in force at PX4.
         self.period_steps = max(1, _steps(config.command_period_s, self.dt_s))
         hold_s = max(config.command_period_s, config.commit_hold_s)
         self.commit_steps = max(1, _steps(hold_s, self.dt_s))
+        # The rollout schedule (module doc): dt_s through the commands and the backup's
+        # first FINE_BACKUP_S, then coarse_dt_s (a multiple of dt_s) to T after the commit.
+        n_uniform = max(1, int(round(self.horizon_s / self.dt_s)))
+        self.coarse_steps = max(1, int(round(config.coarse_dt_s / self.dt_s)))
+        self.coarse_dt_s = self.coarse_steps * self.dt_s
+        fine_backup = min(n_uniform, _steps(FINE_BACKUP_S, self.dt_s))
+        n_coarse = -(-(n_uniform - fine_backup) // self.coarse_steps)  # ceil
+        if self.coarse_steps == 1:
+            fine_backup, n_coarse = n_uniform, 0
+        self.n_backup = fine_backup + n_coarse
+        self.fine_steps = self.latency_steps + self.commit_steps + fine_backup
         self.holds_position = model_params.backup == "position_hold"
         self._px4_loop = model_params.loop == "px4"
         # Steady-state prior of the velocity integral when it is not observed: at constant
@@ -237,6 +290,13 @@ class SafetyFilter:
         self._drag_per_mass = model_params.airframe.drag_coeff_kgps / model_params.airframe.mass_kg
         rows = self.latency_steps + self.commit_steps + self.n_backup + 2
         self._ws = fk.make_workspace(rows, config.max_neighbours, config.max_directions)
+        # Sample k sits at fine grid index f_k (t_k = f_k dt_s).
+        k = np.arange(rows)
+        fine_index = np.where(
+            k <= self.fine_steps, k, self.fine_steps + (k - self.fine_steps) * self.coarse_steps
+        )
+        self.sample_times_s = fine_index * self.dt_s
+        self.sample_times_s.setflags(write=False)
         self._cover_tilt = config.cover_tilt
         self._band_table = band_table(self.config, self.model_params)
         self._prev_cmd = np.zeros(4)
@@ -254,22 +314,27 @@ class SafetyFilter:
         tube[fk.TUBE_WINDOW] = self.estimate_error.window_s
         # The integral tube: g_xy(t_k), g_z(t_k) per sample, over every plan's
         # velocity-controlled steps (per column: integral_tube.integral_sensitivity_per_axis).
-        g_xy, g_z = integral_sensitivity_per_axis(
-            model_params, self.dt_s, rows - 1, self.latency_steps + self.commit_steps
-        )
-        tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows] = g_xy
+        # On the fine grid, then per sample the peak over the times it stands for.
+        switch = self.latency_steps + self.commit_steps
+        n_fine = int(fine_index[-1])
+        g_xy, g_z = integral_sensitivity_per_axis(model_params, self.dt_s, n_fine, switch)
+        tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows] = _per_sample(g_xy, fine_index)
         gz_at = int(tube[fk.TUBE_INT_GZ_AT])
-        tube[gz_at : gz_at + rows] = g_z
+        tube[gz_at : gz_at + rows] = _per_sample(g_z, fine_index)
         # The bias tube's cylinder, velocity-controlled and held (bias_tube.bias_radii).
-        blocks_vel, blocks_hold = velocity_bias_blocks(
-            model_params, self.dt_s, rows - 1, self.latency_steps + self.commit_steps
-        )
+        blocks_vel, blocks_hold = velocity_bias_blocks(model_params, self.dt_s, n_fine, switch)
         e = self.estimate_error
         r_h_vel, r_v_vel = bias_radii(blocks_vel, e.velocity_bias_mps, e.velocity_bias_z_mps)
         r_h_hold, r_v_hold = bias_radii(blocks_hold, e.velocity_bias_mps, e.velocity_bias_z_mps)
         bias_at = int(tube[fk.TUBE_BIAS_AT])
         for i, table in enumerate((r_h_vel, r_h_hold, r_v_vel, r_v_hold)):
-            tube[bias_at + i * rows : bias_at + (i + 1) * rows] = table
+            tube[bias_at + i * rows : bias_at + (i + 1) * rows] = _per_sample(table, fine_index)
+        tube[fk.TUBE_K_FINE] = self.fine_steps
+        tube[fk.TUBE_DT_COARSE] = self.coarse_dt_s
+        t_at = int(tube[fk.TUBE_T_AT])
+        tube[t_at : t_at + rows] = self.sample_times_s
+        tube[fk.TUBE_ROLLOUT] = ROLLOUT_ERROR_PER_M
+        tube[fk.TUBE_CHORD] = ROLLOUT_CHORD
         # Without an observed interval: the configured half-width around the steady prior
         # on every axis, else PX4's anti-windup bounds (|I| <= g tan(tilt) horizontally, g
         # vertically), horizontally plus the prior itself (drag/mass |v|, added in step).

@@ -32,7 +32,7 @@ def g116():
 def _rollout(p, x, cmd, steps_vel):
     traj = np.zeros((N + 1, mk.MODEL_DIM))
     z = np.zeros(4)
-    mk.rollout(x, cmd, steps_vel, z, 0, z, p, DT_S, N - steps_vel, traj)
+    mk.rollout(x, cmd, steps_vel, z, 0, z, p, DT_S, N - steps_vel, traj, mk.UNIFORM, DT_S)
     return traj
 
 

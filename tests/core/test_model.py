@@ -300,7 +300,7 @@ def test_rollout_kernel_writes_into_caller_buffers(model):
     traj = np.full((51, mk.MODEL_DIM), np.nan)
     # WHEN the kernel rolls out 50 steps with no hold
     cmd = np.array([9.0, 9.0, 9.0, 9.0])
-    mk.rollout(x0, cmd, 0, cmd, 0, np.zeros(4), p, DT_S, 50, traj)
+    mk.rollout(x0, cmd, 0, cmd, 0, np.zeros(4), p, DT_S, 50, traj, mk.UNIFORM, DT_S)
     # THEN every row is written and the hold command was never used (still at hover)
     assert np.all(np.isfinite(traj))
     assert np.max(np.abs(traj[:, 0:6])) < 1e-9

@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.core import _filter_kernels as fk
+from companion.core import _model_kernels as mk
 from companion.core.bias_tube import bias_radii, velocity_bias_blocks
 from companion.core.cloud_memory import voxel_point_error_m
 from companion.core.decision import Decision, Reason
@@ -29,7 +30,12 @@ from companion.core.integral_tube import (
 )
 from companion.core.model import PredictionModel
 from companion.core.params import DEFAULT_PRESET, PRESETS, PX4_SIH_ESTIMATE, get_preset
-from companion.core.safety_filter import CloudSnapshot, Command, SafetyFilter, VehicleState
+from companion.core.safety_filter import (
+    CloudSnapshot,
+    Command,
+    SafetyFilter,
+    VehicleState,
+)
 from companion.core.spatial_index import PointIndex
 from tests.core import _worlds
 from tests.core._reference_model import ReferenceModel
@@ -81,19 +87,30 @@ def wall_cloud(distance_m: float) -> CloudSnapshot:
     return CloudSnapshot(0.0, PointIndex.build(_worlds.wall(distance_m).points(0.05)))
 
 
+def sample_times(dt_or_times, n: int) -> np.ndarray:
+    """t_k of n + 1 samples: k dt for a step dt, else the given times (a filter's schedule)."""
+    if np.ndim(dt_or_times) == 0:
+        return np.arange(n + 1) * float(dt_or_times)
+    return np.asarray(dt_or_times, dtype=float)[: n + 1]
+
+
 def brute_h(
     traj, dt_s, pts, clear_radius, tube=(0.0,) * 7, k_vel=0, int_bound=0.0, int_g=None,
-    int_bound_z=0.0, int_gz=None, bias=None,
+    int_bound_z=0.0, int_gz=None, bias=None, rollout_per_m=0.0, rollout_chord=0.0,
 ):  # fmt: skip
-    """The tightened h of every sample, by querying every sample against every point; the
+    """The tightened h of every sample, by querying every sample against every point (dt_s:
+    the step, or the samples' times t_k). Sample k stands for its box: the hull of it and the
+    midpoints of its chords to its neighbours (the polyline through the samples); the
     estimator tube (rho0, rate, rho_max, beta, window, age, point; beta unused: the radii
-    carry it): min(rho0 + rate w, rho_max) with w = age (+ the held time after k_vel steps,
+    carry it): min(rho0 + rate w, rho_max) with w = age (+ the held time after sample k_vel,
     at most window) plus the cloud's point error, plus the integral tube int_bound x int_g[k]
-    + int_bound_z x int_gz[k], grows every sample k; the bias tube, ``bias`` = (r_h_vel,
-    r_h_hold, r_v_vel, r_v_hold) (the velocity-controlled tables up to k_vel, the held ones
-    after), makes each sample a z-aligned cylinder: a point's signed distance to it is
-    sqrt(max(0, e_h)^2 + max(0, e_v)^2) outside, max(e_h, e_v) inside, e_h = |dxy| - r_h,
-    e_v = |dz| - r_v."""
+    + int_bound_z x int_gz[k], plus rollout_per_m x the path to the box's far end and
+    rollout_chord x the larger |dv| dt of its two intervals, grows every sample k; the bias
+    tube, ``bias`` = (r_h_vel, r_h_hold, r_v_vel, r_v_hold) (the velocity-controlled tables
+    up to k_vel, the held ones after), makes each sample a
+    z-aligned cylinder, centred anywhere in the box: a point's signed distance to it is
+    sqrt(max(0, e_h)^2 + max(0, e_v)^2) outside, max(e_h, e_v) inside, e_h = |gap_xy| - r_h,
+    e_v = |gap_z| - r_v, with the point's per-axis gaps to the box."""
     rho0, rate, rho_max, _beta, window, age, point = tube
     n = traj.shape[0] - 1
     k = np.arange(n + 1)
@@ -103,23 +120,30 @@ def brute_h(
         h_vel, h_hold, v_vel, v_hold = (np.asarray(t)[: n + 1] for t in bias)
         r_h = np.where(k <= k_vel, h_vel, h_hold)
         r_v = np.where(k <= k_vel, v_vel, v_hold)
-    speeds = np.linalg.norm(traj[:, 3:6], axis=1)
+    p = traj[:, 0:3]
+    mid_prev = np.r_[p[:1], 0.5 * (p[1:] + p[:-1])]
+    mid_next = np.r_[0.5 * (p[1:] + p[:-1]), p[-1:]]
+    lo = np.minimum(p, np.minimum(mid_prev, mid_next))
+    hi = np.maximum(p, np.maximum(mid_prev, mid_next))
     parts = []
     for idx in np.array_split(k, max(1, len(traj) // 64)):
-        off = traj[idx, None, 0:3] - pts[None, :, :]
-        dxy = np.sqrt(off[:, :, 0] ** 2 + off[:, :, 1] ** 2)
-        e_h = dxy - r_h[idx, None]
-        e_v = np.abs(off[:, :, 2]) - r_v[idx, None]
+        gap = np.maximum(
+            0.0, np.maximum(lo[idx, None, :] - pts[None, :, :], pts[None, :, :] - hi[idx, None, :])
+        )
+        e_h = np.sqrt(gap[:, :, 0] ** 2 + gap[:, :, 1] ** 2) - r_h[idx, None]
+        e_v = gap[:, :, 2] - r_v[idx, None]
         outside = np.sqrt(np.maximum(e_h, 0.0) ** 2 + np.maximum(e_v, 0.0) ** 2)
         inside = np.maximum(e_h, e_v)  # <= 0: minus the depth to the surface
         parts.append(np.where((e_h <= 0.0) & (e_v <= 0.0), inside, outside).min(axis=1))
     d = np.concatenate(parts)
-    vmax = np.maximum(
-        speeds, np.maximum(np.r_[speeds[0], speeds[:-1]], np.r_[speeds[1:], speeds[-1]])
-    )
-    c = clear_radius + 0.5 * dt_s * vmax
-    w = age + np.minimum(np.maximum(k - k_vel, 0) * dt_s, window)
-    c += np.minimum(rho0 + rate * w, rho_max) + point
+    t = sample_times(dt_s, n)
+    w = age + np.minimum(np.maximum(t - t[min(max(k_vel, 0), n)], 0.0), window)
+    chords = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    path_far = np.r_[0.0, np.cumsum(chords)] + 0.5 * np.r_[chords, 0.0]
+    bend = np.linalg.norm(np.diff(traj[:, 3:6], axis=0), axis=1) * np.diff(t)
+    bend_k = np.maximum(np.r_[0.0, bend], np.r_[bend, 0.0])
+    c = clear_radius + np.minimum(rho0 + rate * w, rho_max) + point
+    c += rollout_per_m * path_far + rollout_chord * bend_k
     if int_g is not None:
         c += int_bound * np.asarray(int_g)[: n + 1]
     if int_gz is not None:
@@ -134,6 +158,53 @@ def filter_bias_radii(filt: SafetyFilter) -> tuple:
     rows = filt._ws["ck"].shape[1]
     at = int(tube[fk.TUBE_BIAS_AT])
     return tuple(tube[at + i * rows : at + (i + 1) * rows].copy() for i in range(4))
+
+
+def kernel_tube(
+    tube7, int_bound, int_bound_z, int_g, int_gz, bias, times, rollout_per_m=0.0,
+    rollout_chord=0.0,
+):  # fmt: skip
+    """The kernel's packed tube (fk.TUBE_*) for n + 1 = len(times) samples: the estimator
+    tube's seven scalars, the integral tube's bounds and tables, the four bias radius tables,
+    the samples' times (K_FINE and DT_COARSE: a rollout's, unused by the barrier) and the
+    rollout's error bounds (per metre of path, per |dv| dt)."""
+    rows = len(times)
+    tube = np.zeros(fk.TUBE_INT_G + 7 * rows)
+    tube[0:7] = tube7
+    tube[fk.TUBE_INT_BOUND] = int_bound
+    tube[fk.TUBE_INT_BOUND_Z] = int_bound_z
+    tube[fk.TUBE_INT_GZ_AT] = fk.TUBE_INT_G + rows
+    tube[fk.TUBE_BIAS_AT] = fk.TUBE_INT_G + 2 * rows
+    tube[fk.TUBE_T_AT] = fk.TUBE_INT_G + 6 * rows
+    tube[fk.TUBE_K_FINE] = mk.UNIFORM
+    tube[fk.TUBE_ROLLOUT] = rollout_per_m
+    tube[fk.TUBE_CHORD] = rollout_chord
+    tables = [int_g, int_gz, *bias, times]
+    for i, table in enumerate(tables):
+        tube[fk.TUBE_INT_G + i * rows : fk.TUBE_INT_G + (i + 1) * rows] = table
+    return tube
+
+
+def filter_tables(filt: SafetyFilter) -> dict:
+    """A filter's per-sample tube tables and schedule: its integral tables ``int_g`` (g_xy)
+    and ``int_gz``, the four bias radius tables ``bias``, ``rollout_per_m`` and
+    ``rollout_chord``, as brute_h takes them, plus the samples' times ``times``."""
+    tube = filt._ws["tube"]
+    rows = filt._ws["ck"].shape[1]
+    gz_at = int(tube[fk.TUBE_INT_GZ_AT])
+    return dict(
+        int_g=tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows].copy(),
+        int_gz=tube[gz_at : gz_at + rows].copy(),
+        bias=filter_bias_radii(filt),
+        rollout_per_m=float(tube[fk.TUBE_ROLLOUT]),
+        rollout_chord=float(tube[fk.TUBE_CHORD]),
+        times=filt.sample_times_s.copy(),
+    )
+
+
+def zero_plan_end(filt: SafetyFilter) -> int:
+    """The last sample of every plan (the zero plan's backup runs to it from the latency)."""
+    return filt.latency_steps + filt.commit_steps + filt.n_backup
 
 
 def brute_barrier(
@@ -179,6 +250,12 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube,
     pts = rng.uniform(-3.0, 3.0, size=(n_points, 3))
     n = 60
     dt = 0.02
+    # a two-rate schedule: dt up to a random sample, a random multiple of it after
+    k_fine = int(rng.integers(0, n + 1))
+    steps = np.where(np.arange(n) < k_fine, dt, dt * int(rng.integers(1, 6)))
+    times = np.r_[0.0, np.cumsum(steps)]
+    rollout_per_m = float(rng.uniform(0.0, 0.01))
+    rollout_chord = float(rng.uniform(0.0, 0.5))
     traj = np.zeros((n + 1, 22))
     vel = rng.normal(size=3)
     vel *= speed / max(np.linalg.norm(vel), 1e-9)
@@ -186,7 +263,8 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube,
     for k in range(n + 1):
         traj[k, 0:3] = pos
         traj[k, 3:6] = vel
-        pos = pos + vel * dt
+        if k < n:
+            pos = pos + vel * steps[k]
         vel = 0.93 * vel + rng.normal(scale=0.2, size=3)
     if stop_at is not None:
         traj[stop_at:, 0:3] = traj[stop_at, 0:3]  # a stationary tail
@@ -207,20 +285,17 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube,
     ratio = rng.uniform(0.0, 1.5)
     bias = (h_vel, h_hold, ratio * h_vel, ratio * h_hold)
     integral = dict(
-        int_bound=int_bound, int_g=int_g, int_bound_z=int_bound_z, int_gz=int_gz, bias=bias
-    )
-    ref = brute_barrier(traj, dt, pts, 0.45, 0.3, 10.0, tube, k_vel, **integral)
-    h_ref = brute_h(traj, dt, pts, 0.45, tube, k_vel, **integral)
-    rows = n + 1
-    tube = np.concatenate(
-        [tube, [int_bound, int_bound_z, 11 + rows, 11 + 2 * rows], int_g, int_gz, *bias]
+        int_bound=int_bound, int_g=int_g, int_bound_z=int_bound_z, int_gz=int_gz, bias=bias,
+        rollout_per_m=rollout_per_m, rollout_chord=rollout_chord,
     )  # fmt: skip
-    assert (
-        fk.TUBE_INT_BOUND, fk.TUBE_INT_BOUND_Z, fk.TUBE_INT_GZ_AT, fk.TUBE_BIAS_AT, fk.TUBE_INT_G,
-    ) == (7, 8, 9, 10, 11)  # fmt: skip
+    ref = brute_barrier(traj, times, pts, 0.45, 0.3, 10.0, tube, k_vel, **integral)
+    h_ref = brute_h(traj, times, pts, 0.45, tube, k_vel, **integral)
+    tube = kernel_tube(
+        tube, int_bound, int_bound_z, int_g, int_gz, bias, times, rollout_per_m, rollout_chord
+    )
     for tail_box_m in (0.0, 0.01):
         h_t, h_min, h_b, _, queries, k_enter = fk.trajectory_barrier(
-            traj, n, dt, tree, 0.45, 0.3, 10.0, tube, k_vel, tail_box_m, 1e3, ck, box
+            traj, n, tree, 0.45, 0.3, 10.0, tube, k_vel, tail_box_m, 1e3, ck, box
         )
         # THEN they agree exactly (to rounding) without a tail box; with one, the result is
         # never above the definition and at most the box diagonal below it
@@ -295,21 +370,22 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
     # ~T).
     h_exact = 1.0 - (radius + filt.config.hard_margin_m)
     assert d.h_now_m == pytest.approx(h_exact, abs=1e-9)
-    n_total = filt.latency_steps + filt.n_backup
+    # (the tables on the fine grid, to the backup's end time)
+    t_end = filt.sample_times_s[zero_plan_end(filt)]
+    f_end = int(round(t_end / filt.dt_s))
     g_vel, g_hold = velocity_bias_blocks(
-        model.params, filt.dt_s, filt._ws["ck"].shape[1] - 1,
-        filt.latency_steps + filt.commit_steps,
-    )  # fmt: skip
+        model.params, filt.dt_s, f_end, filt.latency_steps + filt.commit_steps
+    )
     if model.params.backup == "position_hold":
         window, g = e.window_s, g_hold
         k_p = model.params.px4_loop.MPC_XY_P
         # at least the offset plus the latency's drift; 1.5 / K_p is a chosen ceiling (as in
         # test_bias_tube), not derived
-        assert 1.0 / k_p + filt.latency_steps * filt.dt_s <= g_hold[n_total, 0] <= 1.5 / k_p
+        assert 1.0 / k_p + filt.latency_steps * filt.dt_s <= g_hold[f_end, 0] <= 1.5 / k_p
     else:
         window, g = 0.0, g_vel
-        assert g_vel[n_total, 0] == pytest.approx(n_total * filt.dt_s, rel=0.1)
-    r_h_peak = bias_radii(g, e.velocity_bias_mps, e.velocity_bias_z_mps)[0][n_total]
+        assert g_vel[f_end, 0] == pytest.approx(t_end, rel=0.1)
+    r_h_peak = bias_radii(g, e.velocity_bias_mps, e.velocity_bias_z_mps)[0][f_end]
     rho = min(e.position_error_m + e.position_drift_mps * window, e.position_error_max_m)
     assert d.h_T_m == pytest.approx(h_exact - rho - r_h_peak, abs=1e-6)
 
@@ -373,11 +449,11 @@ def test_the_integral_tube_grows_the_hover_barrier():
     params = get_preset("px4-v1.16")
     filt = SafetyFilter(EXACT_ESTIMATE.replace(integral_fallback_bound_mps2=None), params)
     x = PredictionModel(params).hover_state(np.zeros(3))
-    rows = filt.latency_steps + filt.commit_steps + filt.n_backup + 1
+    # (the tables on the fine grid, to the backup's end time)
+    end = int(round(filt.sample_times_s[zero_plan_end(filt)] / filt.dt_s))
     g_xy, g_z = integral_sensitivity_per_axis(
-        params, filt.dt_s, rows - 1, filt.latency_steps + filt.commit_steps
+        params, filt.dt_s, end, filt.latency_steps + filt.commit_steps
     )
-    end = filt.n_backup + 1
     clear_m = params.airframe.vehicle_radius_m + filt.config.hard_margin_m
     h_exact = 2.5 - clear_m  # below h_b (stop speed x stop barrier time, at rest)
     stop = Command(0.0, (0.0, 0.0, 0.0))
@@ -500,12 +576,10 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     c = model.params.airframe.drag_coeff_kgps / model.params.airframe.mass_kg
     prior = [c * x[3], c * x[4], 0.0] if model.params.loop == "px4" else [0.0, 0.0, 0.0]
     int_bound = 0.3
-    rows = filt.latency_steps + filt.commit_steps + filt.n_backup + 1
-    g_xy, g_z = integral_sensitivity_per_axis(
-        model.params, cfg.dt_s, rows - 1, filt.latency_steps + filt.commit_steps
-    )
-    int_g = g_xy + g_z  # one bound on every axis
-    tube_m = e.position_error_max_m + e.velocity_bias_mps * filt.n_backup * filt.dt_s
+    tables = filter_tables(filt)  # the filter's per-sample tables and schedule
+    times = tables["times"]
+    int_g = tables["int_g"] + tables["int_gz"]  # one bound on every axis
+    tube_m = e.position_error_max_m + e.velocity_bias_mps * times[zero_plan_end(filt)]
     tube_m += int_bound * int_g.max()
     cloud = wall_cloud(radius + cfg.hard_margin_m + stop_distance_m(name, 2.0) + 1.2 + tube_m)
     state = VehicleState(0.0, x, prior, int_bound)
@@ -532,7 +606,7 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
             sp = backup
         else:
             sp = backup
-        xs = ref.rk4(xs, sp, cfg.dt_s)
+        xs = ref.rk4(xs, sp, times[k + 1] - times[k])  # the filter's two-rate schedule
         traj.append(xs)
     e = filt.estimate_error  # the tube: velocity-controlled until the backup, if it holds
     k_vel = filt.latency_steps + filt.commit_steps
@@ -544,16 +618,19 @@ def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     )  # fmt: skip
     bias = filter_bias_radii(filt)
     ref_h = brute_barrier(
-        np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
+        np.array(traj), times, cloud.index.points, radius + cfg.hard_margin_m,
         cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel, int_bound=int_bound,
-        int_g=int_g, bias=bias,
+        int_g=int_g, bias=bias, rollout_per_m=tables["rollout_per_m"],
+        rollout_chord=tables["rollout_chord"],
     )  # fmt: skip
     # THEN the filter's h_commit is that value (to the formulations' rounding)
     assert d.h_commit_m == pytest.approx(ref_h[0], abs=1e-7)
     # and the integral tube is in it: without, the samples' minimum would be higher
     ref_no_int = brute_barrier(
-        np.array(traj), cfg.dt_s, cloud.index.points, radius + cfg.hard_margin_m,
+        np.array(traj), times, cloud.index.points, radius + cfg.hard_margin_m,
         cfg.stop_speed_mps, cfg.stop_barrier_time_s, tube, k_vel, bias=bias,
+        rollout_per_m=tables["rollout_per_m"],
+        rollout_chord=tables["rollout_chord"],
     )  # fmt: skip
     if model.params.loop == "px4":
         assert ref_no_int[1] > ref_h[1] + 0.1 * int_bound * int_g.max()
@@ -672,7 +749,7 @@ def test_decision_record_is_compact_json_and_intervening_is_right():
 
 
 def test_bench_filter_runs_and_reports_every_size():
-    from companion.core._bench import bench_filter, lidar_room_cloud
+    from companion.core._bench import SCENES, bench_filter, lidar_room_cloud
 
     pts = lidar_room_cloud(2000)
     assert pts.shape == (2000, 3)
@@ -684,7 +761,16 @@ def test_bench_filter_runs_and_reports_every_size():
     assert r["dt_s"] == FilterConfig().dt_s
     assert [row["points"] for row in r["sizes"]] == [500, 2000]
     for row in r["sizes"]:
-        assert {"step_p50_us", "step_p99_us", "build_ms"} <= set(row)
+        assert {"step_p50_us", "step_p99_us", "build_ms", "least_unsafe_share"} <= set(row)
+    # and the hall is the room three times larger, named in the result; an unknown room is
+    # a clear error
+    assert r["scene"] == "room"
+    hall = lidar_room_cloud(2000, scale=SCENES["hall"])
+    ranges = np.linalg.norm(pts, axis=1), np.linalg.norm(hall, axis=1)
+    assert np.median(ranges[1]) == pytest.approx(3.0 * np.median(ranges[0]), rel=0.05)
+    assert bench_filter(sizes=(500,), repeats=2, scene="hall")["scene"] == "hall"
+    with pytest.raises(ValueError, match="scene"):
+        bench_filter(sizes=(500,), repeats=2, scene="cave")
 
 
 def test_vehicle_state_from_kinematics_hovers_and_validates_shape():
@@ -721,7 +807,10 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         int_bound_z=ws_tube[fk.TUBE_INT_BOUND_Z],
         int_gz=ws_tube[gz_at : int(ws_tube[fk.TUBE_BIAS_AT])],
         bias=filter_bias_radii(filt),
+        rollout_per_m=ws_tube[fk.TUBE_ROLLOUT],
+        rollout_chord=ws_tube[fk.TUBE_CHORD],
     )
+    times = filt.sample_times_s  # the rollouts' schedule
     x0 = filt._x.copy()  # the step's model state (the loop's integral prior included)
     lat, hold, n_b = filt.latency_steps, filt.commit_steps, filt.n_backup
     clear = filt.vehicle_radius_m + cfg.hard_margin_m
@@ -734,8 +823,9 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         traj = np.zeros((n + 1, x0.shape[0]))
         cmd = np.array([*v, 0.0])
         m = fk.plan_rollout(
-            x0, np.zeros(4), lat, cmd, steps_b, np.zeros(4), filt._p, filt.dt_s, n_backup, traj
-        )
+            x0, np.zeros(4), lat, cmd, steps_b, np.zeros(4), filt._p, filt.dt_s, n_backup, traj,
+            ws_tube,
+        )  # fmt: skip
         return traj[: m + 1]
 
     plans = {"zero": np.zeros(3)}
@@ -754,11 +844,11 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         else:
             traj = rollout(v, hold, n_b)
             k_vel = lat + hold if filt.holds_position else n
-            h = brute_h(traj, filt.dt_s, pts, clear, tube, k_vel, **integral)
+            h = brute_h(traj, times, pts, clear, tube, k_vel, **integral)
             h_b = (cfg.stop_speed_mps - np.linalg.norm(traj[n, 3:6])) * cfg.stop_barrier_time_s
             h_t = min(float(h.min()), h_b)
             kept = rollout(v, hold + n_b, 0)
-        h_kept = brute_h(kept, filt.dt_s, pts, clear, tube, k_rank, **integral)
+        h_kept = brute_h(kept, times, pts, clear, tube, k_rank, **integral)
         out[name] = {
             "h_T": h_t,
             "enter": first_below(h_kept, fk.ENTER_H_M),
@@ -860,7 +950,8 @@ def test_when_no_plan_passes_the_least_unsafe_is_sent(preset, wall_m, speed, v_c
     assert d.least_unsafe_by == by
     assert d.h_commit_m == pytest.approx(plans[sent]["h_T"], abs=1e-9)
     k = plans[sent]["enter"]
-    assert d.t_entry_s == (math.inf if k == plans[sent]["never"] else k * filt.dt_s)
+    t_k = filt.sample_times_s[k] if k < plans[sent]["never"] else math.inf
+    assert d.t_entry_s == t_k
     expected_v = {"zero": np.zeros(3), "v_b": d.v_b, "candidate": d.v_perf}.get(sent)
     if sent == "escape":
         expected_v = plans["escape"]["v"]

@@ -57,7 +57,9 @@ its flag is set (bytes in parentheses):
   ``v_b`` 3 x f32 m/s (for reading, not compared);
 - 0x008 nearest point (12): 3 x f32 m;
 - 0x020 margin inflation (4): f32 m;
-- 0x010 (no bytes): the command was clamped.
+- 0x010 (no bytes): the command was clamped;
+- 0x200 hold (24): the held point ``hold_position_m`` 3 x f64 m, when the setpoint sent is a
+  position hold (exact: it is part of what was sent), after the f32 block.
 
 A typical step (state, command, cloud and a nearest point) is 292 bytes, 301 with framing.
 
@@ -119,6 +121,7 @@ F_INFLATION = 0x020
 F_VDES_EXPLICIT = 0x040
 F_VDES_COMMAND = 0x080
 F_DECISION_TIME = 0x100
+F_HOLD = 0x200
 
 REASON_CODES: tuple[str, ...] = tuple(r.value for r in Reason)
 COMMIT_CODES: tuple[str, ...] = ("candidate", "v_b", "zero", "none", "escape")
@@ -132,6 +135,7 @@ _STATE = struct.Struct("<d16d")
 _COMMAND = struct.Struct("<d3dd")
 _CLOUD_ID = struct.Struct("<I")
 _VEC4 = struct.Struct("<4d")
+_VEC3 = struct.Struct("<3d")
 _F64 = struct.Struct("<d")
 _OUT_EXACT = struct.Struct("<BB6d")
 _OUT_F32 = struct.Struct("<10f")
@@ -285,6 +289,9 @@ def encode_step(
     if d.command_clamped:
         flags |= F_CLAMPED
     parts.append(struct.pack(f"<{len(f32)}f", *[_f32(v) for v in f32]))
+    if d.hold_position_m is not None:
+        flags |= F_HOLD
+        parts.append(_VEC3.pack(*np.asarray(d.hold_position_m, dtype=np.float64).tolist()))
     return _STEP_HEAD.pack(now, flags) + b"".join(parts)
 
 
@@ -657,6 +664,10 @@ def _decode_step(p: bytes, reasons: list[str], commits: list[str]) -> dict:
     if flags & F_INFLATION:
         (infl,) = _F32.unpack_from(p, off)
         off += _F32.size
+    hold = None
+    if flags & F_HOLD:
+        hold = list(_VEC3.unpack_from(p, off))
+        off += _VEC3.size
     if off != len(p):
         raise ValueError(f"step record has {len(p) - off} unexpected trailing bytes")
     decision = {
@@ -679,6 +690,8 @@ def _decode_step(p: bytes, reasons: list[str], commits: list[str]) -> dict:
     }
     if infl:
         decision["infl"] = infl
+    if hold is not None:
+        decision["hold"] = hold
     if flags & F_CLAMPED:
         decision["clamped"] = True
     return {

@@ -198,6 +198,13 @@ def _compare(logged: dict, decision, atol: float) -> dict:
             diffs[key] = {"logged": float(logged[key]), "replayed": float(value)}
     if logged["reason"] != decision.reason.value:
         diffs["reason"] = {"logged": logged["reason"], "replayed": decision.reason.value}
+    hold_log = logged.get("hold")
+    hold_rep = None if decision.hold_position_m is None else decision.hold_position_m.tolist()
+    if (hold_log is None) != (hold_rep is None) or (
+        hold_log is not None
+        and not all(_close(float(a), b, atol) for a, b in zip(hold_log, hold_rep, strict=True))
+    ):
+        diffs["hold"] = {"logged": hold_log, "replayed": hold_rep}
     return diffs
 
 

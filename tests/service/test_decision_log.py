@@ -73,7 +73,8 @@ def test_step_round_trip_is_exact_for_inputs_and_compared_outputs(tmp_path):
     pts = np.array([[1.0, 2.0, 3.0], [4.5, -1.25, 0.0]])
     w.write_cloud(7, 0.5, pts)
     s, c = _state(1.0), _cmd(1.0)
-    d1 = _decision(1.0, margin_inflation_m=0.05, command_clamped=True)
+    hold = np.array([1.0 / 3.0, -2.5, 1e-17])  # not float32-exact: stored as f64
+    d1 = _decision(1.0, margin_inflation_m=0.05, command_clamped=True, hold_position_m=hold)
     d2 = Decision.backup(1.02, Reason.NO_CLOUD)
     w.write_step(1.0, s, c, 7, d1)
     w.write_step(1.02, None, None, None, d2)
@@ -105,6 +106,7 @@ def test_step_round_trip_is_exact_for_inputs_and_compared_outputs(tmp_path):
     assert dec["commit"] == "candidate"
     assert dec["clamped"] is True
     assert dec["infl"] == pytest.approx(0.05)
+    assert dec["hold"] == hold.tolist()  # the held point sent, exact
     # the decision's v_des differs from the command's (clamped): stored explicitly
     assert dec["v_des"] == [4.0, 0.25, 0.0]
     assert dec["yr_des"] == 0.1
@@ -122,6 +124,7 @@ def test_step_round_trip_is_exact_for_inputs_and_compared_outputs(tmp_path):
     assert d2rec["hT"] == -math.inf
     assert d2rec["near"] is None
     assert d2rec["d"] == math.inf
+    assert "hold" not in d2rec
 
 
 def test_typical_step_is_about_300_bytes():

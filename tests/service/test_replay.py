@@ -89,6 +89,20 @@ def test_a_tampered_output_is_reported(tmp_path):
     assert replay_main([str(path), "--json"]) == 1
 
 
+def test_a_tampered_hold_is_reported(tmp_path):
+    # GIVEN a log whose step 20 claims a position hold was sent where the filter sent a
+    # velocity (the held point is part of the setpoint: it is compared too)
+    path = tmp_path / "tampered_hold.bdl"
+    _tampered_log(path, 20, hold_position_m=np.array([1.0, 2.0, 3.0]))
+    # WHEN it is replayed
+    report = replay_log(path)
+    # THEN that step differs in the hold
+    assert not report.ok
+    first = report.first_differences[0]
+    assert first.step == 20
+    assert first.fields["hold"] == {"logged": [1.0, 2.0, 3.0], "replayed": None}
+
+
 def test_a_tampered_reason_and_velocity_are_reported(tmp_path, capsys):
     # GIVEN a log whose step 15 claims another reason and velocity than the filter's
     path = tmp_path / "tampered2.bdl"

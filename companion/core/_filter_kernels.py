@@ -681,13 +681,13 @@ def _dist(traj, a, b):
 @njit(cache=True)
 def _sample_box(traj, k, n):
     """Sample k's box: the hull of it and the midpoints of its chords to samples k - 1 and
-    k + 1 (those that exist), as (lo x, y, z, hi x, y, z, its farthest point from sample k).
+    k + 1 (those that exist), as (lo x, y, z, hi x, y, z, the distance from sample k to the
+    box's farthest corner).
     The boxes of a trajectory cover the polyline through its samples; the rollout's error
     bound (TUBE_ROLLOUT) covers the true path's distance from it."""
     lox = hix = traj[k, 0]
     loy = hiy = traj[k, 1]
     loz = hiz = traj[k, 2]
-    reach2 = 0.0
     for j in (k - 1, k + 1):
         if 0 <= j <= n:
             mx = 0.5 * (traj[k, 0] + traj[j, 0])
@@ -699,10 +699,11 @@ def _sample_box(traj, k, n):
             hix = max(hix, mx)
             hiy = max(hiy, my)
             hiz = max(hiz, mz)
-            reach2 = max(
-                reach2, (mx - traj[k, 0]) ** 2 + (my - traj[k, 1]) ** 2 + (mz - traj[k, 2]) ** 2
-            )
-    return lox, loy, loz, hix, hiy, hiz, math.sqrt(reach2)
+    # (the corner, not the farther midpoint: the midpoints may lie along different axes)
+    rx = max(traj[k, 0] - lox, hix - traj[k, 0])
+    ry = max(traj[k, 1] - loy, hiy - traj[k, 1])
+    rz = max(traj[k, 2] - loz, hiz - traj[k, 2])
+    return lox, loy, loz, hix, hiy, hiz, math.sqrt(rx * rx + ry * ry + rz * rz)
 
 
 @njit(cache=True)
@@ -875,7 +876,7 @@ def trajectory_barrier(
             x = traj[k, 0]
             y = traj[k, 1]
             z = traj[k, 2]
-            reach = 0.5 * max(_dist(traj, k, k - 1), _dist(traj, k, min(k + 1, n)))
+            reach = _sample_box(traj, k, n)[6]
             lb = a_d - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2) - reach
             # the cylinder's farthest point from its centre is sqrt(r_h^2 + r_v^2) away
             if lb - math.sqrt(ck[1, k] ** 2 + ck[2, k] ** 2) >= bound:

@@ -259,8 +259,9 @@ def test_head_on_with_the_px4_v116_preset():
     e = cfg.resolved_estimate_error(params)
     rho = min(e.position_error_m + e.position_drift_mps * e.window_s, e.position_error_max_m)
     filt = SafetyFilter(cfg, params)
+    n_fine = int(round(filt.sample_times_s[-1] / cfg.dt_s))  # the rollouts' span, fine grid
     _, g_hold = velocity_bias_blocks(
-        params, cfg.dt_s, filt._ws["ck"].shape[1] - 1, filt.latency_steps + filt.commit_steps
+        params, cfg.dt_s, n_fine, filt.latency_steps + filt.commit_steps
     )
     r_h_hold = bias_radii(g_hold, e.velocity_bias_mps, e.velocity_bias_z_mps)[0]
     tube_m = rho + float(r_h_hold.max())

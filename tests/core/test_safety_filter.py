@@ -243,9 +243,14 @@ def first_below(h: np.ndarray, level: float) -> int:
     ),
     st.integers(0, 70),
     st.floats(0.0, 2.0),
+    st.floats(0.2, 4.0),
 )
-def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube, k_vel, int_bound):
-    # GIVEN a random cloud and a random smooth trajectory (positions and velocities)
+def test_pruned_barrier_equals_brute_force(
+    seed, n_points, speed, stop_at, tube, k_vel, int_bound, jitter
+):
+    # GIVEN a random cloud and a random trajectory (positions and velocities), smooth or
+    # jagged (turns whose chords' midpoints lie along different axes: the samples' boxes
+    # reach to their corners)
     rng = np.random.default_rng(seed)
     pts = rng.uniform(-3.0, 3.0, size=(n_points, 3))
     n = 60
@@ -265,7 +270,7 @@ def test_pruned_barrier_equals_brute_force(seed, n_points, speed, stop_at, tube,
         traj[k, 3:6] = vel
         if k < n:
             pos = pos + vel * steps[k]
-        vel = 0.93 * vel + rng.normal(scale=0.2, size=3)
+        vel = 0.93 * vel + rng.normal(scale=jitter, size=3)
     if stop_at is not None:
         traj[stop_at:, 0:3] = traj[stop_at, 0:3]  # a stationary tail
         traj[stop_at:, 3:6] = 0.0

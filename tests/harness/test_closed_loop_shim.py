@@ -93,8 +93,9 @@ def _assert_stopped_before_wall(r: dict) -> None:
     e = params.estimate_error
     tube_m = min(e.position_error_m + e.position_drift_mps * e.window_s, e.position_error_max_m)
     filt = SafetyFilter(CFG, params)
+    n_fine = int(round(filt.sample_times_s[-1] / CFG.dt_s))  # the rollouts' span, fine grid
     _, g_hold = velocity_bias_blocks(
-        params, CFG.dt_s, filt._ws["ck"].shape[1] - 1, filt.latency_steps + filt.commit_steps
+        params, CFG.dt_s, n_fine, filt.latency_steps + filt.commit_steps
     )
     r_h_hold = bias_radii(g_hold, e.velocity_bias_mps, e.velocity_bias_z_mps)[0]
     held = float(r_h_hold.max()) if filt.holds_position else 0.0

@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import importlib.util
 import time
+from collections import Counter
 
 import pytest
 
@@ -30,12 +31,11 @@ from sitl_shim.harness.planner import Planner
 from tests.daemon._e2e_helpers import log_tails, relayed_system, wait_for
 
 ESCAPE_REASON = (
-    "measured with the bias cylinder and the escape (issue 8): 247 of 258 escape steps (zero "
-    "failing, the planner commanding away) sent the vehicle away (the last stop: 160 of 298); "
-    "of the 11 others, 8 were holds sent inside the hard margin in the 0.6 s after the "
-    "release, whose points the decision log does not record (it has no hold position, so "
-    "_sends_away cannot tell a hold of a point behind the vehicle from one ahead), and 3 a "
-    "zero velocity whose plan passed where the command away's did not. Checked after the "
+    "measured with the held points in the decision log (issue 8, stop 17): quiet, 0, 1, 7 and "
+    "7 of 424-450 escape steps (zero failing, the planner commanding away) were not sent away, "
+    "3 of 443 under CI load (stop 16: 11 of 258, the holds undecidable); every one a "
+    "candidate velocity that passed its commit check and has no component away from the wall "
+    "(_sends_away judges a velocity by it alone), never zero nor a hold. Checked after the "
     "safety assertions, which stay hard"
 )
 
@@ -156,6 +156,12 @@ def test_a_vehicle_creeping_at_a_wall_is_sent_away_and_leaves(tmp_path):
         if d["reason"] not in FAILSAFE and d["hT"] < 0.0 and d["v_des"][0] < -0.5 * AWAY_MPS
     ]
     away = [d for d in escape if _sends_away(d)]
+    others = Counter(
+        (d["commit"], "hold" if d.get("hold") is not None else "velocity")
+        for d in escape
+        if not _sends_away(d)
+    )
+    print(f"escape steps not sent away, by (commit, setpoint): {dict(others)}")
     print(
         f"escape: released at clearance {c_release:.3f} m, {v_release:.2f} m/s north; "
         f"min clearance {min(clear):.3f} m, last {clear[-1]:.3f} m; {len(away)} of "

@@ -47,17 +47,19 @@ Performance filter (DESIGN §3.6)
 
 Barrier of a rollout (eq. 9 with inter-sample tightening)
 ---------------------------------------------------------
-Sample k stands for the time interval [t_k - dt/2, t_k + dt/2]; within it the body centre is
-at most ``dt/2 * vmax_k`` from the sample, vmax_k the largest speed of samples k-1, k, k+1.
-So ``h_k = d_k - (radius + hard_margin) - dt/2 * vmax_k`` lower-bounds h over the interval,
-and ``min_k h_k`` lower-bounds the continuous-time minimum of h (up to the speed between
-samples exceeding its sampled neighbours, which RK4 at dt = 10 ms keeps negligible).
+Sample k stands for its box (_sample_box): the hull of it and the midpoints of its chords to
+samples k - 1 and k + 1, so the boxes cover the polyline through the samples (on the
+two-rate schedule, TUBE_T_AT's times). ``h_k = d(box_k) - (radius + hard_margin) - the
+rollout's error bound`` (TUBE_ROLLOUT x the path flown + TUBE_CHORD x |dv| dt: RK4's error
+and the true path's distance from the chords, validated against 1 ms rollouts) lower-bounds
+h over the path the box stands for, and ``min_k h_k`` the continuous-time minimum of h.
 The minimum is exact (equal to querying every sample) except for the stationary tail: the
 last samples that fit in a box of diagonal ``tail_box`` (0 by default: exact) are bounded by one
 box query, which can only lower the result, by at most that diagonal. Elsewhere a sample is
 skipped only when a bound proves it cannot lower the running minimum: its chunk's bounding
 box is too far (one box query per chunk of 8 samples) or the triangle inequality
-``d_anchor - |p_k - p_anchor|`` (anchor: the last queried sample) is; every query passes the
+``d_anchor - |p_k - p_anchor| - reach_k`` (anchor: the last queried sample; reach: of the
+box) is; every query passes the
 running minimum (shifted by the sample's own tightening) as ``upper_m``. Sample 0 is queried
 first: the fastest part of a backup usually holds the minimum (e.g. above a floor).
 h_b = (stop_speed - |v_T|) * stop_barrier_time: positive iff the end state is slower than

@@ -646,13 +646,8 @@ def _tightening(traj, n, clear_radius_m, tube, k_vel, ck):
         half_next = 0.0
         bend_next = 0.0
         if k < n:
-            half_next = 0.5 * _dist(traj, k, k + 1)
-            dv = math.sqrt(
-                (traj[k + 1, 3] - traj[k, 3]) ** 2
-                + (traj[k + 1, 4] - traj[k, 4]) ** 2
-                + (traj[k + 1, 5] - traj[k, 5]) ** 2
-            )
-            bend_next = dv * (tube[t_at + k + 1] - tube[t_at + k])
+            half_next = 0.5 * _dist(traj, k, k + 1, 0)
+            bend_next = _dist(traj, k, k + 1, 3) * (tube[t_at + k + 1] - tube[t_at + k])
         w = age
         r_h = tube[bias_at + k]
         r_v = tube[bias_at + 2 * rows + k]
@@ -672,11 +667,12 @@ def _tightening(traj, n, clear_radius_m, tube, k_vel, ck):
 
 
 @njit(cache=True)
-def _dist(traj, a, b):
+def _dist(traj, a, b, col):
+    """|traj[a, col:col+3] - traj[b, col:col+3]| (col 0: positions, 3: velocities)."""
     return math.sqrt(
-        (traj[a, 0] - traj[b, 0]) ** 2
-        + (traj[a, 1] - traj[b, 1]) ** 2
-        + (traj[a, 2] - traj[b, 2]) ** 2
+        (traj[a, col] - traj[b, col]) ** 2
+        + (traj[a, col + 1] - traj[b, col + 1]) ** 2
+        + (traj[a, col + 2] - traj[b, col + 2]) ** 2
     )
 
 
@@ -713,7 +709,13 @@ def _sample_h(tree, ck, traj, k, n, bound_m):
     """(tightened h of sample k of traj[0..n] with ck's column k, its box's cylinder distance
     to the cloud, index): the box query (_sample_box) bounded by bound_m (the distance
     returned is then a lower bound, index -1)."""
-    lox, loy, loz, hix, hiy, hiz, _ = _sample_box(traj, k, n)
+    return _box_h(tree, ck, k, _sample_box(traj, k, n), bound_m)
+
+
+@njit(cache=True)
+def _box_h(tree, ck, k, sample_box, bound_m):
+    """_sample_h for sample k's box already built (a _sample_box tuple)."""
+    lox, loy, loz, hix, hiy, hiz, _ = sample_box
     d, i = ik.box_cylinder_nearest(tree, lox, loy, loz, hix, hiy, hiz, ck[1, k], ck[2, k], bound_m)
     return d - ck[0, k], d, i
 
@@ -789,11 +791,8 @@ def trajectory_barrier(
     while k >= 0:
         diag2 = 0.0
         for c in range(3):
-            m = (
-                0.5 * (traj[k, c] + traj[k + 1, c])
-                if k == 0
-                else 0.5 * (traj[k, c] + traj[k - 1, c])
-            )
+            # (sample 0's box adds the midpoint towards sample 1, already inside the hull)
+            m = traj[k, c] if k == 0 else 0.5 * (traj[k, c] + traj[k - 1, c])
             lo = min(box[c], traj[k, c], m)
             hi = max(box[3 + c], traj[k, c], m)
             diag2 += (hi - lo) ** 2
@@ -814,8 +813,6 @@ def trajectory_barrier(
         k -= 1
     if k_tail > 0:
         _grow_box_mid(box, traj, k_tail, k_tail - 1)
-    else:
-        _grow_box_mid(box, traj, 0, min(1, n))
     d, i = ik.box_cylinder_nearest(
         tree, box[0], box[1], box[2], box[3], box[4], box[5], rh_tail, rv_tail, upper_m
     )
@@ -878,12 +875,12 @@ def trajectory_barrier(
             x = traj[k, 0]
             y = traj[k, 1]
             z = traj[k, 2]
-            reach = _sample_box(traj, k, n)[6]
-            lb = a_d - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2) - reach
+            sample_box = _sample_box(traj, k, n)
+            lb = a_d - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2) - sample_box[6]
             # the cylinder's farthest point from its centre is sqrt(r_h^2 + r_v^2) away
             if lb - math.sqrt(ck[1, k] ** 2 + ck[2, k] ** 2) >= bound:
                 continue
-            h, d, i = _sample_h(tree, ck, traj, k, n, bound)
+            h, d, i = _box_h(tree, ck, k, sample_box, bound)
             queries += 1
             ax = x
             ay = y

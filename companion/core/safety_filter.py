@@ -278,8 +278,6 @@ class SafetyFilter:
         self.coarse_dt_s = self.coarse_steps * self.dt_s
         fine_backup = min(n_uniform, _steps(FINE_BACKUP_S, self.dt_s))
         n_coarse = -(-(n_uniform - fine_backup) // self.coarse_steps)  # ceil
-        if self.coarse_steps == 1:
-            fine_backup, n_coarse = n_uniform, 0
         self.n_backup = fine_backup + n_coarse
         self.fine_steps = self.latency_steps + self.commit_steps + fine_backup
         self.holds_position = model_params.backup == "position_hold"

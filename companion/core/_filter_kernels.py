@@ -138,6 +138,10 @@ TUBE_DT_COARSE = 12  # s
 TUBE_T_AT = 13  # where t_k's entries begin (TUBE_INT_G + 6 rows; make_workspace)
 TUBE_ROLLOUT = 14  # m per m of path, the rollout's validated integration-error bound
 TUBE_CHORD = 15  # -, the path's distance from a chord per |dv| dt of its interval (validated)
+# The commit checks' floor (trajectory_barrier's floor_m): 0 asks them only "feasible or not"
+# (a passing plan's h_T^Omega is reported as 0); inf evaluates them exactly (SafetyFilter's
+# exact_h, for diagnostics and tests). The same decisions either way.
+TUBE_COMMIT_FLOOR = 16
 # From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
 # half-width (the peak position deviation an initial-integral error causes, both horizontal
 # axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's,
@@ -145,7 +149,7 @@ TUBE_CHORD = 15  # -, the path's distance from a chord per |dv| dt of its interv
 # bounds beta_h and beta_v in them): r_h_vel(t_k), r_h_hold(t_k), r_v_vel(t_k), r_v_hold(t_k),
 # its horizontal radius and vertical half-height while velocity-controlled and once the hold
 # has begun; then t_k (s).
-TUBE_INT_G = 16
+TUBE_INT_G = 17
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity, the escape (away
 # from the nearest point at push_max, through the performance filter; tried last).
 C_CANDIDATE = 0
@@ -739,7 +743,7 @@ def _grow_box_mid(box, traj, a, b):
 @njit(cache=True)
 def trajectory_barrier(
     traj, n, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
-    tail_box_m, upper_m, ck, box,
+    tail_box_m, upper_m, ck, box, floor_m,
 ):  # fmt: skip
     """h_T^Ω of traj[0..n] (eq. 9, tightened): returns (h_T, h_min, h_b, k_min, queries,
     k_enter).
@@ -766,12 +770,20 @@ def trajectory_barrier(
     found, be below ENTER_H_M: the threshold is max(running minimum, ENTER_H_M) until then, so
     k_enter is exact too. Before the entry every sample is >= ENTER_H_M, so this prunes as
     much as the plain running minimum except after a tail below that.
+
+    floor_m < inf asks only "is every sample >= floor_m?" (a check that passes there): the
+    threshold is capped at floor_m, so a plan that passes costs the queries that prove it
+    and reports h_min = floor_m (k_enter exact if floor_m >= ENTER_H_M); one that fails
+    stops at the first sample (or tail bound) found below floor_m and reports that value
+    (>= the minimum above), with k_enter = -2 (not sought). floor_m = inf: all as above.
     """
     for k in range(n + 1):
         for i in range(6):
             if not math.isfinite(traj[k, i]):
                 return -math.inf, -math.inf, -math.inf, k, 0, -1
     _tightening(traj, n, clear_radius_m, tube, k_vel, ck)
+    h_b = (stop_speed_mps - _speed(traj, n)) * hb_time_s
+    check = floor_m < math.inf  # "feasible or not": stop at the first value below floor_m
     best = math.inf  # running minimum of the (lower bounds of) h_k
     k_min = -1
     k_enter = n + 1  # not (yet) found: every sample so far is >= ENTER_H_M
@@ -814,13 +826,17 @@ def trajectory_barrier(
     if k_tail > 0:
         _grow_box_mid(box, traj, k_tail, k_tail - 1)
     d, i = ik.box_cylinder_nearest(
-        tree, box[0], box[1], box[2], box[3], box[4], box[5], rh_tail, rv_tail, upper_m
-    )
+        tree, box[0], box[1], box[2], box[3], box[4], box[5], rh_tail, rv_tail,
+        min(upper_m, floor_m + c_tail),
+    )  # fmt: skip
     queries += 1
-    d_tail = d if i >= 0 else math.inf  # a lower bound of every tail sample's distance
+    d_tail = d  # a lower bound of every tail sample's distance (exact if i >= 0)
+    tail_found = i >= 0  # else every tail sample is >= floor_m (or beyond upper_m)
     if i >= 0:
         best = d - c_tail
         k_min = k_tail
+        if check and best < floor_m:
+            return min(best, h_b), best, h_b, k_min, queries, -2
 
     # 2. Sample 0 (the fastest part of a backup usually sets the minimum above a floor).
     ax = traj[0, 0]
@@ -828,7 +844,7 @@ def trajectory_barrier(
     az = traj[0, 2]
     a_d = -math.inf  # a lower bound of the Euclidean distance from (ax, ay, az) to the cloud
     if k_tail > 0:
-        bound = min(max(best, level) + ck[0, 0], upper_m)
+        bound = min(min(max(best, level), floor_m) + ck[0, 0], upper_m)
         h, d, i = _sample_h(tree, ck, traj, 0, n, bound)
         queries += 1
         a_d = d + min(ck[1, 0], ck[2, 0])  # the cylinder holds the ball of its smaller extent
@@ -839,6 +855,8 @@ def trajectory_barrier(
             if h < best:
                 best = h
                 k_min = 0
+                if check and best < floor_m:
+                    return min(best, h_b), best, h_b, k_min, queries, -2
 
     # 3. The rest, chunk by chunk.
     start = 1
@@ -858,8 +876,8 @@ def trajectory_barrier(
         _grow_box_mid(box, traj, start, start - 1)
         _grow_box_mid(box, traj, end - 1, min(end, n))
         box_d = -math.inf  # a lower bound of every chunk sample's cylinder distance
-        if best < math.inf:
-            bound = min(max(best, level) + c_max, upper_m)
+        if min(best, floor_m) < math.inf:
+            bound = min(min(max(best, level), floor_m) + c_max, upper_m)
             d, i = ik.box_cylinder_nearest(
                 tree, box[0], box[1], box[2], box[3], box[4], box[5], rh_max, rv_max, bound
             )
@@ -869,7 +887,7 @@ def trajectory_barrier(
                 continue  # every sample of the chunk is at least max(best, level) + c_max away
             box_d = d
         for k in range(start, end):
-            bound = min(max(best, level) + ck[0, k], upper_m)
+            bound = min(min(max(best, level), floor_m) + ck[0, k], upper_m)
             if box_d >= bound:
                 continue
             x = traj[k, 0]
@@ -895,13 +913,15 @@ def trajectory_barrier(
                 if h < best:
                     best = h
                     k_min = k
+                    if check and best < floor_m:
+                        return min(best, h_b), best, h_b, k_min, queries, -2
         start = end
     # 4. An entry in the tail: the first tail sample whose bound (the box's distance less its
     # own tightening) is below ENTER_H_M, its own box and cylinder asked where that bound is
     # not already it up to the box (a smaller cylinder than the tail's largest; exact for a
     # one-sample tail).
     k = k_tail
-    while k_enter > n and k <= n:
+    while tail_found and k_enter > n and k <= n:
         if d_tail - ck[0, k] < ENTER_H_M:
             if ck[1, k] == rh_tail and ck[2, k] == rv_tail:
                 k_enter = k
@@ -913,7 +933,7 @@ def trajectory_barrier(
         k += 1
     if best == math.inf:
         best = upper_m - clear_radius_m
-    h_b = (stop_speed_mps - _speed(traj, n)) * hb_time_s
+    best = min(best, floor_m)
     return min(best, h_b), best, h_b, k_min, queries, k_enter
 
 
@@ -939,11 +959,13 @@ def plan_barrier(
     ck,
     box,
     k_vel_rank,
+    floor_m,
 ):
     """Roll out a plan (cmd_a, cmd_b, then backup) and return its trajectory_barrier tuple.
 
     k_vel_rank >= 0: the estimator tube counts the plan velocity-controlled for that many
-    steps (the ranking judges every plan with one tube); -1: the plan's own."""
+    steps (the ranking judges every plan with one tube); -1: the plan's own. floor_m: see
+    trajectory_barrier (the commit checks pass tube[TUBE_COMMIT_FLOOR])."""
     n = plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj, tube)
     # Velocity-controlled steps: all of them under a zero-velocity backup; up to the hold
     # otherwise (none if a hold is under way and no new candidate follows it).
@@ -956,7 +978,7 @@ def plan_barrier(
         k_vel = min(k_vel_rank, n)
     return trajectory_barrier(
         traj, n, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
-        tail_box_m, upper_m, ck, box,
+        tail_box_m, upper_m, ck, box, floor_m,
     )  # fmt: skip
 
 
@@ -1033,7 +1055,7 @@ def filter_core(
         cmd[i] = 0.0
     h_t, h_min, h_b, _, q0, _ = plan_barrier(
         x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, per_steps + n_backup, anchor, tube, traj0,
-        tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box, -1,
+        tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box, -1, math.inf,
     )  # fmt: skip
     out[O_H_T] = h_t
     out[O_H_B] = h_b
@@ -1097,6 +1119,10 @@ def filter_core(
     # not be blocked). If none passes, the least unsafe (_least_unsafe).
     queries = q0
     recovering = i_now >= 0 and out[O_H_NOW] < 0.0
+    # The checks' floors: a plan passes at h >= floor_ok (h_min >= floor_rec when recovering),
+    # so the barrier need not look for lower values above them (trajectory_barrier).
+    floor_ok = tube[TUBE_COMMIT_FLOOR]
+    floor_rec = h0_zero - RECOVER_TOL_M if floor_ok < math.inf else math.inf
     out[O_RECOVERING] = 1.0 if recovering else 0.0
     vb_is_zero = v_b[0] == 0.0 and v_b[1] == 0.0 and v_b[2] == 0.0
     vp_is_zero = v_perf[0] == 0.0 and v_perf[1] == 0.0 and v_perf[2] == 0.0
@@ -1126,7 +1152,7 @@ def filter_core(
         h_p, hm_p, hb_p, _, q, _ = plan_barrier(
             x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
             tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
-            box, -1,
+            box, -1, floor_rec,
         )  # fmt: skip
         queries += q
         h_v = h_p  # v_b's own plan, if v_b is v_perf
@@ -1139,7 +1165,7 @@ def filter_core(
             h_v, hm_v, hb_v, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
                 traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                upper_m, ck, box, -1,
+                upper_m, ck, box, -1, floor_rec,
             )  # fmt: skip
             queries += q
             if hm_v >= h0_zero - RECOVER_TOL_M and hb_v >= 0.0:
@@ -1161,7 +1187,7 @@ def filter_core(
             h_p, _, _, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
                 traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
-                box, -1,
+                box, -1, floor_ok,
             )  # fmt: skip
             queries += q
             p_checked = True
@@ -1176,7 +1202,7 @@ def filter_core(
             h_k, _, _, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
                 traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
-                box, -1,
+                box, -1, floor_ok,
             )  # fmt: skip
             queries += q
             if h_k >= 0.0:
@@ -1189,7 +1215,7 @@ def filter_core(
                     h_v, _, _, _, q, _ = plan_barrier(
                         x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor,
                         tube, traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                        upper_m, ck, box, -1,
+                        upper_m, ck, box, -1, floor_ok,
                     )  # fmt: skip
                     queries += q
                 if h_v >= 0.0:
@@ -1204,7 +1230,7 @@ def filter_core(
             h_p, _, _, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
                 traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                upper_m, ck, box, -1,
+                upper_m, ck, box, -1, floor_ok,
             )  # fmt: skip
             queries += q
             if h_p >= 0.0:
@@ -1228,7 +1254,7 @@ def filter_core(
             h_e, hm_e, hb_e, _, q, _ = plan_barrier(
                 x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
                 tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box,
-                -1,
+                -1, floor_rec if recovering else floor_ok,
             )  # fmt: skip
             queries += q
             if recovering:
@@ -1261,7 +1287,7 @@ def filter_core(
         n_zero = lat_steps + keep
         _, hm_z, _, _, q_z, k_z = trajectory_barrier(
             traj0, n_zero, tree, clear_radius, 0.0, 0.0, tube, min(k_rank, n_zero),
-            tail_box_m, upper_m, ck, box,
+            tail_box_m, upper_m, ck, box, math.inf,
         )  # fmt: skip
         have_v = not vb_is_zero
         k_v, hm_v, q_v = _kept_plan(
@@ -1336,7 +1362,7 @@ def _kept_plan(
     steps_b = 0 if is_zero else keep_steps
     _, h_min, _, _, q, k_enter = plan_barrier(
         x0, prev_cmd, lat_steps, cmd, steps_b, p, dt_s, keep_steps - steps_b, anchor, tube,
-        traj, tree, clear_radius_m, 0.0, 0.0, tail_box_m, upper_m, ck, box, k_vel,
+        traj, tree, clear_radius_m, 0.0, 0.0, tail_box_m, upper_m, ck, box, k_vel, math.inf,
     )  # fmt: skip
     return k_enter, h_min, q
 

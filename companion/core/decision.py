@@ -213,7 +213,12 @@ class Decision:
         h_now_m: h at the current position, nearest distance − (radius + hard margin).
         h_T_m: h_T^Ω of the backup from the current state (eq. 9); -inf if not evaluated.
         h_b: the end-set term h_b at T, metres (see safety_filter).
-        h_commit_m: h_T^Ω of the committed command's rollout (hold, then backup).
+        h_commit_m: h_T^Ω of the committed command's rollout (hold, then backup), as its
+            commit check found it: the check asks only "feasible or not", i.e. whether every
+            sample is at or above its threshold (0; h(x0)'s sample-0 bound less 0.1 mm when
+            recovering). A pass reports the threshold, a failure (the least unsafe) the
+            first value found below it, not below the minimum. Zero's is h_T_m, exact.
+            ``SafetyFilter(exact_h=True)`` evaluates every check exactly.
         nearest_point: the nearest cloud point to the vehicle (3,), or None.
         nearest_distance_m: distance from the body centre to it (inf if none).
         reason: the most severe :class:`Reason`.

@@ -250,9 +250,13 @@ class SafetyFilter:
 
     Stateful only in what it last sent (the command still in flight during the link latency);
     everything else is a pure function of the step's arguments. Not thread-safe.
+    ``exact_h``: evaluate the commit checks' h_T^Ω exactly (``Decision.h_commit_m``) instead
+    of "feasible or not"; slower, the same decisions (for diagnostics and tests).
     """
 
-    def __init__(self, config: FilterConfig, model_params: ModelParams) -> None:
+    def __init__(
+        self, config: FilterConfig, model_params: ModelParams, *, exact_h: bool = False
+    ) -> None:
         if not isinstance(config, FilterConfig):
             raise ValueError(f"config must be a FilterConfig, got {type(config).__name__}")
         if not isinstance(model_params, ModelParams):
@@ -333,6 +337,11 @@ class SafetyFilter:
         tube[t_at : t_at + rows] = self.sample_times_s
         tube[fk.TUBE_ROLLOUT] = ROLLOUT_ERROR_PER_M
         tube[fk.TUBE_CHORD] = ROLLOUT_CHORD
+        # The commit checks ask "feasible or not" (a passing plan's h_commit is reported as
+        # the check's threshold); exact_h evaluates them exactly, at the cost of the queries
+        # that find a passing plan's minimum. The decisions are the same.
+        self.exact_h = bool(exact_h)
+        tube[fk.TUBE_COMMIT_FLOOR] = math.inf if self.exact_h else 0.0
         # Without an observed interval: the configured half-width around the steady prior
         # on every axis, else PX4's anti-windup bounds (|I| <= g tan(tilt) horizontally, g
         # vertically), horizontally plus the prior itself (drag/mass |v|, added in step).
@@ -569,11 +578,15 @@ class SafetyFilter:
         age = now - command.stamp_s
         if not (-cfg.command_timeout_s <= age <= cfg.command_timeout_s):
             return zero, 0.0, Reason.NO_COMMAND, False
-        v = np.array(command.v_des, dtype=np.float64)
+        # (scalar checks: numpy's reductions cost more than the rest of the step's Python)
+        vx, vy, vz = (float(c) for c in command.v_des)
         yaw = float(command.yaw_rate)
-        if not (np.all(np.isfinite(v)) and math.isfinite(yaw)):
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
             return zero, 0.0, Reason.INVALID_COMMAND, False
-        speed = math.hypot(float(v[0]), float(v[1]), float(v[2]))  # no overflow
+        if not math.isfinite(yaw):
+            return zero, 0.0, Reason.INVALID_COMMAND, False
+        v = np.array((vx, vy, vz))
+        speed = math.hypot(vx, vy, vz)  # no overflow
         if speed > cfg.absurd_speed_mps:
             return zero, 0.0, Reason.INVALID_COMMAND, False
         clamped = False

@@ -64,10 +64,10 @@ EXACT_ESTIMATE = FilterConfig(
 )
 
 
-def preset_rig(name: str, cfg: FilterConfig | None = None):
+def preset_rig(name: str, cfg: FilterConfig | None = None, *, exact_h: bool = False):
     """(filter with cfg or the preset's recommended horizon, its model) for a preset."""
     params = get_preset(name)
-    return SafetyFilter(cfg or FilterConfig(), params), PredictionModel(params)
+    return SafetyFilter(cfg or FilterConfig(), params, exact_h=exact_h), PredictionModel(params)
 
 
 def stop_distance_m(name: str, speed_mps: float) -> float:
@@ -300,7 +300,7 @@ def test_pruned_barrier_equals_brute_force(
     )
     for tail_box_m in (0.0, 0.01):
         h_t, h_min, h_b, _, queries, k_enter = fk.trajectory_barrier(
-            traj, n, tree, 0.45, 0.3, 10.0, tube, k_vel, tail_box_m, 1e3, ck, box
+            traj, n, tree, 0.45, 0.3, 10.0, tube, k_vel, tail_box_m, 1e3, ck, box, math.inf
         )
         # THEN they agree exactly (to rounding) without a tail box; with one, the result is
         # never above the definition and at most the box diagonal below it
@@ -322,6 +322,24 @@ def test_pruned_barrier_equals_brute_force(
         # and the tail box (the old bound n + 3 was beaten by a hypothesis example: one point,
         # a jittery slow trajectory, where most chunk boxes fail to prune)
         assert queries <= (n + 1) + (n + 8) // 8 + 1
+    # AND with a floor (the commit checks' "feasible or not": does every sample pass at
+    # h >= floor?), a plan at or above it reports the floor (its entry exact for a floor at or
+    # above ENTER_H_M); one
+    # below reports a value below the floor and not below the minimum (the first sample
+    # found there), its entry not sought
+    for floor_m in (0.0, fk.ENTER_H_M, float(rng.uniform(-0.5, 1.5)), ref[1] - 1e-9):
+        h_t, h_min, h_b, _, queries, k_enter = fk.trajectory_barrier(
+            traj, n, tree, 0.45, 0.3, 10.0, tube, k_vel, 0.0, 1e3, ck, box, floor_m
+        )
+        assert h_t == min(h_min, h_b)
+        assert h_b == pytest.approx(ref[2], abs=1e-12)
+        if ref[1] >= floor_m + 1e-12:
+            assert h_min == floor_m
+            if floor_m >= fk.ENTER_H_M:
+                assert k_enter == first_below(h_ref, fk.ENTER_H_M)
+        elif ref[1] < floor_m - 1e-12:
+            assert ref[1] - 1e-12 <= h_min < floor_m
+            assert k_enter == -2
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
@@ -567,10 +585,66 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
+def test_feasible_or_not_commit_checks_decide_as_the_exact_ones(name):
+    # GIVEN the default filter (its commit checks ask only "feasible or not") and one that
+    # evaluates them exactly, at a wall from inside the hard margin to far beyond the stop,
+    # at speeds towards it, along it and away, with commands of every kind, and a hold
+    # under way
+    fast, model = preset_rig(name)
+    exact, _ = preset_rig(name, exact_h=True)
+    rng = np.random.default_rng(3)
+    seen = set()
+    queries = [0, 0]
+    for trial in range(160):
+        dist = float(rng.uniform(0.3, 6.0))
+        cloud = wall_cloud(dist)
+        x = model.hover_state(np.zeros(3))
+        x[3:5] = rng.uniform(-4.0, 4.0, size=2)
+        cmd = Command(0.0, (*rng.uniform(-5.0, 5.0, size=2), 0.0), float(rng.uniform(-1, 1)))
+        state = VehicleState(0.0, x, _steady_integral(model, x), float(rng.uniform(0.0, 0.5)))
+        in_flight = (*rng.uniform(-3.0, 3.0, size=2), 0.0, 0.0)
+        held = rng.uniform(-0.5, 0.5, size=3)
+        decisions = []
+        for filt in (fast, exact):
+            filt.reset()
+            if trial % 3 == 1:  # something in flight
+                filt.note_sent(in_flight)
+            elif trial % 3 == 2:  # a hold under way
+                filt.note_sent(np.zeros(4), hold_position_m=held)
+            decisions.append(filt.step(state, cloud, cmd, 0.0))
+        a, b = decisions
+        queries[0] += fast.last_queries
+        queries[1] += exact.last_queries
+        seen.add((b.commit, b.least_unsafe, b.recovering))
+        # THEN they send the same, for the same reason, with the same h_T^Ω and λ
+        np.testing.assert_array_equal(a.v_safe, b.v_safe)
+        assert (a.commit, a.reason, a.least_unsafe, a.recovering) == (
+            b.commit, b.reason, b.least_unsafe, b.recovering,
+        )  # fmt: skip
+        assert a.h_T_m == b.h_T_m
+        assert a.lambda_ == b.lambda_
+        # and the committed plan's h is on the same side of the check's threshold (0
+        # outside the hard margin): the threshold itself for a pass, a value below it and not
+        # below the exact minimum for the least unsafe (zero's is h_T^Ω, exact in both)
+        if b.commit == "zero":
+            assert a.h_commit_m == b.h_commit_m == b.h_T_m
+        elif not b.recovering and b.h_commit_m >= 0.0:
+            assert a.h_commit_m == 0.0
+        elif not b.recovering:
+            assert b.h_commit_m - 1e-12 <= a.h_commit_m < 0.0
+    # (the scan saw passes, fallbacks, least-unsafe steps and recovery)
+    assert ("candidate", False, False) in seen
+    assert any(least for _, least, _ in seen)
+    assert any(rec for _, _, rec in seen)
+    # and feasibility costs fewer queries than exact minima
+    assert queries[0] < queries[1]
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
 def test_commit_check_equals_a_python_rollout_of_the_plan(name):
     # GIVEN a decision whose candidate was committed (the wall 1.2 m beyond the stop from
-    # the current 2 m/s and beyond the estimator tube's largest growth)
-    filt, model = preset_rig(name)
+    # the current 2 m/s and beyond the estimator tube's largest growth), its h exact
+    filt, model = preset_rig(name, exact_h=True)
     e = filt.estimate_error
     radius = model.params.airframe.vehicle_radius_m
     cfg = filt.config
@@ -888,7 +962,7 @@ def _creeping_at_a_wall(preset: str, wall_m: float, speed: float, v_cmd, cfg=Non
     integral is observed exactly, at what the steady flight carries (drag/mass x v): these
     are tests of the ranking; the integral's interval has its own."""
     params = get_preset(preset)
-    filt = SafetyFilter(cfg or FilterConfig(), params)
+    filt = SafetyFilter(cfg or FilterConfig(), params, exact_h=True)  # h_commit exact
     x = PredictionModel(params).hover_state(np.zeros(3))
     x[3] = speed
     state = VehicleState(0.0, x)

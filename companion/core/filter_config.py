@@ -50,9 +50,10 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "dt_s": FieldSpec(0.001, 0.1, "integration and sampling step of the backup rollouts"),
     "coarse_dt_s": FieldSpec(
         0.001,
-        0.05,
+        0.08,
         "the rollouts' step once the backup's attitude transient is over (>= dt_s, rounded "
-        "to a multiple of it; validated to 0.05: RK4 on the fastest modes diverges at 0.1)",
+        "to a multiple of it); None = the model preset's validated step (RK4 on the "
+        "derivative filter's 31 rad/s mode diverges above 0.088)",
     ),
     "command_period_s": FieldSpec(
         0.001, 0.5, "period at which setpoints leave (50 Hz default); held before the backup"
@@ -184,7 +185,7 @@ class FilterConfig:
     dt_s: float = 0.01
     # Two-rate rollouts: dt_s through the commands and the backup's first 0.3 s, then this
     # (safety_filter, "Rollout schedule"); dt_s itself: uniform steps.
-    coarse_dt_s: float = 0.05
+    coarse_dt_s: float | None = None
     command_period_s: float = 0.02
     link_latency_s: float = 0.01
     stop_speed_mps: float = 0.3
@@ -256,7 +257,7 @@ class FilterConfig:
             raise ValueError(
                 f"horizon_s = {self.horizon_s!r} must be >= 2 * dt_s = {2 * self.dt_s!r}"
             )
-        if self.coarse_dt_s < self.dt_s:
+        if self.coarse_dt_s is not None and self.coarse_dt_s < self.dt_s:
             raise ValueError(
                 f"coarse_dt_s = {self.coarse_dt_s!r} must be >= dt_s = {self.dt_s!r} "
                 "(set it to dt_s for uniform rollout steps)"
@@ -317,6 +318,18 @@ class FilterConfig:
             model_params = _params.get_preset(name)
         return float(model_params.recommended_horizon_s)  # type: ignore[attr-defined]
 
+    def resolved_coarse_dt_s(self, model_params: object | None = None) -> float:
+        """The rollouts' coarse step in seconds: ``coarse_dt_s`` or the model preset's
+        validated one (``ModelParams.recommended_coarse_dt_s``), never below ``dt_s``."""
+        if self.coarse_dt_s is not None:
+            return float(self.coarse_dt_s)
+        from companion.core import params as _params
+
+        if model_params is None:
+            name = self.model_preset if self.model_preset is not None else _params.DEFAULT_PRESET
+            model_params = _params.get_preset(name)
+        return max(float(model_params.recommended_coarse_dt_s), self.dt_s)  # type: ignore[attr-defined]
+
     def resolved_estimate_error(self, model_params: object):
         """The estimator tube's bounds: these keys where set, else the model preset's
         (``ModelParams.estimate_error``), as a ``params.EstimateErrorBounds``."""
@@ -341,6 +354,7 @@ UNSET_MEANING = {"integral_fallback_bound_mps2": "PX4's anti-windup bounds for t
 # Keys whose None means "the model preset's value" (or UNSET_MEANING's).
 _OPTIONAL = (
     "horizon_s",
+    "coarse_dt_s",
     "estimate_position_error_m",
     "estimate_position_drift_mps",
     "estimate_position_error_max_m",

@@ -232,6 +232,11 @@ class ModelParams:
     recommended_horizon_s: float = _f(
         "s", 0.1, 30.0, "stopping time from 5 m/s plus margin", default=2.0
     )
+    # The rollouts' coarse step (FilterConfig.coarse_dt_s) at which the filter's schedule is
+    # validated against 1 ms rollouts of this model (tests/core/test_rollout_schedule.py).
+    recommended_coarse_dt_s: float = _f(
+        "s", 0.001, 0.08, "validated coarse rollout step", default=0.05
+    )
 
     def validate(self) -> ModelParams:
         """Check every field against its range; return self. Raises ValueError."""
@@ -374,6 +379,7 @@ PX4_V116 = ModelParams(
     backup="position_hold",
     estimate_error=PX4_SIH_ESTIMATE,
     recommended_horizon_s=6.0,
+    recommended_coarse_dt_s=0.08,
 )
 """PX4 v1.16's own loop (position P, velocity PID with its integral, tilt limit
 MPC_TILTMAX_AIR 45 deg) with its parameter defaults, on the default airframe, fitted to PX4's

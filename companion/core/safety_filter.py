@@ -70,17 +70,18 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    plan enters the margin later or dips less.
 
 Rollout schedule. A plan's rollout takes ``dt_s`` steps (10 ms) through the setpoint in
-flight, the commit hold and the backup's first FINE_BACKUP_S (0.3 s: the attitude and thrust
-transient of the new setpoint), then ``coarse_dt_s`` steps (50 ms) to T after the commit
-hold, where only the position, velocity and integral modes are left to follow (RK4 on the
-fastest, the derivative filter at 31 rad/s, diverges at 0.1 s). 166 steps instead of 621 for
-px4-v1.16's T = 6 s. Sample k stands for its box, the hull of it and the midpoints of its
-chords to its neighbours, so the boxes cover the polyline through the samples (a slide along
-a wall keeps its exact clearance, where a ball of dt/2 |v| around each sample would lose
-12 cm at 5 m/s over 50 ms); the rollout's distance from the true flow of the model, RK4's
-error and the path's from the chords, is bounded by ROLLOUT_ERROR_PER_M x the path flown +
-ROLLOUT_CHORD x |dv| dt, validated against 1 ms rollouts
-(``tests/core/test_rollout_schedule.py``) and counted in every sample.
+flight, the commit hold and the backup's first FINE_BACKUP_S (0.2 s: the attitude and thrust
+transient of the new setpoint), then ``coarse_dt_s`` steps to T after the commit hold, where
+only the position, velocity and integral modes are left to follow: the model preset's
+validated step (``ModelParams.recommended_coarse_dt_s``: 80 ms for px4-v1.16, 50 ms for
+paper; RK4 on the fastest mode, the derivative filter at 31 rad/s, diverges above 88 ms).
+114 steps instead of 621 for px4-v1.16's T = 6 s. Sample k stands for its box, the hull of
+it and the midpoints of its chords to its neighbours, so the boxes cover the polyline
+through the samples (a slide along a wall keeps its exact clearance, where a ball of dt/2 |v|
+around each sample would lose 20 cm at 5 m/s over 80 ms); the rollout's distance from the
+true flow of the model, RK4's error and the path's from the chords, is bounded by
+ROLLOUT_ERROR_PER_M x the path flown + ROLLOUT_CHORD x |dv| dt, validated against 1 ms
+rollouts (``tests/core/test_rollout_schedule.py``) and counted in every sample.
 
 Guarantee. If the plan committed at step i is safe (tightened h ≥ 0 along it), the zero
 candidate at step i + 1 is exactly the tail of that plan (under a position-hold backup: the
@@ -203,7 +204,7 @@ __all__ = ["CloudSnapshot", "Command", "Decision", "Reason", "SafetyFilter", "Ve
 _UPPER_M = 1.0e3
 # The rollout schedule (module doc, "Rollout schedule"): the backup's first FINE_BACKUP_S at
 # dt_s (the attitude and thrust transient of a new setpoint), then coarse_dt_s.
-FINE_BACKUP_S = 0.3
+FINE_BACKUP_S = 0.2
 # The rollouts' error, counted in every sample's tightening (_filter_kernels._tightening):
 # ROLLOUT_ERROR_PER_M x the path flown to the sample's box + ROLLOUT_CHORD x |dv| dt of its
 # intervals, the 1 ms path's distance from the polyline through the samples, which the
@@ -211,7 +212,9 @@ FINE_BACKUP_S = 0.3
 # states, commands and plans of either preset (tests/core/test_rollout_schedule.py): RK4's
 # own error is at most 7.4e-4 of the path (across the model's kinks, the tilt limit and
 # anti-windup; the same with uniform 10 ms steps), a chord's at most ~|dv| dt / 8 (that of a
-# constant acceleration), and the two terms below bound the sum with a factor 1.7 to spare.
+# constant acceleration), and the two terms below bound the sum with a factor 1.7 to spare
+# (px4-v1.16 at its 80 ms coarse step: 0.57 of the bound, 0.57 at 50 ms too; paper at 50 ms:
+# 0.49, at 80 ms 0.96, hence its 50 ms; a 0.1 s fine backup part reaches 1.12: too short).
 # Both vanish at rest: a vehicle that stands still keeps its exact h.
 ROLLOUT_ERROR_PER_M = 1e-3
 ROLLOUT_CHORD = 0.25
@@ -278,7 +281,8 @@ class SafetyFilter:
         # The rollout schedule (module doc): dt_s through the commands and the backup's
         # first FINE_BACKUP_S, then coarse_dt_s (a multiple of dt_s) to T after the commit.
         n_uniform = max(1, int(round(self.horizon_s / self.dt_s)))
-        self.coarse_steps = max(1, int(round(config.coarse_dt_s / self.dt_s)))
+        coarse_dt_s = config.resolved_coarse_dt_s(model_params)
+        self.coarse_steps = max(1, int(round(coarse_dt_s / self.dt_s)))
         self.coarse_dt_s = self.coarse_steps * self.dt_s
         fine_backup = min(n_uniform, _steps(FINE_BACKUP_S, self.dt_s))
         n_coarse = -(-(n_uniform - fine_backup) // self.coarse_steps)  # ceil
@@ -505,7 +509,7 @@ class SafetyFilter:
         ranked_by = _RANK_NAMES[int(out[fk.O_LEAST_UNSAFE])]
         least_unsafe = ranked_by != ""
         recovering = bool(out[fk.O_RECOVERING] > 0.0)
-        if not (np.all(np.isfinite(v_safe)) and math.isfinite(yaw_safe)):
+        if not all(math.isfinite(c) for c in (*v_safe.tolist(), yaw_safe)):
             # Cannot happen for a validated state; never let it out.
             v_safe[:] = 0.0
             yaw_safe = 0.0

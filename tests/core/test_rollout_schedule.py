@@ -151,7 +151,9 @@ def test_the_schedule_is_fine_through_the_commands_and_the_backup_transient():
     # THEN the steps are dt_s up to the backup's first FINE_BACKUP_S, coarse_dt_s after
     assert filt.fine_steps == k_fine
     np.testing.assert_allclose(dt[:k_fine], filt.dt_s)
-    np.testing.assert_allclose(dt[k_fine:], FilterConfig().coarse_dt_s)
+    np.testing.assert_allclose(dt[k_fine:], filt.coarse_dt_s)
+    # (the preset's validated coarse step, the one the 1 ms test above checks)
+    assert filt.coarse_dt_s == pytest.approx(get_preset(DEFAULT_PRESET).recommended_coarse_dt_s)
     # AND a commit plan's backup lasts at least the horizon T
     n = filt.latency_steps + filt.commit_steps + filt.n_backup
     t_backup = t[n] - t[filt.latency_steps + filt.commit_steps]
@@ -163,6 +165,22 @@ def test_the_schedule_is_fine_through_the_commands_and_the_backup_transient():
     assert tube[fk.TUBE_CHORD] == ROLLOUT_CHORD
     t_at = int(tube[fk.TUBE_T_AT])
     np.testing.assert_array_equal(tube[t_at : t_at + len(t)], t)
+
+
+def test_each_preset_has_its_validated_coarse_step_and_a_set_one_wins():
+    cfg = FilterConfig()
+    assert cfg.coarse_dt_s is None
+    for name in PRESETS:
+        params = get_preset(name)
+        filt = SafetyFilter(cfg, params)
+        assert filt.coarse_dt_s == pytest.approx(params.recommended_coarse_dt_s)
+        assert cfg.resolved_coarse_dt_s(params) == params.recommended_coarse_dt_s
+        set_one = SafetyFilter(cfg.replace(coarse_dt_s=0.03), params)
+        assert set_one.coarse_dt_s == pytest.approx(0.03)
+    # (px4-v1.16's 80 ms; the paper preset's 50 ms: at 80 ms its worst 1 ms point sits at
+    # 0.96 of the bound)
+    assert get_preset("px4-v1.16").recommended_coarse_dt_s == 0.08
+    assert get_preset("paper").recommended_coarse_dt_s == 0.05
 
 
 def test_coarse_dt_equal_to_dt_is_the_uniform_rollout():

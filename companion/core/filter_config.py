@@ -183,8 +183,8 @@ class FilterConfig:
     band_stop_factor: float = 0.0
     horizon_s: float | None = None
     dt_s: float = 0.01
-    # Two-rate rollouts: dt_s through the commands and the backup's first 0.3 s, then this
-    # (safety_filter, "Rollout schedule"); dt_s itself: uniform steps.
+    # Two-rate rollouts: dt_s through the commands and the backup's first 0.2 s, then this
+    # (safety_filter, "Rollout schedule"); None: the preset's validated step; dt_s: uniform.
     coarse_dt_s: float | None = None
     command_period_s: float = 0.02
     link_latency_s: float = 0.01

@@ -139,8 +139,8 @@ TUBE_T_AT = 13  # where t_k's entries begin (TUBE_INT_G + 6 rows; make_workspace
 TUBE_ROLLOUT = 14  # m per m of path, the rollout's validated integration-error bound
 TUBE_CHORD = 15  # -, the path's distance from a chord per |dv| dt of its interval (validated)
 # The commit checks' floor (trajectory_barrier's floor_m): 0 asks them only "feasible or not"
-# (a passing plan's h_T^Omega is reported as 0); inf evaluates them exactly (SafetyFilter's
-# exact_h, for diagnostics and tests). The same decisions either way.
+# (a pass reports 0, a failure the first value found below it); inf evaluates them exactly
+# (SafetyFilter's exact_h, for diagnostics and tests). The same decisions either way.
 TUBE_COMMIT_FLOOR = 16
 # From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
 # half-width (the peak position deviation an initial-integral error causes, both horizontal

@@ -159,7 +159,7 @@ for the cascade loops), added to the estimator tube in ``_filter_kernels._tighte
 Cost: two rollouts (λ's backup and the commit plan; at most two more when the candidate
 fails: ``v_b`` unless it is the blend, ``v_perf`` when zero fails too, the escape; and the
 ranking's three when none passes, each kept command: zero's is λ's backup, judged again) of
-~50 µs each for px4-v1.16 (114 steps), and ~66 box queries for a passing step: the commit
+~55 µs each for px4-v1.16 (114 steps), and ~66 box queries for a passing step: the commit
 checks ask only "feasible or not" (``trajectory_barrier``'s floor_m), while λ's backup and the
 ranking's plans are evaluated exactly; see ``companion.core._bench``. Give
 the cloud a voxel index for the performance filter (``CloudSnapshot.from_points``) so its

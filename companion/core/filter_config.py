@@ -311,24 +311,26 @@ class FilterConfig:
         """
         if self.horizon_s is not None:
             return float(self.horizon_s)
-        from companion.core import params as _params
-
-        if model_params is None:
-            name = self.model_preset if self.model_preset is not None else _params.DEFAULT_PRESET
-            model_params = _params.get_preset(name)
-        return float(model_params.recommended_horizon_s)  # type: ignore[attr-defined]
+        return float(self._preset(model_params).recommended_horizon_s)
 
     def resolved_coarse_dt_s(self, model_params: object | None = None) -> float:
         """The rollouts' coarse step in seconds: ``coarse_dt_s`` or the model preset's
-        validated one (``ModelParams.recommended_coarse_dt_s``), never below ``dt_s``."""
+        validated one (``ModelParams.recommended_coarse_dt_s``), never below ``dt_s``.
+
+        ``model_params`` (a ``ModelParams``) wins over ``model_preset`` when given.
+        """
         if self.coarse_dt_s is not None:
             return float(self.coarse_dt_s)
+        return max(float(self._preset(model_params).recommended_coarse_dt_s), self.dt_s)
+
+    def _preset(self, model_params: object | None):
+        """model_params if given, else ``model_preset``'s (the default preset if unset)."""
+        if model_params is not None:
+            return model_params
         from companion.core import params as _params
 
-        if model_params is None:
-            name = self.model_preset if self.model_preset is not None else _params.DEFAULT_PRESET
-            model_params = _params.get_preset(name)
-        return max(float(model_params.recommended_coarse_dt_s), self.dt_s)  # type: ignore[attr-defined]
+        name = self.model_preset if self.model_preset is not None else _params.DEFAULT_PRESET
+        return _params.get_preset(name)
 
     def resolved_estimate_error(self, model_params: object):
         """The estimator tube's bounds: these keys where set, else the model preset's

@@ -324,9 +324,8 @@ def test_pruned_barrier_equals_brute_force(
         assert queries <= (n + 1) + (n + 8) // 8 + 1
     # AND with a floor (the commit checks' "feasible or not": does every sample pass at
     # h >= floor?), a plan at or above it reports the floor (its entry exact for a floor at or
-    # above ENTER_H_M); one
-    # below reports a value below the floor and not below the minimum (the first sample
-    # found there), its entry not sought
+    # above ENTER_H_M); one below reports a value below the floor and not below the minimum
+    # (the first sample found there), its entry not sought
     for floor_m in (0.0, fk.ENTER_H_M, float(rng.uniform(-0.5, 1.5)), ref[1] - 1e-9):
         h_t, h_min, h_b, _, queries, k_enter = fk.trajectory_barrier(
             traj, n, tree, 0.45, 0.3, 10.0, tube, k_vel, 0.0, 1e3, ck, box, floor_m
@@ -1054,13 +1053,14 @@ def test_least_unsafe_ranks_past_saturation():
     # runs into the wall, the hold's h_T^Ω a little higher than the command away's (so the
     # old rule, by h_T^Ω, sent the hold); kept, the hold runs deeper into the tube's
     # cylinder, the command away turns before: it enters no earlier (on the same sample of
-    # the 80 ms coarse grid, at 0.41 s; a sample later on 10 ms samples) and dips 0.17 m less
+    # the 80 ms coarse grid, at 0.41 s; a sample later on 10 ms samples) and dips less by
+    # more than the ranking's tolerance (0.17 m measured)
     filt, d, cloud = _creeping_at_a_wall("px4-v1.16", 2.5, 5.0, (-1.0, 0.0, 0.0))
     plans = _brute_plans(filt, d, cloud)
     assert all(p["h_T"] < 0.0 for p in plans.values())
     assert plans["zero"]["h_T"] > plans["candidate"]["h_T"]  # ranking by h_T^Ω: zero
     assert plans["candidate"]["enter"] >= plans["zero"]["enter"]
-    assert plans["candidate"]["h_min"] > plans["zero"]["h_min"] + 0.1
+    assert plans["candidate"]["h_min"] > plans["zero"]["h_min"] + fk.LEAST_UNSAFE_TOL_M
     # THEN the command away is sent, not the hold
     assert d.least_unsafe
     by = "entry" if plans["candidate"]["enter"] > plans["zero"]["enter"] else "h_min"

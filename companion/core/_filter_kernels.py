@@ -61,7 +61,10 @@ box is too far (one box query per chunk of 8 samples) or the triangle inequality
 ``d_anchor - |p_k - p_anchor| - reach_k`` (anchor: the last queried sample; reach: of the
 box) is; every query passes the
 running minimum (shifted by the sample's own tightening) as ``upper_m``. Sample 0 is queried
-first: the fastest part of a backup usually holds the minimum (e.g. above a floor).
+first: the fastest part of a backup usually holds the minimum (e.g. above a floor). The commit
+checks only ask whether every sample is at or above a floor (``floor_m``: the running minimum
+is capped there, and the search stops at the first value found below it); λ's backup and the
+least-unsafe ranking get the exact minimum.
 h_b = (stop_speed - |v_T|) * stop_barrier_time: positive iff the end state is slower than
 ``stop_speed``; scaled to metres so that, at rest, it does not cap h_T^Ω below the λ scale.
 The barrier also returns the first sample whose tightened h is below ENTER_H_M (the plan

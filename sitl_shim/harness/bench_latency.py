@@ -61,7 +61,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_shim.harness.processes import free_port, start_process, stop_process_group
+from sitl_shim.harness.processes import free_ports, start_process, stop_process_group
 
 MISSED_FACTOR = 1.5
 SPEED_MARK_MPS = 1e-3
@@ -404,10 +404,8 @@ def bench_rate(
 ) -> dict:
     """One run at ``rate_hz``; returns the row of the JSON report. ``daemon_set``: more
     ``section.key=value`` overrides for ``backstop run`` (e.g. service.realtime_priority=10)."""
-    autopilot = free_port()
-    planner_port = free_port()
-    shim_zenoh = free_port(socket.SOCK_STREAM)
-    daemon_zenoh = free_port(socket.SOCK_STREAM)
+    autopilot, planner_port, shim_bind = free_ports(3)
+    shim_zenoh, daemon_zenoh = free_ports(2, socket.SOCK_STREAM)
     cfg = tmp / f"backstop_{rate_hz:g}.toml"
     cfg.write_text(
         f"""
@@ -430,7 +428,7 @@ multicast_scouting = false
         procs.append(
             start_process(
                 ["-m", "sitl_shim", "--world", "wall", "--gains", "paper",
-                 "--api-port", str(relay.shim_port), "--api-bind-port", str(free_port()),
+                 "--api-port", str(relay.shim_port), "--api-bind-port", str(shim_bind),
                  "--no-gcs", "--zenoh-listen", f"tcp/127.0.0.1:{shim_zenoh}",
                  "--summary", str(tmp / f"summary_{rate_hz:g}.json"),
                  "--duration", str(seconds + 200)],

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -25,11 +26,53 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE_CONFIG = REPO_ROOT / "deploy" / "backstop.toml"
 
 
+def _ephemeral_range() -> tuple[int, int]:
+    """The kernel's range for automatically assigned ports (Linux; its default elsewhere)."""
+    try:
+        low, high = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(low), int(high)
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def free_ports(count: int, kind: int = socket.SOCK_DGRAM) -> list[int]:
+    """``count`` distinct loopback ports that are free now (UDP by default;
+    ``socket.SOCK_STREAM`` for TCP).
+
+    Drawn below the kernel's ephemeral range: a port handed out by ``bind(0)`` is in that
+    range, so any socket that sends before binding (a MAVSDK server, a Zenoh session, a
+    pymavlink ``udpout`` of an earlier test still closing) can take it between our choice and
+    the child's bind, which is how a CI run once failed with "address in use". Every probe
+    socket stays open until all ``count`` are chosen, so the ports are distinct.
+    """
+    low, _ = _ephemeral_range()
+    candidates = list(range(20000, low)) if low > 21024 else []
+    random.shuffle(candidates)
+    held: list[socket.socket] = []
+    try:
+        for port in candidates:
+            if len(held) == count:
+                break
+            s = socket.socket(socket.AF_INET, kind)
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                s.close()
+                continue
+            held.append(s)
+        while len(held) < count:  # no room below the range: let the kernel choose
+            s = socket.socket(socket.AF_INET, kind)
+            s.bind(("127.0.0.1", 0))
+            held.append(s)
+        return [s.getsockname()[1] for s in held]
+    finally:
+        for s in held:
+            s.close()
+
+
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    """A loopback port that is free now (UDP by default; ``socket.SOCK_STREAM`` for TCP)."""
-    with contextlib.closing(socket.socket(socket.AF_INET, kind)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port that is free now; see :func:`free_ports` for several at once."""
+    return free_ports(1, kind)[0]
 
 
 class Ports:
@@ -38,11 +81,8 @@ class Ports:
     ``daemon_zenoh`` (peers do not relay, so an observer connects to both)."""
 
     def __init__(self) -> None:
-        self.autopilot = free_port()
-        self.shim_bind = free_port()
-        self.planner = free_port()
-        self.shim_zenoh = free_port(socket.SOCK_STREAM)
-        self.daemon_zenoh = free_port(socket.SOCK_STREAM)
+        self.autopilot, self.shim_bind, self.planner = free_ports(3)
+        self.shim_zenoh, self.daemon_zenoh = free_ports(2, socket.SOCK_STREAM)
 
 
 def child_env() -> dict:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_shim.harness.processes import free_port, start_process, stop_process_group
+from sitl_shim.harness.processes import free_port, free_ports, start_process, stop_process_group
 
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = 190
@@ -99,12 +99,12 @@ class MavClient:
         return [m for m in self.of_type("COMMAND_ACK", messages) if m.command == command]
 
 
-def free_udp_port() -> int:
-    return free_port(socket.SOCK_DGRAM)
-
-
 def free_tcp_port() -> int:
     return free_port(socket.SOCK_STREAM)
+
+
+def free_udp_ports(count: int) -> list[int]:
+    return free_ports(count, socket.SOCK_DGRAM)
 
 
 def start_shim(args: list[str], log_path: Path) -> subprocess.Popen:

@@ -15,7 +15,7 @@ from sitl_shim.cli import main
 from sitl_shim.pairings import DEFAULT_PAIRING
 from tests.shim._shim_helpers import (
     free_tcp_port,
-    free_udp_port,
+    free_udp_ports,
     start_shim,
     stop_shim,
 )
@@ -96,7 +96,7 @@ class _UdpPeer:
 
 def test_realtime_run_speaks_mavlink_on_px4_ports_and_writes_a_summary(tmp_path):
     # GIVEN the shim run in process for 4 simulated seconds at 2x, ODOMETRY dropped by fault
-    api_port, api_bind, gcs_port, gcs_bind = (free_udp_port() for _ in range(4))
+    api_port, api_bind, gcs_port, gcs_bind = free_udp_ports(4)
     peer = _UdpPeer(api_port)
     gcs = _UdpPeer(gcs_port)
     summary_path = tmp_path / "summary.json"
@@ -158,11 +158,12 @@ def test_process_publishes_truth_and_lidar_over_zenoh_and_stops_on_sigint(tmp_pa
 
     # GIVEN the shim process listening for Zenoh on a free loopback port
     zenoh_port = free_tcp_port()
+    api_port, api_bind = free_udp_ports(2)
     summary_path = tmp_path / "summary.json"
     proc = start_shim(
         [
             "--world", "wall", "--lidar", "vlp16", "--no-gcs",
-            "--api-port", str(free_udp_port()), "--api-bind-port", str(free_udp_port()),
+            "--api-port", str(api_port), "--api-bind-port", str(api_bind),
             "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--summary", str(summary_path),
         ],
         tmp_path / "shim.log",

@@ -24,7 +24,7 @@ import pytest
 from sitl_shim.harness.planner import first
 from sitl_shim.mavlink_vehicle import global_to_ned
 from sitl_shim.pairings import pairing as get_pairing
-from tests.shim._shim_helpers import free_udp_port, start_shim, stop_shim, wait_for_start
+from tests.shim._shim_helpers import free_udp_ports, start_shim, stop_shim, wait_for_start
 
 pytestmark = pytest.mark.e2e
 
@@ -43,8 +43,7 @@ async def _first(agen, predicate, timeout_s: float = STEP_TIMEOUT_S):
 @contextlib.contextmanager
 def _shim(tmp_path, pairing: str):
     """A shim process on free ports flying ``pairing``; yields its API port, then stops it."""
-    api_port, api_bind = free_udp_port(), free_udp_port()
-    gcs_port, gcs_bind = free_udp_port(), free_udp_port()
+    api_port, api_bind, gcs_port, gcs_bind = free_udp_ports(4)
     proc = start_shim(
         [
             "--world", "wall", "--lidar", "none", "--no-zenoh", "--pairing", pairing,

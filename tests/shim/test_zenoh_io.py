@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from sitl_shim.harness.processes import free_port
 from sitl_shim.pointcloud2 import decode_pointcloud2
 from sitl_shim.zenoh_io import (
     POINTCLOUD2_TYPE_HASH,
@@ -22,9 +23,7 @@ from sitl_shim.zenoh_io import (
 
 
 def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port(socket.SOCK_STREAM)
 
 
 def test_type_hash_is_the_ros2_golden_value():

@@ -39,7 +39,9 @@ they are laid out as columns (N x, then N y, then N z, little-endian) and byte-s
 of every value, then byte 1, ...; HDF5's "shuffle" filter). Log the points of the
 ``PointIndex`` the filter used (``index.points``, tree order): the replay rebuilds exactly
 that tree from them. A daemon that rounds its cloud to float32 before indexing halves this
-record.
+record. An index whose points carry ages (``PointIndex.ages_s``, some non-zero) appends a
+second zlib stream after the first: the N ages as float64, in tree order (a reader finds it
+in the first stream's unused data).
 
 ``S`` step: ``now_s f64, flags u16``, then these fields in this order, each present only if
 its flag is set (bytes in parentheses):
@@ -67,7 +69,8 @@ A typical step (state, command, cloud and a nearest point) is 292 bytes, 301 wit
 instead of the last step's decision (``SafetyFilter.note_sent``; a ``reset`` is all zeros).
 
 Reading yields dicts: ``{"kind": "header", ...JSON...}``, ``{"kind": "cloud", "cloud_id",
-"stamp_s", "points" (N, 3) float64}``, ``{"kind": "sent", "now_s", "command" (4,)}`` and
+"stamp_s", "points" (N, 3) float64, "ages_s" (N,) float64 | None}``, ``{"kind": "sent",
+"now_s", "command" (4,)}`` and
 ``{"kind": "step", "now_s", "state": {"stamp_s", "x"} | None, "command": {"stamp_s", "v_des",
 "yaw_rate"} | None, "cloud_id": int | None, "decision": {...}}`` whose decision has the keys of
 :meth:`Decision.to_record` (plus ``v_b``) at the stored precision, non-finite values kept as
@@ -233,7 +236,14 @@ def encode_cloud(cloud_id: int, stamp_s: float, points: object, level: int = 1) 
     cols = np.ascontiguousarray(data.T, dtype=data.dtype.newbyteorder("<"))
     shuffled = np.ascontiguousarray(cols.reshape(-1).view(np.uint8).reshape(-1, itemsize).T)
     head = _CLOUD_HEAD.pack(int(cloud_id), float(stamp_s), arr.shape[0], itemsize)
-    return head + zlib.compress(shuffled.tobytes(), level)
+    out = head + zlib.compress(shuffled.tobytes(), level)
+    ages = getattr(points, "ages_s", None)
+    if ages is not None and np.any(np.asarray(ages) != 0.0):
+        ages = np.ascontiguousarray(ages, dtype="<f8")
+        if ages.shape != (arr.shape[0],):
+            raise ValueError(f"ages_s must have shape ({arr.shape[0]},), got {ages.shape}")
+        out += zlib.compress(ages.tobytes(), level)
+    return out
 
 
 def encode_step(
@@ -708,14 +718,26 @@ def _decode_cloud(p: bytes) -> dict:
     cloud_id, stamp, n, itemsize = _CLOUD_HEAD.unpack_from(p, 0)
     if itemsize not in (4, 8):
         raise ValueError(f"cloud itemsize {itemsize} is not 4 or 8")
-    raw = zlib.decompress(p[_CLOUD_HEAD.size :])
+    stream = zlib.decompressobj()
+    raw = stream.decompress(p[_CLOUD_HEAD.size :]) + stream.flush()
+    ages = None
+    if stream.unused_data:
+        ages = np.frombuffer(zlib.decompress(stream.unused_data), dtype="<f8").astype(np.float64)
+        if ages.shape[0] != n:
+            raise ValueError(f"cloud {cloud_id}: {ages.shape[0]} ages for {n} points")
     if len(raw) != n * 3 * itemsize:
         raise ValueError(f"cloud {cloud_id}: {len(raw)} bytes for {n} points")
     dtype = np.dtype("<f4") if itemsize == 4 else np.dtype("<f8")
     unshuffled = np.frombuffer(raw, dtype=np.uint8).reshape(itemsize, -1).T
     cols = np.ascontiguousarray(unshuffled).view(dtype).reshape(3, n)
     points = np.ascontiguousarray(cols.T, dtype=np.float64)
-    return {"kind": "cloud", "cloud_id": cloud_id, "stamp_s": stamp, "points": points}
+    return {
+        "kind": "cloud",
+        "cloud_id": cloud_id,
+        "stamp_s": stamp,
+        "points": points,
+        "ages_s": ages,
+    }
 
 
 class LogReader:

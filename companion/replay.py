@@ -248,7 +248,8 @@ def tree_from_ordered_points(points: np.ndarray) -> tuple:
         left, right = bounds[2 * parents + 1], bounds[2 * parents + 2]
         bounds[parents, :3] = np.minimum(left[:, :3], right[:, :3])
         bounds[parents, 3:] = np.maximum(left[:, 3:], right[:, 3:])
-    return (pts, bounds, start, end)
+    grow = np.zeros((n, 2))  # the points' own growth: with_growth sets it from their ages
+    return (pts, bounds, start, end, grow, np.zeros((n_nodes, 2)))
 
 
 class _Replayer:
@@ -289,7 +290,7 @@ class _Replayer:
         points = rec["points"]
         if not np.array_equal(PointIndex.build(points).points, points):
             self.report.reordered_clouds += 1
-        index = PointIndex(tree_from_ordered_points(points))
+        index = PointIndex(tree_from_ordered_points(points), ages_s=rec.get("ages_s"))
         cid = int(rec["cloud_id"])
         self.clouds[cid] = CloudSnapshot(rec["stamp_s"], index)
         self.clouds.move_to_end(cid)
@@ -464,6 +465,8 @@ def _dump(path: str) -> int:
             if rec["kind"] == "cloud":
                 out["n_points"] = int(rec["points"].shape[0])
                 del out["points"]
+                ages = out.pop("ages_s", None)
+                out["max_age_s"] = None if ages is None else float(ages.max(initial=0.0))
             elif rec["kind"] == "step":
                 if rec["state"] is not None:
                     out["state"] = {**rec["state"], "x": rec["state"]["x"].tolist()}

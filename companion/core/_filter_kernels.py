@@ -145,6 +145,11 @@ TUBE_CHORD = 15  # -, the path's distance from a chord per |dv| dt of its interv
 # (a pass reports 0, a failure the first value found below it); inf evaluates them exactly
 # (SafetyFilter's exact_h, for diagnostics and tests). The same decisions either way.
 TUBE_COMMIT_FLOOR = 16
+# The vertical position-error change, where it grows faster than the round rho: its rate
+# (m/s) and bound (m) from TUBE_RHO0 (zero rate: the round rho covers it). The points the
+# memory kept out of view carry their own age on top (with_growth in the index).
+TUBE_RHO_RATE_Z = 17
+TUBE_RHO_MAX_Z = 18
 # From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
 # half-width (the peak position deviation an initial-integral error causes, both horizontal
 # axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's,
@@ -152,7 +157,7 @@ TUBE_COMMIT_FLOOR = 16
 # bounds beta_h and beta_v in them): r_h_vel(t_k), r_h_hold(t_k), r_v_vel(t_k), r_v_hold(t_k),
 # its horizontal radius and vertical half-height while velocity-controlled and once the hold
 # has begun; then t_k (s).
-TUBE_INT_G = 17
+TUBE_INT_G = 19
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity, the escape (away
 # from the nearest point at push_max, through the performance filter; tried last).
 C_CANDIDATE = 0
@@ -325,7 +330,7 @@ def nearest_uncovered(tree, px, py, pz, upper_m, dirs, planes, k, cover_tilt, st
     farther than the best so far or lies wholly behind a direction plane. Distance ties break
     by coordinates. Returns (dist, index) or (upper_m, -1).
     """
-    points, bounds, node_start, node_end = tree
+    points, bounds, node_start, node_end, _, _ = tree
     if points.shape[0] == 0:
         return upper_m, -1
     first_leaf = (bounds.shape[0] - 1) // 2
@@ -630,7 +635,12 @@ def _tightening(traj, n, clear_radius_m, tube, k_vel, ck):
     (w = the cloud's age); under a position hold the estimate is regulated to the point, so
     the window runs on to the sample (w = age + t_k - t_{k_vel}, counted up to TUBE_WINDOW:
     later samples are checked again against newer clouds before they come; t_k: the tube's
-    times). TUBE_POINT adds the cloud's own quantisation (CloudSnapshot.point_error_m).
+    times). Vertically the change may grow faster (TUBE_RHO_RATE_Z, up to TUBE_RHO_MAX_Z): the
+    excess over rho lengthens the cylinder. A point the memory kept out of view is older
+    than the cloud's stamp by its own age a: its change over w + a is at most rho(w) +
+    min(TUBE_RHO_RATE a, TUBE_RHO_MAX - TUBE_RHO0) (and so vertically), which the index adds to
+    the cylinder for that point (``_index_kernels.with_growth``, set by the filter).
+    TUBE_POINT adds the cloud's own quantisation (CloudSnapshot.point_error_m).
     Plus the initial integral's interval: TUBE_INT_BOUND x g_xy(t_k) (tube[TUBE_INT_G + k])
     + TUBE_INT_BOUND_Z x g_z(t_k) (tube[tube[TUBE_INT_GZ_AT] + k]), the most an integral
     error inside the box can move sample k (integral_tube, per column by the triangle
@@ -663,6 +673,8 @@ def _tightening(traj, n, clear_radius_m, tube, k_vel, ck):
             r_h = tube[bias_at + rows + k]
             r_v = tube[bias_at + 3 * rows + k]
         rho = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE] * w, tube[TUBE_RHO_MAX])
+        rho_z = min(tube[TUBE_RHO0] + tube[TUBE_RHO_RATE_Z] * w, tube[TUBE_RHO_MAX_Z])
+        r_v += max(0.0, rho_z - rho)
         grow = rho + tube[TUBE_POINT] + rollout_per_m * (path_m + half_next)
         grow += chord * max(bend_prev, bend_next)
         grow += int_bound * tube[TUBE_INT_G + k] + int_bound_z * tube[gz_at + k]
@@ -785,6 +797,8 @@ def trajectory_barrier(
             if not math.isfinite(traj[k, i]):
                 return -math.inf, -math.inf, -math.inf, k, 0, -1
     _tightening(traj, n, clear_radius_m, tube, k_vel, ck)
+    grow_h = tree[5][0, 0]  # the largest cylinder growth of a point (index's with_growth)
+    grow_v = tree[5][0, 1]
     h_b = (stop_speed_mps - _speed(traj, n)) * hb_time_s
     check = floor_m < math.inf  # "feasible or not": stop at the first value below floor_m
     best = math.inf  # running minimum of the (lower bounds of) h_k
@@ -898,8 +912,9 @@ def trajectory_barrier(
             z = traj[k, 2]
             sample_box = _sample_box(traj, k, n)
             lb = a_d - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2) - sample_box[6]
-            # the cylinder's farthest point from its centre is sqrt(r_h^2 + r_v^2) away
-            if lb - math.sqrt(ck[1, k] ** 2 + ck[2, k] ** 2) >= bound:
+            # the cylinder's farthest point from its centre is sqrt(r_h^2 + r_v^2) away (with
+            # the largest growth a point of the cloud adds to it)
+            if lb - math.hypot(ck[1, k] + grow_h, ck[2, k] + grow_v) >= bound:
                 continue
             h, d, i = _box_h(tree, ck, k, sample_box, bound)
             queries += 1

@@ -6,12 +6,16 @@ filter, paper §III and §IV.E) to the nearest raw cloud point. These kernels ar
 inside other numba kernels, so the index is a *plain tuple of numpy arrays* and every query
 is an allocation-free ``@njit`` function.
 
-Tree layout (``tree = (points, bounds, node_start, node_end)``):
+Tree layout (``tree = (points, bounds, node_start, node_end, grow, node_grow)``):
 
 - ``points`` (M, 3) float64: the cloud, reordered so that every node owns a contiguous range.
 - ``bounds`` (n_nodes, 6) float64: the tight axis-aligned bounding box of each node's points,
   ``[lo_x, lo_y, lo_z, hi_x, hi_y, hi_z]``; an empty node has ``lo = +inf, hi = -inf``.
 - ``node_start``, ``node_end`` (n_nodes,) int64: the node's range ``[start, end)`` in ``points``.
+- ``grow`` (M, 2) float64: how much each point's own position error grows the cylinder of a
+  cylinder query, horizontally and vertically (m, >= 0; zero for a point as exact as the
+  cloud's stamp; :func:`with_growth` sets it from the points' ages, the safety filter's
+  out-of-view memory term); ``node_grow`` (n_nodes, 2): its maxima over each node's points.
 
 It is a balanced k-d tree in implicit heap order: node ``i`` has children ``2i+1`` and ``2i+2``,
 every leaf sits at the same depth, ``n_nodes = 2**(depth+1) - 1`` and node ``i`` is a leaf iff
@@ -230,7 +234,9 @@ def build_tree_with_perm(points):
         for ax in range(3):
             bounds[node, ax] = min(bounds[left, ax], bounds[right, ax])
             bounds[node, 3 + ax] = max(bounds[left, 3 + ax], bounds[right, 3 + ax])
-    return (pts, bounds, node_start, node_end), perm
+    grow = np.zeros((n, 2), dtype=np.float64)
+    node_grow = np.zeros((n_nodes, 2), dtype=np.float64)
+    return (pts, bounds, node_start, node_end, grow, node_grow), perm
 
 
 @njit(cache=True)
@@ -238,6 +244,35 @@ def build_tree(points):
     """Build the static tree of an (M, 3) float64 finite cloud; see the module docstring."""
     tree, _ = build_tree_with_perm(points)
     return tree
+
+
+@njit(cache=True)
+def with_growth(tree, ages_s, rate_h, cap_h, rate_v, cap_v):
+    """``tree`` with each point's cylinder growth set from its age (s, >= 0, tree order):
+    min(rate_h age, cap_h) horizontally, min(rate_v age, cap_v) vertically (m), and the
+    node maxima (bottom-up). The points, boxes and ranges are shared, not copied."""
+    points, bounds, node_start, node_end, _, _ = tree
+    n = points.shape[0]
+    n_nodes = bounds.shape[0]
+    first_leaf = (n_nodes - 1) // 2
+    grow = np.zeros((n, 2), dtype=np.float64)
+    node_grow = np.zeros((n_nodes, 2), dtype=np.float64)
+    for i in range(n):
+        a = ages_s[i]
+        if a > 0.0:  # (a NaN age grows by the caps: fails closed)
+            grow[i, 0] = min(rate_h * a, cap_h)
+            grow[i, 1] = min(rate_v * a, cap_v)
+        elif not (a <= 0.0):
+            grow[i, 0] = cap_h
+            grow[i, 1] = cap_v
+    for node in range(first_leaf, n_nodes):
+        for i in range(node_start[node], node_end[node]):
+            node_grow[node, 0] = max(node_grow[node, 0], grow[i, 0])
+            node_grow[node, 1] = max(node_grow[node, 1], grow[i, 1])
+    for node in range(first_leaf - 1, -1, -1):
+        for c in range(2):
+            node_grow[node, c] = max(node_grow[2 * node + 1, c], node_grow[2 * node + 2, c])
+    return (points, bounds, node_start, node_end, grow, node_grow)
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,12 +318,23 @@ def _gap2_cyl(bounds, node, lox, loy, loz, hix, hiy, hiz, rh, rv):
     return _cyl2(gx, gy, gz, rh, rv)
 
 
+@njit(cache=True, inline="always")
+def _node_key(bounds, node_grow, aged, node, lox, loy, loz, hix, hiy, hiz, rh, rv):
+    """_gap2_cyl of a node, its cylinder grown by the node's largest point growth if aged."""
+    if aged:
+        rh += node_grow[node, 0]
+        rv += node_grow[node, 1]
+    return _gap2_cyl(bounds, node, lox, loy, loz, hix, hiy, hiz, rh, rv)
+
+
 @njit(cache=True)
 def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
     """Nearest point to the box [lo, hi] strictly closer than ``upper_m``; see nearest_to_box.
     With a cylinder (rh, rv > 0; nearest_to_cylinder): the least signed distance from a
-    cylinder centred anywhere in the box, a lower bound (exact for a point box)."""
-    points, bounds, node_start, node_end = tree
+    cylinder centred anywhere in the box, a lower bound (exact for a point box). Each point's
+    own growth (``grow``, the module doc) widens the cylinder for that point: its nodes are
+    pruned with their maxima (``node_grow``), which bound every point inside."""
+    points, bounds, node_start, node_end, grow, node_grow = tree
     if not (
         math.isfinite(lox)
         and math.isfinite(loy)
@@ -297,10 +343,14 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
         and math.isfinite(hiy)
         and math.isfinite(hiz)
     ):
-        return -min(rh, rv), -1
+        return -min(rh + node_grow[0, 0], rv + node_grow[0, 1]), -1
+    if points.shape[0] == 0:
+        return upper_m, -1
+    # Points that grow the cylinder: the nodes use their maxima, the points their own.
+    aged = node_grow[0, 0] > 0.0 or node_grow[0, 1] > 0.0
     # The least distance there can be: 0, or a cylinder's -min(rh, rv) (a point at its centre).
-    floor_m = -min(rh, rv)
-    if points.shape[0] == 0 or not (upper_m > floor_m):
+    floor_m = -min(rh + node_grow[0, 0], rv + node_grow[0, 1])
+    if not (upper_m > floor_m):
         return upper_m, -1
     floor2 = -(floor_m * floor_m)
     # Search slightly beyond upper_m in squared space, then decide on the exact distance, so
@@ -311,7 +361,7 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
     best_i = -1
     n_nodes = bounds.shape[0]
     first_leaf = (n_nodes - 1) // 2
-    if _gap2_cyl(bounds, 0, lox, loy, loz, hix, hiy, hiz, rh, rv) >= best2:
+    if _node_key(bounds, node_grow, aged, 0, lox, loy, loz, hix, hiy, hiz, rh, rv) >= best2:
         return upper_m, -1
     # Stackless depth-first walk: bit d of ``pending`` says "the far child at depth d still
     # needs its (re)check when we climb back". A complete tree is never 63 levels deep.
@@ -323,8 +373,8 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
         if node < first_leaf:
             left = 2 * node + 1
             right = left + 1
-            dl = _gap2_cyl(bounds, left, lox, loy, loz, hix, hiy, hiz, rh, rv)
-            dr = _gap2_cyl(bounds, right, lox, loy, loz, hix, hiy, hiz, rh, rv)
+            dl = _node_key(bounds, node_grow, aged, left, lox, loy, loz, hix, hiy, hiz, rh, rv)
+            dr = _node_key(bounds, node_grow, aged, right, lox, loy, loz, hix, hiy, hiz, rh, rv)
             if dl <= dr:
                 near = left
                 d_near = dl
@@ -342,6 +392,7 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
                 depth += 1
                 descend = True
         else:
+            own = aged and (node_grow[node, 0] > 0.0 or node_grow[node, 1] > 0.0)
             for i in range(node_start[node], node_end[node]):
                 px = points[i, 0]
                 py = points[i, 1]
@@ -349,7 +400,10 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
                 dx = max(0.0, lox - px, px - hix)
                 dy = max(0.0, loy - py, py - hiy)
                 dz = max(0.0, loz - pz, pz - hiz)
-                d2 = _cyl2(dx, dy, dz, rh, rv)
+                if own:
+                    d2 = _cyl2(dx, dy, dz, rh + grow[i, 0], rv + grow[i, 1])
+                else:
+                    d2 = _cyl2(dx, dy, dz, rh, rv)
                 if d2 < best2:
                     best2 = d2
                     best_i = i
@@ -364,7 +418,8 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
             if pending & bit:
                 pending &= ~bit
                 far = child + 1 if child % 2 == 1 else child - 1
-                if _gap2_cyl(bounds, far, lox, loy, loz, hix, hiy, hiz, rh, rv) < best2:
+                key = _node_key(bounds, node_grow, aged, far, lox, loy, loz, hix, hiy, hiz, rh, rv)
+                if key < best2:
                     node = far
                     depth += 1
                     descend = True
@@ -428,7 +483,7 @@ def box_cylinder_nearest(tree, lox, loy, loz, hix, hiy, hiz, rh, rv, upper_m):
     """:func:`nearest_to_box_cylinder` with the box's corners as scalars (kernels that build
     boxes on the fly need no scratch array)."""
     if lox > hix or loy > hiy or loz > hiz:
-        return -min(rh, rv), -1
+        return -min(rh + tree[5][0, 0], rv + tree[5][0, 1]), -1
     return _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv)
 
 
@@ -440,7 +495,7 @@ def points_within(tree, x, y, z, radius_m, out_idx):
     total number found, which may exceed the capacity. A point counts as within when
     ``dx*dx + dy*dy + dz*dz <= radius_m*radius_m``.
     """
-    points, bounds, node_start, node_end = tree
+    points, bounds, node_start, node_end, _, _ = tree
     cap = out_idx.shape[0]
     if points.shape[0] == 0 or not (radius_m >= 0.0):
         return 0
@@ -789,9 +844,10 @@ def memory_merge(keys, points, stamps, new_keys, new_points, stamp_s, newest_s, 
 
 
 @njit(cache=True)
-def memory_select(points, stamps, now_s, max_age_s, center, radius_m):
+def memory_select(points, stamps, seen, now_s, max_age_s, center, radius_m):
     """Voxels young at ``now_s`` (``now_s - stamp <= max_age_s``) within ``radius_m`` of
-    ``center`` (squared distance <= radius**2): ``(points, stamps)`` in memory order."""
+    ``center`` (squared distance <= radius**2): ``(points, stamps, seen)`` in memory order
+    (``seen``: when each was last observed)."""
     n = points.shape[0]
     r2 = radius_m * radius_m
     keep = np.empty(n, dtype=np.bool_)
@@ -805,11 +861,13 @@ def memory_select(points, stamps, now_s, max_age_s, center, radius_m):
         count += ok
     out_points = np.empty((count, 3), dtype=np.float64)
     out_stamps = np.empty(count, dtype=np.float64)
+    out_seen = np.empty(count, dtype=np.float64)
     j = 0
     for i in range(n):
         if keep[i]:
             for ax in range(3):
                 out_points[j, ax] = points[i, ax]
             out_stamps[j] = stamps[i]
+            out_seen[j] = seen[i]
             j += 1
-    return out_points, out_stamps
+    return out_points, out_stamps, out_seen

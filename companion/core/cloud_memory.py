@@ -318,22 +318,36 @@ class CloudMemory:
         stale and a staleness check fails closed. At most ``max_points`` points: the oldest
         and then the farthest are dropped first. Does not modify the memory.
         """
+        points, _, newest, oldest = self.snapshot_with_ages(now_s, center_m, radius_m)
+        return points, newest, oldest
+
+    def snapshot_with_ages(
+        self, now_s: float, center_m: object, radius_m: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """:meth:`snapshot` and each point's age at the newest stamp: ``(points, ages_s (K,),
+        newest_stamp_s, oldest_stamp_s)``, ``ages_s = newest - when the voxel was last
+        observed`` (>= 0; the points later scans could not see are the old ones). The safety
+        filter grows its tube by them (``PointIndex.build(..., ages_s=)``): a point is placed
+        with the pose of the scan that saw it, and the estimate's error has changed since."""
         now = _finite_time(now_s, "now_s")
         center = _as_vec3(center_m, "center_m")
         r = self.radius_m if radius_m is None else float(radius_m)
         if not (r >= 0.0):
             raise ValueError(f"radius_m must be >= 0, got {radius_m!r}")
-        points, stamps = _k.memory_select(
-            self._points, self._stamps, now, self.max_age_s, center, r
+        points, stamps, seen = _k.memory_select(
+            self._points, self._stamps, self._seen, now, self.max_age_s, center, r
         )
         if points.shape[0] > self.max_points:
             order = _priority_order(points, stamps, center)[: self.max_points]
             order.sort()
             points = points[order]
             stamps = stamps[order]
+            seen = seen[order]
         if points.shape[0] == 0:
-            return np.empty((0, 3), dtype=np.float64), -math.inf, -math.inf
-        return np.ascontiguousarray(points), float(stamps.max()), float(stamps.min())
+            return np.empty((0, 3), dtype=np.float64), np.empty(0), -math.inf, -math.inf
+        newest = float(stamps.max())
+        ages = np.maximum(newest - seen, 0.0)
+        return np.ascontiguousarray(points), ages, newest, float(stamps.min())
 
     def build_index(self, now_s: float, center_m: object, crop_radius_m: float) -> PointIndex:
         """Index of ``snapshot(now_s, center_m, crop_radius_m)`` (already voxelised).

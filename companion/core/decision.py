@@ -160,6 +160,11 @@ class CloudSnapshot:
     ``point_error_m``: how far an indexed point may lie from the surface point it stands for
     (m), e.g. a voxel memory's diagonal (``CloudMemory.point_error_m``); the barrier grows
     every predicted sample by it. 0: the points are the surface samples themselves.
+
+    ``index.ages_s`` (optional, ``PointIndex.build(..., ages_s=)``): how much older than
+    ``stamp_s`` each point is (a memory's out-of-view points, ``CloudMemory
+    .snapshot_with_ages``); with ``FilterConfig.estimate_cover_point_age`` the estimator tube
+    grows by it, point by point.
     """
 
     stamp_s: float
@@ -211,6 +216,8 @@ class Decision:
         v_safe, yaw_rate_safe: what is sent to the autopilot. Always finite.
         lambda_: blend factor of eqs. (22)-(23), in [0, 1] (0 for fail-safes).
         h_now_m: h at the current position, nearest distance − (radius + hard margin).
+            With ``estimate_cover_point_age``, each point's distance less its own growth
+            (a point the memory kept out of view: its age's share of the estimator tube).
         h_T_m: h_T^Ω of the backup from the current state (eq. 9); -inf if not evaluated.
         h_b: the end-set term h_b at T, metres (see safety_filter).
         h_commit_m: h_T^Ω of the committed command's rollout (hold, then backup), as its
@@ -220,7 +227,8 @@ class Decision:
             first value found below it, not below the minimum. Zero's is h_T_m, exact.
             ``SafetyFilter(exact_h=True)`` evaluates every check exactly.
         nearest_point: the nearest cloud point to the vehicle (3,), or None.
-        nearest_distance_m: distance from the body centre to it (inf if none).
+        nearest_distance_m: distance from the body centre to it (inf if none; less its
+            own growth, as h_now_m).
         reason: the most severe :class:`Reason`.
         commit: which command passed the discrete-time commit check: "candidate", "v_b",
             "zero", "escape", or "none" (fail-safe, filter not run). "candidate" is the

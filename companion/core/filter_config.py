@@ -106,6 +106,23 @@ FIELD_SPECS: dict[str, FieldSpec] = {
         "estimator tube: longest stretch of a hold counted into the window (later samples are "
         "checked again against newer clouds); None = the preset's",
     ),
+    "estimate_position_drift_z_mps": FieldSpec(
+        0.0,
+        5.0,
+        "estimator tube: vertical growth of the position-error change with the window, where "
+        "faster than the horizontal; None = the preset's",
+    ),
+    "estimate_position_error_z_max_m": FieldSpec(
+        0.0, 10.0, "estimator tube: the vertical change's bound; None = the preset's"
+    ),
+    "estimate_cover_point_age": FieldSpec(
+        0,
+        1,
+        "estimator tube: 1 counts each point's own age into its window (the memory's "
+        "out-of-view points, placed with the pose of an older scan) and the vertical "
+        "figures; 0 counts the cloud's age only (those points are not covered)",
+        integer=True,
+    ),
     "integral_fallback_bound_mps2": FieldSpec(
         0.0,
         20.0,
@@ -198,6 +215,9 @@ class FilterConfig:
     estimate_velocity_bias_mps: float | None = None
     estimate_velocity_bias_z_mps: float | None = None
     estimate_window_s: float | None = None
+    estimate_position_drift_z_mps: float | None = None
+    estimate_position_error_z_max_m: float | None = None
+    estimate_cover_point_age: int = 0
     # The integral tube's fallback half-width (safety_filter, "PX4's velocity integral").
     integral_fallback_bound_mps2: float | None = None
     tail_box_m: float = 0.0
@@ -345,6 +365,8 @@ class FilterConfig:
             "estimate_velocity_bias_mps": "velocity_bias_mps",
             "estimate_velocity_bias_z_mps": "velocity_bias_z_mps",
             "estimate_window_s": "window_s",
+            "estimate_position_drift_z_mps": "position_drift_z_mps",
+            "estimate_position_error_z_max_m": "position_error_z_max_m",
         }
         changes = {f: getattr(self, k) for k, f in keys.items() if getattr(self, k) is not None}
         return _dc.replace(base, **changes)
@@ -363,6 +385,8 @@ _OPTIONAL = (
     "estimate_velocity_bias_mps",
     "estimate_velocity_bias_z_mps",
     "estimate_window_s",
+    "estimate_position_drift_z_mps",
+    "estimate_position_error_z_max_m",
     "integral_fallback_bound_mps2",
 )
 

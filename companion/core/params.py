@@ -181,6 +181,24 @@ class EstimateErrorBounds:
     velocity_bias_mps: float = _f("m/s", 0.0, 5.0, "horizontal velocity-bias bound", default=0.0)
     velocity_bias_z_mps: float = _f("m/s", 0.0, 5.0, "vertical velocity-bias bound", default=0.0)
     window_s: float = _f("s", 0.0, 60.0, "longest stretch of a hold counted in w", default=0.0)
+    # Vertically the change can grow faster: min(position_error_m + position_drift_z_mps w,
+    # position_error_z_max_m), where above the horizontal figure (zero: the same as it).
+    position_drift_z_mps: float = _f("m/s", 0.0, 5.0, "vertical growth with w", default=0.0)
+    position_error_z_max_m: float = _f("m", 0.0, 10.0, "its vertical bound", default=0.0)
+
+    def age_growth(self) -> tuple[float, float, float, float]:
+        """How a point older than the cloud's stamp by a grows the tube, beyond rho(w):
+        (rate_h, cap_h, rate_v, cap_v) of min(rate a, cap) horizontally and vertically (m).
+        rho(w + a) <= rho(w) + min(rate a, max - rho0) for rho(w) = min(rho0 + rate w, max)
+        (either the sum is below the bound and grows by rate a, or it is the bound)."""
+        rate_v = max(self.position_drift_z_mps, self.position_drift_mps)
+        max_v = max(self.position_error_z_max_m, self.position_error_max_m)
+        return (
+            self.position_drift_mps,
+            max(0.0, self.position_error_max_m - self.position_error_m),
+            rate_v,
+            max(0.0, max_v - self.position_error_m),
+        )
 
 
 # PX4 v1.16 SIH's EKF2 (GPS), from its recordings' truth - estimate (the p99.9 rows of
@@ -193,8 +211,10 @@ class EstimateErrorBounds:
 # at 10 Hz); past it the stale-cloud inflation (0.5 m/s, above the 0.25 m/s drift) grows the
 # margins until the cloud is stale and the fail-safe holds. The vertical position error's
 # change is the horizontal one's up to w = 0.5 s (0.035 / 0.069 / 0.166 m at 0.1 / 0.2 /
-# 0.5 s), 0.31 m at 1 s and 1.51 m over 16 s: windows past ~0.9 s (the memory's points that
-# later scans could not see, e.g. the floor under a hover) are not covered vertically.
+# 0.5 s), 0.31 m at 1 s, 0.53 m at 2 s, 0.90 m at 4 s, 1.24 m at 8 s, 1.51 m at 16 s and
+# 1.48 m at 30 s (max 1.57 m; the absolute vertical error's p99.9 is 1.09 m), under
+# min(0.05 + 0.27 w, 1.6): the memory's points that later scans could not see (the floor
+# under a hover) are that old (FilterConfig.estimate_cover_point_age).
 PX4_SIH_ESTIMATE = EstimateErrorBounds(
     position_error_m=0.05,
     position_drift_mps=0.25,
@@ -202,6 +222,8 @@ PX4_SIH_ESTIMATE = EstimateErrorBounds(
     velocity_bias_mps=1.0,
     velocity_bias_z_mps=0.6,
     window_s=0.3,
+    position_drift_z_mps=0.27,
+    position_error_z_max_m=1.6,
 )
 
 LOOPS = ("cascade", "px4")

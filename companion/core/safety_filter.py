@@ -185,6 +185,7 @@ import math
 import numpy as np
 
 from companion.core import _filter_kernels as fk
+from companion.core import _index_kernels as ik
 from companion.core import _model_kernels as mk
 from companion.core.bias_tube import bias_radii, velocity_bias_blocks
 from companion.core.decision import (
@@ -319,6 +320,14 @@ class SafetyFilter:
         tube[fk.TUBE_RHO_MAX] = self.estimate_error.position_error_max_m
         tube[fk.TUBE_BETA] = self.estimate_error.velocity_bias_mps
         tube[fk.TUBE_WINDOW] = self.estimate_error.window_s
+        # Each point's own age (FilterConfig.estimate_cover_point_age; module doc, A2).
+        self._cover_point_age = bool(config.estimate_cover_point_age)
+        self._age_growth = self.estimate_error.age_growth()
+        self._grown: tuple = (None, None)  # (index, its tree grown by the points' ages)
+        if self._cover_point_age:
+            e = self.estimate_error
+            tube[fk.TUBE_RHO_RATE_Z] = e.position_drift_z_mps
+            tube[fk.TUBE_RHO_MAX_Z] = e.position_error_z_max_m
         # The integral tube: g_xy(t_k), g_z(t_k) per sample, over every plan's
         # velocity-controlled steps (per column: integral_tube.integral_sensitivity_per_axis).
         # On the fine grid, then per sample the peak over the times it stands for.
@@ -446,6 +455,8 @@ class SafetyFilter:
             return self._failsafe(now, Reason.NO_CLOUD, v_des, yaw_des)
         if not (-cfg.cloud_max_age_s <= c_age <= cfg.cloud_max_age_s):
             return self._failsafe(now, Reason.STALE_CLOUD, v_des, yaw_des)
+        if self._cover_point_age:
+            tree = self._tree_with_ages(cloud.index, tree)
         ptree = getattr(cloud.perf_index, "tree", None)
         if not isinstance(ptree, tuple):
             ptree = tree
@@ -602,6 +613,17 @@ class SafetyFilter:
             yaw = math.copysign(cfg.max_yaw_rate_radps, yaw)
             clamped = True
         return v, yaw, None, clamped
+
+    def _tree_with_ages(self, index: object, tree: tuple) -> tuple:
+        """``tree`` grown by its points' ages (``PointIndex.ages_s``), once per index; an
+        index without ages is as old as its stamp."""
+        ages = getattr(index, "ages_s", None)
+        if ages is None:
+            return tree
+        if self._grown[0] is not index:
+            rate_h, cap_h, rate_v, cap_v = self._age_growth
+            self._grown = (index, ik.with_growth(tree, ages, rate_h, cap_h, rate_v, cap_v))
+        return self._grown[1]
 
     def _state_ok(self, state: VehicleState) -> bool:
         cfg = self.config

@@ -78,13 +78,19 @@ class PointIndex:
             Callers must treat "no cloud" as a fail-safe condition themselves (DESIGN §5).
     """
 
-    __slots__ = ("points", "tree", "size", "rejected_count")
+    __slots__ = ("points", "tree", "size", "rejected_count", "ages_s")
 
-    def __init__(self, tree: tuple, rejected_count: int = 0) -> None:
+    def __init__(
+        self, tree: tuple, rejected_count: int = 0, ages_s: np.ndarray | None = None
+    ) -> None:
         self.tree = tree
         self.points: np.ndarray = tree[0]
         self.size: int = int(tree[0].shape[0])
         self.rejected_count: int = int(rejected_count)
+        # How much older than the cloud's stamp each point (tree order) is, s; None: none.
+        self.ages_s = ages_s
+        if ages_s is not None and np.shape(ages_s) != (self.size,):
+            raise ValueError(f"ages_s must have shape ({self.size},), got {np.shape(ages_s)}")
 
     @property
     def is_empty(self) -> bool:
@@ -108,6 +114,7 @@ class PointIndex:
         voxel_m: float | None = None,
         center: object | None = None,
         crop_radius_m: float | None = None,
+        ages_s: object | None = None,
     ) -> PointIndex:
         """Index ``points`` (N, 3): drop non-finite rows, crop, down-sample, build the tree.
 
@@ -118,7 +125,16 @@ class PointIndex:
                 that to the margin if the guarantee must hold for the raw points.
             center, crop_radius_m: both or neither; keep points within ``crop_radius_m`` of
                 ``center`` (the reach of the backup flow). Applied before down-sampling.
+            ages_s: optional (N,), how much older than the cloud's stamp each point is (s,
+                >= 0; a memory's out-of-view points, ``CloudMemory.snapshot``'s
+                ``with_ages``): kept in tree order as ``ages_s``, for the safety filter's
+                estimator tube. Not with ``voxel_m`` or a crop; a row dropped as non-finite
+                drops its age.
         """
+        if ages_s is not None:
+            if voxel_m is not None or center is not None:
+                raise ValueError("ages_s cannot be combined with voxel_m or a crop")
+            return cls._build_aged(points, ages_s)
         cloud = _as_cloud(points)
         finite, n_finite = _k.finite_rows(cloud)
         rejected = int(cloud.shape[0] - n_finite)
@@ -138,6 +154,24 @@ class PointIndex:
             _check_voxel_span(cloud, v)
             cloud = _k.voxel_downsample(cloud, v)
         return cls(_k.build_tree(cloud), rejected)
+
+    @classmethod
+    def _build_aged(cls, points: object, ages_s: object) -> PointIndex:
+        cloud = _as_cloud(points)
+        ages = np.asarray(ages_s, dtype=np.float64).reshape(-1)
+        if ages.shape[0] != cloud.shape[0]:
+            raise ValueError(f"ages_s has {ages.shape[0]} entries for {cloud.shape[0]} points")
+        finite, n_finite = _k.finite_rows(cloud)
+        rejected = int(cloud.shape[0] - n_finite)
+        if rejected:
+            cloud = np.ascontiguousarray(cloud[finite])
+            ages = ages[finite]
+        # A NaN age is kept as NaN: with_growth then gives that point the full growth.
+        ages = np.where(ages > 0.0, ages, np.where(np.isnan(ages), np.nan, 0.0))
+        tree, perm = _k.build_tree_with_perm(cloud)
+        if not np.any(ages != 0.0):  # (NaN != 0) every point as old as the stamp: no ages
+            return cls(tree, rejected)
+        return cls(tree, rejected, np.ascontiguousarray(ages[perm]))
 
     def nearest(self, p: object, upper_m: float = math.inf) -> tuple[float, int]:
         """Exact distance from point ``p`` (3,) to the nearest indexed point, and its row.

@@ -207,11 +207,17 @@ class CloudIngest:
         if not math.isfinite(self.last_observation_s):
             return self.snapshot
         now = max(float(vehicle_now_s), self.last_observation_s)
-        points, _, _ = self.memory.snapshot(now, center_core_m, self.cfg.crop_radius_m)
+        points, ages, newest, _ = self.memory.snapshot_with_ages(
+            now, center_core_m, self.cfg.crop_radius_m
+        )
         points = round_to_float32(points)
         self.snapshot_points = points
+        # Each point's age at the snapshot's stamp (the newest accepted scan), for the
+        # filter's estimator tube (the memory's out-of-view points are the old ones).
+        ages = ages + max(0.0, self.last_observation_s - newest)
         # The memory's voxel shift (``CloudMemory.point_error_m``, 0.17 m at 0.1 m) is not
         # passed on: covered, it leaves a 1.5 m corridor no room (measured through processes);
         # the guarantee's list in the README says so.
-        self.snapshot = CloudSnapshot(self.last_observation_s, PointIndex.build(points))
+        index = PointIndex.build(points, ages_s=ages)
+        self.snapshot = CloudSnapshot(self.last_observation_s, index)
         return self.snapshot

@@ -968,7 +968,8 @@ def _cloud_worker_main(conn, cloud_config, nice: int = 0) -> None:  # pragma: no
         res = ingest.ingest(data.tobytes(), poses, vnow, wmv)
         tree, obstacle = (), None
         if res.accepted:
-            tree = ingest.snapshot.index.tree
+            index = ingest.snapshot.index
+            tree = (*index.tree, index.ages_s if index.ages_s is not None else np.zeros(0))
             obstacle = obstacle_message(
                 ingest.snapshot_points, poses.pose_at(res.stamp_s), res.stamp_s
             )
@@ -1045,7 +1046,9 @@ class _CloudProcess:
         self.last_observation_s = last_obs
         self.last_error = last_error
         if tree:
-            index = PointIndex(tuple(tree))
+            # the tree's arrays, then the points' ages (empty: none)
+            *arrays, ages = tree
+            index = PointIndex(tuple(arrays), ages_s=ages if ages.shape[0] else None)
             self.snapshot = CloudSnapshot(last_obs, index)
             self.snapshot_points = index.points
             self.obstacle_msg = obstacle

@@ -319,6 +319,12 @@ def _parser() -> argparse.ArgumentParser:
         help="scenario runs: leave PX4's velocity integral unknown (the filter's prior, what "
         "the daemon sends today) instead of the shim autopilot's",
     )
+    ap.add_argument(
+        "--cover-point-age",
+        action="store_true",
+        help="scenario runs: the filter's estimate_cover_point_age on (the memory's "
+        "out-of-view points grow the estimator tube by their own age)",
+    )
     ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="cave campaign")
     ap.add_argument(
@@ -350,6 +356,7 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset,
         "true_scan_pose": args.true_scan_pose,
         "autopilot_integral": not args.integral_prior,
+        "cover_point_age": args.cover_point_age,
     }
     if args.refly is not None:
         from sitl_shim.harness.scenario_refly import format_refly, refly

@@ -413,9 +413,11 @@ def run_closed_loop(
             view = scan_view(lidar_cfg, pose)
             memory.insert(scan_to_core(scan, mount, pose), scan.stamp_s, view.origin_m, view=view)
         pending.clear()
-        pts, newest, _ = memory.snapshot(now_s, center, crop_radius_m)
+        pts, ages, newest, _ = memory.snapshot_with_ages(now_s, center, crop_radius_m)
         stamp = newest if math.isfinite(newest) else now_s
-        cloud = CloudSnapshot.from_points(stamp, pts)
+        # each point's age at the stamp, as the daemon's ingest passes it (the filter's
+        # estimate_cover_point_age grows the tube by it)
+        cloud = CloudSnapshot.from_points(stamp, pts, ages_s=ages)
         cloud_sizes.append(int(pts.shape[0]))
         if observe is not None:
             observe(pts, stamp)

@@ -160,6 +160,7 @@ def run_scenarios(
     preset: str = DEFAULT_PRESET,
     true_scan_pose: bool = False,
     autopilot_integral: bool = True,
+    cover_point_age: bool = False,
     progress: Progress | None = None,
 ) -> dict:
     """``runs`` seeded runs of ``scenarios`` ("mixed" or one of :data:`SCENARIOS`), flown in
@@ -177,6 +178,7 @@ def run_scenarios(
         "preset": preset,
         "true_scan_pose": true_scan_pose,
         "autopilot_integral": autopilot_integral,
+        "cover_point_age": cover_point_age,
     }
     tasks = [(kinds[i % len(kinds)], int(seed) + i, options) for i in range(int(runs))]
     load_start = _load_average()
@@ -195,6 +197,7 @@ def run_scenarios(
         "preset": preset,
         "scan_pose": "truth" if true_scan_pose else "estimate",
         "integral": "autopilot" if autopilot_integral else "prior",
+        "cover_point_age": bool(cover_point_age),
         "hard_margin_m": hard_margin,
         "wall_s": round(wall, 1),
         "runs_per_s": round(len(recs) / wall, 4) if wall > 0 else None,

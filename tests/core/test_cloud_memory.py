@@ -378,6 +378,24 @@ def test_blind_floor_under_a_hovering_lidar_is_remembered_with_a_view():
     assert np.allclose(points[:, 2], 0.0)
 
 
+def test_the_blind_floor_carries_its_age_since_it_was_seen():
+    # GIVEN the floor under a hover, seen at t = 0 only, and the ring around it every scan
+    mem = CloudMemory(voxel_m=0.1, max_age_s=2.0, blind_max_age_s=30.0)
+    _hover_over_floor(mem, with_view=True, until_s=10.0)
+    # WHEN the snapshot is taken with the points' ages
+    points, ages, newest, _ = mem.snapshot_with_ages(10.0, [0.0, 0.0, 1.5], radius_m=12.0)
+    below = np.abs(points[:, :2]).max(axis=1) < 2.0
+    # THEN the floor beneath is as old as its one scan (10 s at the newest scan's stamp),
+    # while the ring, seen by the newest scan, is fresh: the filter's tube grows by that age
+    assert newest == pytest.approx(10.0)
+    assert below.sum() == 1600
+    np.testing.assert_allclose(ages[below], 10.0)
+    np.testing.assert_array_equal(ages[~below], 0.0)
+    # AND the plain snapshot is the same points
+    plain, _, _ = mem.snapshot(10.0, [0.0, 0.0, 1.5], radius_m=12.0)
+    np.testing.assert_array_equal(plain, points)
+
+
 def test_without_a_view_plain_time_ageing_forgets_the_blind_floor():
     # GIVEN the same hover WHEN scans are inserted without a view
     mem = CloudMemory(voxel_m=0.1, max_age_s=2.0)

@@ -412,6 +412,41 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
     assert d.h_T_m == pytest.approx(h_exact - rho - r_h_peak, abs=1e-6)
 
 
+def test_a_floor_seen_long_ago_grows_the_tube_by_its_age_when_covered():
+    # GIVEN px4-v1.16 hovering 4 m over a floor, its integral tube off, once with the floor
+    # just seen and once with the floor 10 s old (the memory keeps it out of view)
+    no_int = FilterConfig(integral_fallback_bound_mps2=0.0)
+    covered = no_int.replace(estimate_cover_point_age=1)
+    grid = np.arange(-3.0, 3.01, 0.1)
+    floor = np.array([[x, y, 0.0] for x in grid for y in grid])
+    fresh = CloudSnapshot(0.0, PointIndex.build(floor, ages_s=np.zeros(len(floor))))
+    old = CloudSnapshot(0.0, PointIndex.build(floor, ages_s=np.full(len(floor), 10.0)))
+
+    def h_T(cfg, cloud):
+        filt, model = preset_rig("px4-v1.16", cfg, exact_h=True)
+        x = model.hover_state(np.array([0.0, 0.0, -4.0]))
+        return filt, filt.step(VehicleState(0.0, x), cloud, Command(0.0, (0.0,) * 3), 0.0)
+
+    filt, off_fresh = h_T(no_int, fresh)
+    _, off_old = h_T(no_int, old)
+    _, on_fresh = h_T(covered, fresh)
+    _, on_old = h_T(covered, old)
+    e = filt.estimate_error
+    # THEN uncovered, the age changes nothing (the gap the README lists)
+    assert off_old.h_T_m == off_fresh.h_T_m
+    # AND covered, the fresh floor costs the vertical excess over the round rho at the
+    # hold's window (0.27 vs 0.25 m/s over 0.3 s), and the old floor the vertical change's
+    # full growth on top, min(0.27 x 10, 1.6 - 0.05) = 1.55 m (the floor is straight below)
+    excess = (e.position_drift_z_mps - e.position_drift_mps) * e.window_s
+    assert off_fresh.h_T_m - on_fresh.h_T_m == pytest.approx(excess, abs=1e-9)
+    growth = min(e.position_drift_z_mps * 10.0, e.position_error_z_max_m - e.position_error_m)
+    assert growth == pytest.approx(1.55)
+    assert on_fresh.h_T_m - on_old.h_T_m == pytest.approx(growth, abs=1e-9)
+    # AND h(x0) is the geometry, less a covered point's own growth (as far as it is known)
+    assert on_fresh.h_now_m == off_old.h_now_m == off_fresh.h_now_m
+    assert on_old.h_now_m == pytest.approx(off_fresh.h_now_m - growth, abs=1e-9)
+
+
 def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_hold():
     # GIVEN px4-v1.16 holding its point 0.3 m (clearance) from a wall, the estimate exact
     filt, model = preset_rig("px4-v1.16", EXACT_ESTIMATE)

@@ -202,6 +202,63 @@ def test_nearest_to_a_cylinder_matches_brute_force(cloud, q, half, rh, rv, frac)
         assert d >= -min(rh, rv) - 1e-12
 
 
+@SETTINGS
+@given(
+    cloud=clouds,
+    q=queries,
+    half=st.one_of(st.just(np.zeros(3)), st.tuples(*[st.floats(0.0, 1.0)] * 3).map(np.array)),
+    rh=st.floats(0.0, 2.0),
+    rv=st.floats(0.0, 2.0),
+    old=st.floats(0.0, 1.0),
+    frac=st.one_of(st.just(math.inf), st.floats(-0.5, 2.0)),
+    seed=st.integers(0, 1000),
+)
+def test_points_with_their_own_growth_match_brute_force(cloud, q, half, rh, rv, old, frac, seed):
+    # GIVEN a cloud in which a fraction of the points is older (random ages up to 30 s) and
+    # so grows the query's cylinder by min(rate age, cap), each point by its own
+    rng = np.random.default_rng(seed)
+    ages = np.where(rng.uniform(size=cloud.shape[0]) < old, rng.uniform(0, 30, cloud.shape[0]), 0)
+    index = PointIndex.build(cloud, ages_s=ages)
+    # (every point fresh: the index keeps no ages)
+    assert (index.ages_s is None) == (not np.any(ages[np.all(np.isfinite(cloud), axis=1)]))
+    tree_ages = np.zeros(index.size) if index.ages_s is None else index.ages_s
+    tree = k.with_growth(index.tree, tree_ages, 0.25, 1.05, 0.27, 1.55)
+    g_h = np.minimum(0.25 * tree_ages, 1.05)
+    g_v = np.minimum(0.27 * tree_ages, 1.55)
+    lo, hi = q - half, q + half
+    gap = np.maximum(0.0, np.maximum(lo - index.points, index.points - hi))
+    e_h = np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) - (rh + g_h)
+    e_v = gap[:, 2] - (rv + g_v)
+    outside = np.sqrt(np.maximum(e_h, 0.0) ** 2 + np.maximum(e_v, 0.0) ** 2)
+    ref = np.where((e_h <= 0.0) & (e_v <= 0.0), np.maximum(e_h, e_v), outside)
+    true_d = ref.min() if index.size else math.inf
+    upper = math.inf if math.isinf(frac) else frac * (abs(true_d) if index.size else 1.0)
+    # WHEN the kernel is asked
+    d, i = k.nearest_to_box_cylinder(tree, lo, hi, rh, rv, upper)
+    # THEN it matches brute force over the grown cylinders, under the same bound semantics
+    if index.size and true_d < upper:
+        assert d == pytest.approx(true_d, abs=1e-9)
+        assert ref[i] == pytest.approx(true_d, abs=1e-9)
+    else:
+        assert (d, i) == (upper, -1)
+    # AND the ages are in tree order: the growth is that of the point's own age
+    finite = np.all(np.isfinite(cloud), axis=1)
+    _, perm = k.build_tree_with_perm(np.ascontiguousarray(cloud[finite]))
+    np.testing.assert_array_equal(tree_ages, ages[finite][perm])
+
+
+def test_a_nan_age_grows_by_the_caps_and_ages_need_their_points():
+    pts = np.array([[1.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    index = PointIndex.build(pts, ages_s=[np.nan, 0.0])
+    tree = k.with_growth(index.tree, index.ages_s, 0.25, 1.05, 0.27, 1.55)
+    # the point 1 m away, its age unknown, is 1 - 1.05 away from a point query (inside)
+    assert k.nearest_to_cylinder(tree, 0.0, 0.0, 0.0, 0.0, 0.0, math.inf)[0] == pytest.approx(-0.05)
+    with pytest.raises(ValueError, match="entries"):
+        PointIndex.build(pts, ages_s=[0.0])
+    with pytest.raises(ValueError, match="voxel_m"):
+        PointIndex.build(pts, ages_s=[0.0, 0.0], voxel_m=0.1)
+
+
 def test_a_cylinder_of_zero_size_is_the_point_query():
     # GIVEN a cloud WHEN asked with rh = rv = 0 THEN the Euclidean nearest, bit for bit
     index = PointIndex.build(make_cloud("uniform", 300, 7))
@@ -466,7 +523,7 @@ def test_radix_argsort_is_a_stable_sort(keys, small):
 def test_tree_structure_invariants():
     # GIVEN a built tree
     pts = lidar_like_cloud(3000, seed=1)
-    (points, bounds, start, end), perm = k.build_tree_with_perm(pts)
+    (points, bounds, start, end, grow, node_grow), perm = k.build_tree_with_perm(pts)
     # THEN it is a permutation of the input, leaves are small, and boxes enclose their points
     np.testing.assert_array_equal(points, pts[perm])
     assert sorted(perm.tolist()) == list(range(3000))

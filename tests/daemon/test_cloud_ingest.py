@@ -186,6 +186,16 @@ def test_floor_under_a_hover_is_kept_while_outside_the_field_of_view():
         t = k * 0.1
         assert ing.ingest(encode_pointcloud2(ring.astype(np.float32), t), poses, t).accepted
     # THEN the floor right under it is still in the filter's cloud
-    near = ing.snapshot_points[np.hypot(ing.snapshot_points[:, 0], ing.snapshot_points[:, 1]) < 1]
+    near_mask = np.hypot(ing.snapshot_points[:, 0], ing.snapshot_points[:, 1]) < 1
+    near = ing.snapshot_points[near_mask]
     assert near.shape[0] >= 300
     assert np.allclose(near[:, 2], 0.0, atol=0.06)
+    # AND it carries its age, 5 s at the snapshot's stamp, the ring (seen now) none: the
+    # filter's estimator tube grows by it (estimate_cover_point_age)
+    index = ing.snapshot.index
+    assert ing.snapshot.stamp_s == pytest.approx(5.0)
+    near_in_tree = np.hypot(index.points[:, 0], index.points[:, 1]) < 1
+    np.testing.assert_allclose(index.ages_s[near_in_tree], 5.0)
+    np.testing.assert_array_equal(
+        index.ages_s[np.hypot(index.points[:, 0], index.points[:, 1]) > 6.5], 0.0
+    )

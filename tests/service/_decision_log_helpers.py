@@ -23,6 +23,15 @@ from companion.decision_log import DecisionLogWriter
 PRESET = "paper"
 CONFIG = FilterConfig(dt_s=0.02, command_period_s=0.02, link_latency_s=0.01, model_preset=PRESET)
 PERIOD_S = 0.02
+# The estimator tube with each point's own age counted (``aged`` scenes): px4-sih's figures.
+AGED_CONFIG = CONFIG.replace(
+    estimate_position_error_m=0.05,
+    estimate_position_drift_mps=0.25,
+    estimate_position_error_max_m=1.1,
+    estimate_position_drift_z_mps=0.27,
+    estimate_position_error_z_max_m=1.6,
+    estimate_cover_point_age=1,
+)
 
 
 def wall_points(x_m: float, jitter_seed: int | None = None) -> np.ndarray:
@@ -34,12 +43,22 @@ def wall_points(x_m: float, jitter_seed: int | None = None) -> np.ndarray:
     return pts
 
 
-def run_scene(writer: DecisionLogWriter, n_steps: int = 60, speed_mps: float = 4.0) -> list:
-    """Fly at the wall through the filter, logging every step. Returns the Decisions."""
+def run_scene(
+    writer: DecisionLogWriter,
+    n_steps: int = 60,
+    speed_mps: float = 4.0,
+    *,
+    aged: bool = False,
+    old_s: float = 3.0,
+) -> list:
+    """Fly at the wall through the filter, logging every step. Returns the Decisions.
+    ``aged``: the filter counts each point's age (AGED_CONFIG), and the wall's upper half is
+    ``old_s`` older than each scan (a memory's out-of-view points)."""
     mp = params.get_preset(PRESET)
     model = PredictionModel(mp)
-    filt = SafetyFilter(CONFIG, mp)
-    writer.write_header(CONFIG, PRESET, {"test": "scene"})
+    config = AGED_CONFIG if aged else CONFIG
+    filt = SafetyFilter(config, mp)
+    writer.write_header(config, PRESET, {"test": "scene"})
     x = model.hover_state(np.zeros(3))
     cloud = None
     cloud_id = None
@@ -53,9 +72,10 @@ def run_scene(writer: DecisionLogWriter, n_steps: int = 60, speed_mps: float = 4
             pts = wall_points(4.0, seed)
             if seed is None:
                 pts = pts.astype(np.float32).astype(np.float64)
-            index = PointIndex.build(pts)
+            ages = np.where(pts[:, 2] > 0.5, old_s, 0.0) if aged else None
+            index = PointIndex.build(pts, ages_s=ages)
             cloud = CloudSnapshot(now, index)
-            writer.write_cloud(cloud_id, now, index.points)
+            writer.write_cloud(cloud_id, now, index if aged else index.points)
         state = VehicleState(now - (0.5 if k == 30 else 0.0), x)  # one stale state
         command = None if 40 <= k < 44 else Command(now, (speed_mps, 0.3, 0.0), 0.1)
         decision = filt.step(state, cloud, command, now)
@@ -72,8 +92,10 @@ def run_scene(writer: DecisionLogWriter, n_steps: int = 60, speed_mps: float = 4
     return decisions
 
 
-def write_scene_log(path: Path, **writer_kwargs) -> tuple[DecisionLogWriter, list]:
+def write_scene_log(
+    path: Path, *, aged: bool = False, old_s: float = 3.0, **writer_kwargs
+) -> tuple[DecisionLogWriter, list]:
     writer = DecisionLogWriter(path, **writer_kwargs)
-    decisions = run_scene(writer)
+    decisions = run_scene(writer, aged=aged, old_s=old_s)
     writer.close()
     return writer, decisions

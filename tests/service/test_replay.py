@@ -54,6 +54,24 @@ def test_a_real_run_replays_with_zero_differences(scene_log):
     assert sum(report.reasons.get(r, 0) for r in guarded) > 0
 
 
+def test_a_run_that_counts_its_points_ages_replays_with_zero_differences(tmp_path):
+    # GIVEN a log of a run whose filter counts each point's age (half the wall 3 s old)
+    path = tmp_path / "aged.bdl"
+    writer, decisions = write_scene_log(path, aged=True)
+    assert writer.errors == 0
+    # WHEN it is replayed
+    report = replay_log(path)
+    # THEN every compared step matches (the ages came back with their clouds)
+    assert report.ok
+    assert report.differences == 0
+    assert report.compared == len(decisions) - 1
+    clouds = [r for r in read_log(path) if r["kind"] == "cloud"]
+    assert all(r["ages_s"] is not None and r["ages_s"].max() == 3.0 for r in clouds)
+    # AND the ages mattered: the same run with every point fresh decides otherwise somewhere
+    _, fresh = write_scene_log(tmp_path / "fresh.bdl", aged=True, old_s=0.0)
+    assert any(a.h_T_m != b.h_T_m for a, b in zip(decisions, fresh, strict=True))
+
+
 def _tampered_log(path, step_index: int, **changes):
     """Write the scene, replacing one logged Decision's fields (the filter itself untouched)."""
     writer = DecisionLogWriter(path)

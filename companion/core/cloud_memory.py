@@ -29,7 +29,9 @@ Limits:
   longer than ``max_age_s`` forgets the floor below it, which its lidar cannot see. Pair the
   memory with "unknown is unsafe" (DESIGN §3.8) or a longer age for slow flight.
 - Memory is only as good as the poses used to transform each scan: drift between scans smears
-  surfaces (kept short by ``max_age_s``).
+  surfaces (kept short by ``max_age_s``), and a voxel last seen long ago is placed with the
+  pose error of then. :meth:`snapshot_with_ages` gives each point's age so that the safety
+  filter can grow its tube by the error's change since (``estimate_cover_point_age``).
 - A scan whose stamp is more than ``max_age_s`` older than the newest accepted scan is rejected
   as a whole (and counted): it cannot contribute anything that would survive ageing.
 

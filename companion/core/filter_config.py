@@ -217,7 +217,7 @@ class FilterConfig:
     estimate_window_s: float | None = None
     estimate_position_drift_z_mps: float | None = None
     estimate_position_error_z_max_m: float | None = None
-    estimate_cover_point_age: int = 0
+    estimate_cover_point_age: int = 1
     # The integral tube's fallback half-width (safety_filter, "PX4's velocity integral").
     integral_fallback_bound_mps2: float | None = None
     tail_box_m: float = 0.0

@@ -87,7 +87,8 @@ def away_scenes(draw, min_clearance_m=0.01):
         az = draw(st.floats(0.0, 2.0 * math.pi))
         u = -math.cos(polar) * w + math.sin(polar) * (math.cos(az) * t + math.sin(az) * b)
         pts.append(u * (RADIUS_M + draw(st.floats(min_clearance_m, reach - 1e-3))))
-    return np.array(pts), draw(st.floats(0.0, 5.0)) * w
+    # (a speed of 0, or from 1 µm/s: below that, subnormal products round off the direction)
+    return np.array(pts), draw(st.one_of(st.just(0.0), st.floats(1e-6, 5.0))) * w
 
 
 @settings(max_examples=300, deadline=None)

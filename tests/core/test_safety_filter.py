@@ -97,6 +97,7 @@ def sample_times(dt_or_times, n: int) -> np.ndarray:
 def brute_h(
     traj, dt_s, pts, clear_radius, tube=(0.0,) * 7, k_vel=0, int_bound=0.0, int_g=None,
     int_bound_z=0.0, int_gz=None, bias=None, rollout_per_m=0.0, rollout_chord=0.0,
+    rho_z=(0.0, 0.0),
 ):  # fmt: skip
     """The tightened h of every sample, by querying every sample against every point (dt_s:
     the step, or the samples' times t_k). Sample k stands for its box: the hull of it and the
@@ -110,16 +111,21 @@ def brute_h(
     up to k_vel, the held ones after), makes each sample a
     z-aligned cylinder, centred anywhere in the box: a point's signed distance to it is
     sqrt(max(0, e_h)^2 + max(0, e_v)^2) outside, max(e_h, e_v) inside, e_h = |gap_xy| - r_h,
-    e_v = |gap_z| - r_v, with the point's per-axis gaps to the box."""
+    e_v = |gap_z| - r_v, with the point's per-axis gaps to the box. ``rho_z`` = (rate_z,
+    max_z): the vertical change min(rho0 + rate_z w, max_z), whose excess over the round one
+    lengthens the cylinder."""
     rho0, rate, rho_max, _beta, window, age, point = tube
     n = traj.shape[0] - 1
     k = np.arange(n + 1)
+    t = sample_times(dt_s, n)
+    w = age + np.minimum(np.maximum(t - t[min(max(k_vel, 0), n)], 0.0), window)
+    rho = np.minimum(rho0 + rate * w, rho_max)
     r_h = np.zeros(n + 1)
-    r_v = np.zeros(n + 1)
+    r_v = np.maximum(0.0, np.minimum(rho0 + rho_z[0] * w, rho_z[1]) - rho)
     if bias is not None:
         h_vel, h_hold, v_vel, v_hold = (np.asarray(t)[: n + 1] for t in bias)
         r_h = np.where(k <= k_vel, h_vel, h_hold)
-        r_v = np.where(k <= k_vel, v_vel, v_hold)
+        r_v = r_v + np.where(k <= k_vel, v_vel, v_hold)
     p = traj[:, 0:3]
     mid_prev = np.r_[p[:1], 0.5 * (p[1:] + p[:-1])]
     mid_next = np.r_[0.5 * (p[1:] + p[:-1]), p[-1:]]
@@ -136,13 +142,11 @@ def brute_h(
         inside = np.maximum(e_h, e_v)  # <= 0: minus the depth to the surface
         parts.append(np.where((e_h <= 0.0) & (e_v <= 0.0), inside, outside).min(axis=1))
     d = np.concatenate(parts)
-    t = sample_times(dt_s, n)
-    w = age + np.minimum(np.maximum(t - t[min(max(k_vel, 0), n)], 0.0), window)
     chords = np.linalg.norm(np.diff(p, axis=0), axis=1)
     path_far = np.r_[0.0, np.cumsum(chords)] + 0.5 * np.r_[chords, 0.0]
     bend = np.linalg.norm(np.diff(traj[:, 3:6], axis=0), axis=1) * np.diff(t)
     bend_k = np.maximum(np.r_[0.0, bend], np.r_[bend, 0.0])
-    c = clear_radius + np.minimum(rho0 + rate * w, rho_max) + point
+    c = clear_radius + rho + point
     c += rollout_per_m * path_far + rollout_chord * bend_k
     if int_g is not None:
         c += int_bound * np.asarray(int_g)[: n + 1]
@@ -415,7 +419,7 @@ def test_the_estimator_tube_grows_the_hover_barrier(name):
 def test_a_floor_seen_long_ago_grows_the_tube_by_its_age_when_covered():
     # GIVEN px4-v1.16 hovering 4 m over a floor, its integral tube off, once with the floor
     # just seen and once with the floor 10 s old (the memory keeps it out of view)
-    no_int = FilterConfig(integral_fallback_bound_mps2=0.0)
+    no_int = FilterConfig(integral_fallback_bound_mps2=0.0, estimate_cover_point_age=0)
     covered = no_int.replace(estimate_cover_point_age=1)
     grid = np.arange(-3.0, 3.01, 0.1)
     floor = np.array([[x, y, 0.0] for x in grid for y in grid])
@@ -922,6 +926,7 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         bias=filter_bias_radii(filt),
         rollout_per_m=ws_tube[fk.TUBE_ROLLOUT],
         rollout_chord=ws_tube[fk.TUBE_CHORD],
+        rho_z=(ws_tube[fk.TUBE_RHO_RATE_Z], ws_tube[fk.TUBE_RHO_MAX_Z]),
     )
     times = filt.sample_times_s  # the rollouts' schedule
     x0 = filt._x.copy()  # the step's model state (the loop's integral prior included)

@@ -73,7 +73,7 @@ def _speed(v) -> float:
 def _head_on(preset: str, duration_s: float) -> dict:
     return run_closed_loop(
         "wall", ConstantVelocity([5.0, 0.0, 0.0]), duration_s=duration_s, preset=preset,
-        shim_gains=preset, filter_config=CFG,
+        shim_gains=preset, filter_config=CFG, record_trace=True,
     )  # fmt: skip
 
 
@@ -85,7 +85,7 @@ def _assert_stopped_before_wall(r: dict) -> None:
     wander_mps = params.estimate_error.velocity_bias_mps
     assert _speed(r["final_velocity_core_mps"]) < STOPPED_SPEED_MPS + wander_mps, r
     assert r["final_position_core_m"][0] < WALL_X_M - RADIUS_M - HARD_M, r
-    # it did fly up to the wall: it ends inside the performance band (soft margin + band_m),
+    # it did fly up to the wall: it came inside the performance band (soft margin + band_m),
     # where the performance filter removes the approach, widened by the estimator tube's
     # largest growth (the window's position error, and the bias's: beta over the latency and
     # commit hold, or the hold's cylinder radius, which a held vehicle must keep to the wall,
@@ -100,8 +100,10 @@ def _assert_stopped_before_wall(r: dict) -> None:
     r_h_hold = bias_radii(g_hold, e.velocity_bias_mps, e.velocity_bias_z_mps)[0]
     held = float(r_h_hold.max()) if filt.holds_position else 0.0
     tube_m += max(e.velocity_bias_mps * (CFG.link_latency_s + CFG.commit_hold_s), held)
+    # (the closest it came, not where it ends: held there, the floor below ages out of view,
+    # its tube grows, and the escape may take the vehicle up and back)
     reach_m = CFG.soft_margin_m + CFG.band_m + tube_m
-    assert r["final_position_core_m"][0] > WALL_X_M - RADIUS_M - reach_m, r
+    assert r["trace"]["pos"][:, 0].max() > WALL_X_M - RADIUS_M - reach_m, r
     assert r["filter"]["interventions"] > 0
 
 

@@ -24,12 +24,13 @@ PRESET = "paper"
 CONFIG = FilterConfig(dt_s=0.02, command_period_s=0.02, link_latency_s=0.01, model_preset=PRESET)
 PERIOD_S = 0.02
 # The estimator tube with each point's own age counted (``aged`` scenes): px4-sih's figures.
+_SIH = params.PX4_SIH_ESTIMATE
 AGED_CONFIG = CONFIG.replace(
-    estimate_position_error_m=0.05,
-    estimate_position_drift_mps=0.25,
-    estimate_position_error_max_m=1.1,
-    estimate_position_drift_z_mps=0.27,
-    estimate_position_error_z_max_m=1.6,
+    **{
+        f"estimate_{key}": getattr(_SIH, key)
+        for key in ("position_error_m", "position_drift_mps", "position_error_max_m")
+        + ("position_drift_z_mps", "position_error_z_max_m")
+    },
     estimate_cover_point_age=1,
 )
 

@@ -190,7 +190,6 @@ import math
 import numpy as np
 
 from companion.core import _filter_kernels as fk
-from companion.core import _index_kernels as ik
 from companion.core import _model_kernels as mk
 from companion.core.bias_tube import bias_radii, velocity_bias_blocks
 from companion.core.decision import (
@@ -328,7 +327,6 @@ class SafetyFilter:
         # Each point's own age (FilterConfig.estimate_cover_point_age; module doc, A2).
         self._cover_point_age = bool(config.estimate_cover_point_age)
         self._age_growth = self.estimate_error.age_growth()
-        self._grown: tuple = (None, None)  # (index, its tree grown by the points' ages)
         if self._cover_point_age:
             e = self.estimate_error
             tube[fk.TUBE_RHO_RATE_Z] = e.position_drift_z_mps
@@ -620,15 +618,17 @@ class SafetyFilter:
         return v, yaw, None, clamped
 
     def _tree_with_ages(self, index: object, tree: tuple) -> tuple:
-        """``tree`` grown by its points' ages (``PointIndex.ages_s``), once per index; an
-        index without ages is as old as its stamp."""
-        ages = getattr(index, "ages_s", None)
-        if ages is None:
-            return tree
-        if self._grown[0] is not index:
-            rate_h, cap_h, rate_v, cap_v = self._age_growth
-            self._grown = (index, ik.with_growth(tree, ages, rate_h, cap_h, rate_v, cap_v))
-        return self._grown[1]
+        """``tree`` grown by its points' ages (``PointIndex.grown_tree``); an index without
+        ages is as old as its stamp."""
+        grown = getattr(index, "grown_tree", None)
+        return tree if grown is None else grown(self._age_growth)
+
+    def prepare_cloud(self, cloud: CloudSnapshot | None) -> None:
+        """Do a new cloud's O(M) preparation now, outside the control loop: the tree grown by
+        its points' ages (``estimate_cover_point_age``). Optional: :meth:`step` does it
+        itself for a cloud it has not seen. Pure (time-free); safe from another thread."""
+        if cloud is not None and self._cover_point_age:
+            self._tree_with_ages(cloud.index, getattr(cloud.index, "tree", ()))
 
     def _state_ok(self, state: VehicleState) -> bool:
         cfg = self.config

@@ -78,7 +78,7 @@ class PointIndex:
             Callers must treat "no cloud" as a fail-safe condition themselves (DESIGN §5).
     """
 
-    __slots__ = ("points", "tree", "size", "rejected_count", "ages_s")
+    __slots__ = ("points", "tree", "size", "rejected_count", "ages_s", "_grown")
 
     def __init__(
         self, tree: tuple, rejected_count: int = 0, ages_s: np.ndarray | None = None
@@ -91,6 +91,20 @@ class PointIndex:
         self.ages_s = ages_s
         if ages_s is not None and np.shape(ages_s) != (self.size,):
             raise ValueError(f"ages_s must have shape ({self.size},), got {np.shape(ages_s)}")
+        self._grown: tuple = ((), tree)  # (growth, the tree grown by it): grown_tree's cache
+
+    def grown_tree(self, growth: tuple[float, float, float, float]) -> tuple:
+        """The tree whose points grow a cylinder query by their ages (``_k.with_growth``;
+        ``growth`` = (rate_h, cap_h, rate_v, cap_v)); the plain tree without ages. Cached for
+        the last ``growth``: the daemon's cloud thread computes it (O(M)) before the control
+        loop asks (``SafetyFilter.prepare_cloud``)."""
+        if self.ages_s is None:
+            return self.tree
+        cached_growth, tree = self._grown
+        if cached_growth != growth:
+            tree = _k.with_growth(self.tree, self.ages_s, *growth)
+            self._grown = (growth, tree)
+        return tree
 
     @property
     def is_empty(self) -> bool:

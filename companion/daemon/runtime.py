@@ -390,6 +390,7 @@ class Runtime:
             )
             return
         snap = self.clouds.snapshot
+        self.filter.prepare_cloud(snap)  # (its O(M) part here, not in the control loop)
         self._snapshot_id += 1
         if self._decision_log is not None:
             self._decision_log.write_cloud(self._snapshot_id, snap.stamp_s, snap.index)

@@ -446,6 +446,13 @@ def test_a_floor_seen_long_ago_grows_the_tube_by_its_age_when_covered():
     growth = min(e.position_drift_z_mps * 10.0, e.position_error_z_max_m - e.position_error_m)
     assert growth == pytest.approx(1.55)
     assert on_fresh.h_T_m - on_old.h_T_m == pytest.approx(growth, abs=1e-9)
+    # AND the grown tree is made once per cloud, ahead of the step when asked (the daemon's
+    # cloud thread does), and the step uses it
+    filt, _ = preset_rig("px4-v1.16", covered, exact_h=True)
+    filt.prepare_cloud(old)
+    prepared = old.index._grown[1]
+    assert prepared is not old.index.tree
+    assert old.index.grown_tree(filt._age_growth) is prepared
     # AND h(x0) is the geometry, less a covered point's own growth (as far as it is known)
     assert on_fresh.h_now_m == off_old.h_now_m == off_fresh.h_now_m
     assert on_old.h_now_m == pytest.approx(off_fresh.h_now_m - growth, abs=1e-9)

@@ -320,10 +320,10 @@ def _parser() -> argparse.ArgumentParser:
         "the daemon sends today) instead of the shim autopilot's",
     )
     ap.add_argument(
-        "--cover-point-age",
+        "--no-cover-point-age",
         action="store_true",
-        help="scenario runs: the filter's estimate_cover_point_age on (the memory's "
-        "out-of-view points grow the estimator tube by their own age)",
+        help="diagnostic, scenario runs: the filter's estimate_cover_point_age off (the "
+        "memory's out-of-view points do not grow the estimator tube by their own age)",
     )
     ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="cave campaign")
@@ -356,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset,
         "true_scan_pose": args.true_scan_pose,
         "autopilot_integral": not args.integral_prior,
-        "cover_point_age": args.cover_point_age,
+        "cover_point_age": False if args.no_cover_point_age else None,
     }
     if args.refly is not None:
         from sitl_shim.harness.scenario_refly import format_refly, refly

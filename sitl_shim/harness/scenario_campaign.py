@@ -160,7 +160,7 @@ def run_scenarios(
     preset: str = DEFAULT_PRESET,
     true_scan_pose: bool = False,
     autopilot_integral: bool = True,
-    cover_point_age: bool = False,
+    cover_point_age: bool | None = None,
     progress: Progress | None = None,
 ) -> dict:
     """``runs`` seeded runs of ``scenarios`` ("mixed" or one of :data:`SCENARIOS`), flown in
@@ -197,7 +197,7 @@ def run_scenarios(
         "preset": preset,
         "scan_pose": "truth" if true_scan_pose else "estimate",
         "integral": "autopilot" if autopilot_integral else "prior",
-        "cover_point_age": bool(cover_point_age),
+        "cover_point_age": cover_point_age is not False,
         "hard_margin_m": hard_margin,
         "wall_s": round(wall, 1),
         "runs_per_s": round(len(recs) / wall, 4) if wall > 0 else None,

@@ -156,7 +156,7 @@ def fly_scenario(
     preset: str = DEFAULT_PRESET,
     true_scan_pose: bool = False,
     autopilot_integral: bool = True,
-    cover_point_age: bool = False,
+    cover_point_age: bool | None = None,
     record_trace: bool = False,
 ) -> dict:
     """Fly run (``kind``, ``seed``) once; return its JSON-ready record (plus the raw trace
@@ -165,8 +165,8 @@ def fly_scenario(
     ``autopilot_integral`` (default): the state carries the shim autopilot's velocity integral
     (see the module docstring); False leaves it None, the filter's prior. ``true_scan_pose``: a
     diagnostic (see ``run_closed_loop``). ``cover_point_age``: the filter's
-    ``estimate_cover_point_age`` on (the memory's out-of-view points grow the tube by their
-    age). Times in the record are from the guarded flight's start.
+    ``estimate_cover_point_age`` (the memory's out-of-view points grow the tube by their
+    age) on or off; None: the default (on). Times in the record are from the guarded flight's start.
     """
     from companion.core.filter_config import FilterConfig
     from sitl_shim.worlds import load_world
@@ -174,7 +174,9 @@ def fly_scenario(
     sc = scenario(kind, seed)
     world = load_world(sc["world"])
     command = ned_to_core(world.info["approach_dir_ned"]) * sc["speed_mps"]
-    cfg = FilterConfig(estimate_cover_point_age=int(cover_point_age))
+    cfg = FilterConfig()
+    if cover_point_age is not None:
+        cfg = cfg.replace(estimate_cover_point_age=int(cover_point_age))
     t0 = time.perf_counter()
     r = run_closed_loop(
         world,

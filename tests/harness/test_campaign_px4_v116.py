@@ -75,7 +75,11 @@ def test_the_filter_acts_where_the_command_leads_into_an_obstacle(campaign):
     assert len(blocked) == 5
     for rec in blocked:
         assert rec["interventions"] > 0, (rec["scenario"], rec["seed"])
-        assert rec["holds_sent"] > 0, (rec["scenario"], rec["seed"])
+        # and it sent a backup of some kind: a hold, or (where the hold's own check fails,
+        # e.g. low over a floor the lidar no longer sees, whose age grows the tube) v_b or
+        # the escape
+        backups = sum(n for reason, n in rec["reasons"].items() if reason.startswith("backup"))
+        assert backups > 0, (rec["scenario"], rec["seed"], rec["reasons"])
 
 
 def test_narrow_openings_are_not_passed(campaign):

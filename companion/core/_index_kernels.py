@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import literally, njit
 
 # Points per leaf (at most). Measured on lidar-like 30k clouds: 4 or 6 query no faster than 8
 # but build ~20% slower; 16 builds ~15% faster but queries ~7% slower.
@@ -329,6 +329,15 @@ def _node_key(bounds, node_grow, aged, node, lox, loy, loz, hix, hiy, hiz, rh, r
 
 @njit(cache=True)
 def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
+    """:func:`_box_core` for a tree whose points grow the cylinder, or for one without."""
+    node_grow = tree[5]
+    if node_grow[0, 0] > 0.0 or node_grow[0, 1] > 0.0:
+        return _box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv, True)
+    return _box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv, False)
+
+
+@njit(cache=True)
+def _box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv, aged):
     """Nearest point to the box [lo, hi] strictly closer than ``upper_m``; see nearest_to_box.
     With a cylinder (rh, rv > 0; nearest_to_cylinder): the least signed distance from a
     cylinder centred anywhere in the box, a lower bound (exact for a point box). Each point's
@@ -344,10 +353,12 @@ def _nearest_box_core(tree, lox, loy, loz, hix, hiy, hiz, upper_m, rh, rv):
         and math.isfinite(hiz)
     ):
         return -min(rh + node_grow[0, 0], rv + node_grow[0, 1]), -1
+    # ``aged`` (a literal: numba compiles this twice, and for a tree without growth the
+    # growth's branches, a fifth of the filter step, are pruned away): points grow the
+    # cylinder, the nodes by their maxima, the points by their own.
+    literally(aged)
     if points.shape[0] == 0:
         return upper_m, -1
-    # Points that grow the cylinder: the nodes use their maxima, the points their own.
-    aged = node_grow[0, 0] > 0.0 or node_grow[0, 1] > 0.0
     # The least distance there can be: 0, or a cylinder's -min(rh, rv) (a point at its centre).
     floor_m = -min(rh + node_grow[0, 0], rv + node_grow[0, 1])
     if not (upper_m > floor_m):

@@ -226,11 +226,7 @@ def test_points_with_their_own_growth_match_brute_force(cloud, q, half, rh, rv, 
     g_h = np.minimum(0.25 * tree_ages, 1.05)
     g_v = np.minimum(0.27 * tree_ages, 1.55)
     lo, hi = q - half, q + half
-    gap = np.maximum(0.0, np.maximum(lo - index.points, index.points - hi))
-    e_h = np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) - (rh + g_h)
-    e_v = gap[:, 2] - (rv + g_v)
-    outside = np.sqrt(np.maximum(e_h, 0.0) ** 2 + np.maximum(e_v, 0.0) ** 2)
-    ref = np.where((e_h <= 0.0) & (e_v <= 0.0), np.maximum(e_h, e_v), outside)
+    ref = brute_cylinder(index.points, lo, hi, rh + g_h, rv + g_v)  # each point its own
     true_d = ref.min() if index.size else math.inf
     upper = math.inf if math.isinf(frac) else frac * (abs(true_d) if index.size else 1.0)
     # WHEN the kernel is asked

@@ -27,10 +27,12 @@ def run_bench(
     as_json: bool,
     presets: list[str] | None = None,
     scenes: list[str] | None = None,
+    memory_floor: bool = True,
 ) -> int:
     """Time the filter step per preset and scene: by default the default preset (what users
     run) and the paper's, each with its recommended horizon and FilterConfig's defaults, in
-    both rooms of ``_bench.SCENES``."""
+    both rooms of ``_bench.SCENES``; the clouds hold the remembered floor with its point ages
+    unless ``memory_floor`` is False (``_bench.bench_cloud``)."""
     if target != "filter":
         raise ValueError(f"unknown bench target {target!r} (known: filter)")
     from companion.core._bench import SCENES, bench_filter
@@ -44,7 +46,13 @@ def run_bench(
         if room not in SCENES:
             raise ValueError(f"unknown scene {room!r} (known: {', '.join(SCENES)})")
     runs = [
-        bench_filter(sizes=tuple(sizes), repeats=repeats, preset=name, scene=room)
+        bench_filter(
+            sizes=tuple(sizes),
+            repeats=repeats,
+            preset=name,
+            scene=room,
+            memory_floor=memory_floor,
+        )
         for name in names
         for room in rooms
     ]
@@ -54,13 +62,17 @@ def run_bench(
         return 0
     for run in runs:
         print(
-            f"filter step, preset {run['preset']}, scene {run['scene']}, horizon"
+            f"filter step, preset {run['preset']}, scene {run['scene']}"
+            f"{', remembered floor' if run['memory_floor'] else ''}, horizon"
             f" {run['horizon_s']} s, dt {run['dt_s']} s"
         )
-        print(f"{'points':>8} {'p50 us':>8} {'p99 us':>8} {'build ms':>9} {'no plan':>8}")
+        print(
+            f"{'points':>8} {'aged':>6} {'p50 us':>8} {'p99 us':>8} {'build ms':>9} {'no plan':>8}"
+        )
         for row in run["sizes"]:
             print(
-                f"{row['points']:>8} {row['step_p50_us']:>8.1f} {row['step_p99_us']:>8.1f}"
+                f"{row['points']:>8} {row['aged_points']:>6} {row['step_p50_us']:>8.1f}"
+                f" {row['step_p99_us']:>8.1f}"
                 f" {row['build_ms']:>9.2f} {row['least_unsafe_share']:>8.2f}"
             )
     return 0

@@ -48,6 +48,11 @@ def _build_parser() -> argparse.ArgumentParser:
         default=None,
         help="comma-separated rooms, room and/or hall (default: both; see companion.core._bench)",
     )
+    bench.add_argument(
+        "--no-memory-floor",
+        action="store_true",
+        help="clouds without the remembered floor under the vehicle and its point ages",
+    )
     return parser
 
 
@@ -77,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             as_json=args.json,
             presets=presets,
             scenes=scenes,
+            memory_floor=not args.no_memory_floor,
         )
     return 2
 

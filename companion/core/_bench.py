@@ -8,7 +8,10 @@ give). The vehicle flies at 1–4 m/s in varying directions with a 5 m/s command
 free passes, blending and commit fallbacks but px4-v1.16's estimator tube (a hold cylinder of
 ~1.25 m radius) fits nowhere, so every step is its worst case (no plan passes, the ranking
 rolls out the kept commands); and "hall", the same three times larger (1.5–9 m), where
-px4-v1.16's steps mix passes, blending and fallbacks. Garbage collection stays enabled (a
+px4-v1.16's steps mix passes, blending and fallbacks. Like the daemon's memory (DESIGN
+§3.8), each cloud also holds the floor the lidar cannot see under the vehicle, remembered from
+earlier scans with each point's age (``remembered_floor``), so the steps take the estimator
+tube's per-point growth as the daemon's do. Garbage collection stays enabled (a
 daemon has it too). Times are wall clock (``step_*``); ``step_cpu_p50_us`` is this thread's
 CPU time, which shows how much of the wall time other processes took on a shared machine.
 """
@@ -66,6 +69,59 @@ def lidar_room_cloud(
     return dirs * t[:, None]
 
 
+LIDAR_ELEVATION_HALF_RAD = math.radians(22.5)
+"""The bench lidar's vertical half field of view (``lidar_room_cloud``)."""
+MEMORY_FLOOR_SPEED_MPS = 2.5
+"""The flight that left the remembered floor behind: straight along +x at this speed (the
+middle of the bench states' 1–4 m/s)."""
+MEMORY_FLOOR_SHARE = 0.1
+"""At most this share of a bench cloud is the remembered floor; its grid is never finer than
+the memory's 0.1 m voxel."""
+
+
+def remembered_floor(
+    n_points: int, scale: float = 1.0, speed_mps: float = MEMORY_FLOOR_SPEED_MPS
+) -> tuple[np.ndarray, np.ndarray]:
+    """The floor under the vehicle that the lidar cannot see and the memory remembers:
+    ``(points (K, 3), ages_s (K,))`` with K <= ``MEMORY_FLOOR_SHARE * n_points``.
+
+    A lidar h metres above the floor sees it only beyond h / tan(elevation half-width), so the
+    disc inside that radius was last seen when the disc's leading edge passed over it: for a
+    vehicle flying along +x at ``speed_mps``, a point at (x, y) is (sqrt(r^2 - y^2) - x) /
+    speed seconds old (0 at the leading edge, 2 r / speed at the trailing one). On a square
+    grid of at least 0.1 m (the memory's voxel) inside the room."""
+    floor_z = scale * _ROOM_LO[2]
+    radius = -floor_z / math.tan(LIDAR_ELEVATION_HALF_RAD)
+    budget = int(MEMORY_FLOOR_SHARE * int(n_points))
+    if budget < 1:
+        return np.empty((0, 3)), np.empty(0)
+    spacing = max(0.1, math.sqrt(math.pi * radius * radius / budget))
+    ticks = np.arange(-radius, radius + 1e-9, spacing)
+    xx, yy = np.meshgrid(ticks, ticks, indexing="ij")
+    x, y = xx.ravel(), yy.ravel()
+    lo, hi = scale * _ROOM_LO, scale * _ROOM_HI
+    keep = (x * x + y * y < radius * radius) & (x > lo[0]) & (x < hi[0])
+    keep &= (y > lo[1]) & (y < hi[1])
+    x, y = x[keep][:budget], y[keep][:budget]
+    ages = (np.sqrt(radius * radius - y * y) - x) / float(speed_mps)
+    points = np.column_stack([x, y, np.full(x.shape, floor_z)])
+    return points, np.maximum(ages, 0.0)
+
+
+def bench_cloud(
+    n_points: int, seed: int = 0, scale: float = 1.0, memory_floor: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(points (n_points, 3), ages_s (n_points,) | None)``: the lidar scan
+    (``lidar_room_cloud``) and, with ``memory_floor``, the remembered floor
+    (``remembered_floor``) in place of as many of its points; ages 0 for the scan's."""
+    if not memory_floor:
+        return lidar_room_cloud(n_points, seed=seed, scale=scale), None
+    floor, floor_ages = remembered_floor(n_points, scale)
+    scan = lidar_room_cloud(int(n_points) - floor.shape[0], seed=seed, scale=scale)
+    ages = np.concatenate([np.zeros(scan.shape[0]), floor_ages])
+    return np.concatenate([scan, floor]), ages
+
+
 # PX4's integral as the daemon hands it over with a fresh POSITION_TARGET_LOCAL_NED stream:
 # the interval's median half-width (``python -m companion.core.integral_effect``).
 FRESH_INTEGRAL_HALF_WIDTH_MPS2 = 0.26
@@ -108,12 +164,14 @@ def bench_filter(
     perf_voxel_m: float = 0.1,
     seed: int = 0,
     scene: str = "room",
+    memory_floor: bool = True,
 ) -> dict:
     """Time ``SafetyFilter.step`` on lidar-like clouds of the given sizes.
 
     Returns ``{"horizon_s", "dt_s", "preset", "repeats", "sizes": [{"points", "step_p50_us",
     "step_p99_us", "step_max_us", "build_ms", "queries_mean", "intervening_share",
-    "least_unsafe_share"}, ...]}``, in the room ``scene`` (SCENES).
+    "least_unsafe_share", "aged_points"}, ...]}``, in the room ``scene`` (SCENES), the cloud
+    holding the remembered floor with its ages unless ``memory_floor`` is False (``bench_cloud``).
     The defaults are what users run: the default preset (``params.DEFAULT_PRESET``), its
     recommended horizon and FilterConfig's dt (``horizon_s`` / ``dt_s`` override them).
     ``build_ms`` is the full-resolution index (the barrier's); the performance filter's
@@ -140,18 +198,19 @@ def bench_filter(
     scenes = _states(model, rng, 64)
     rows = []
     for n in sizes:
-        pts = lidar_room_cloud(int(n), seed=seed, scale=SCENES[scene])
+        pts, ages = bench_cloud(int(n), seed=seed, scale=SCENES[scene], memory_floor=memory_floor)
         CloudSnapshot.from_points(0.0, pts[:64], perf_voxel_m=perf_voxel_m)  # warm kernels
         builds = []
         perf_builds = []
         for _ in range(5):
             t0 = time.perf_counter()
-            index = PointIndex.build(pts)
+            index = PointIndex.build(pts, ages_s=ages)
             t1 = time.perf_counter()
             perf_index = PointIndex.build(index.points, voxel_m=perf_voxel_m)
             builds.append(t1 - t0)
             perf_builds.append(time.perf_counter() - t1)
         cloud = CloudSnapshot(0.0, index, perf_index)
+        filt.prepare_cloud(cloud)  # as the daemon's cloud thread: the grown tree, built once
         inputs = [(_state(params, x), Command(0.0, c)) for x, c in scenes]
         for state, cmd in inputs[:8]:
             filt.step(state, cloud, cmd, 0.0)
@@ -185,6 +244,7 @@ def bench_filter(
                 "queries_mean": round(queries / repeats, 1),
                 "intervening_share": round(intervening / repeats, 3),
                 "least_unsafe_share": round(least_unsafe / repeats, 3),
+                "aged_points": int(0 if ages is None else np.count_nonzero(ages > 0.0)),
             }
         )
     return {
@@ -192,6 +252,7 @@ def bench_filter(
         "dt_s": filt.dt_s,
         "preset": preset,
         "scene": scene,
+        "memory_floor": bool(memory_floor),
         "perf_voxel_m": perf_voxel_m,
         "repeats": repeats,
         "sizes": rows,

@@ -895,6 +895,45 @@ def test_bench_filter_runs_and_reports_every_size():
     assert bench_filter(sizes=(500,), repeats=2, scene="hall")["scene"] == "hall"
     with pytest.raises(ValueError, match="scene"):
         bench_filter(sizes=(500,), repeats=2, scene="cave")
+    # and the clouds hold the remembered floor with its ages, as the daemon's memory does,
+    # unless told otherwise
+    assert r["memory_floor"] is True
+    assert all(row["aged_points"] > 0 for row in r["sizes"])
+    bare = bench_filter(sizes=(500,), repeats=2, memory_floor=False)
+    assert bare["memory_floor"] is False
+    assert bare["sizes"][0]["aged_points"] == 0
+
+
+def test_bench_remembered_floor_is_the_lidars_blind_disc_aged_by_the_flight():
+    from companion.core._bench import (
+        LIDAR_ELEVATION_HALF_RAD,
+        MEMORY_FLOOR_SPEED_MPS,
+        SCENES,
+        bench_cloud,
+        remembered_floor,
+    )
+
+    scale = SCENES["hall"]
+    floor, ages = remembered_floor(30000, scale)
+    # the floor 1.5 m below the lidar is unseen within 1.5 / tan(22.5 deg) = 3.62 m
+    radius = 1.5 / math.tan(LIDAR_ELEVATION_HALF_RAD)
+    assert 0 < floor.shape[0] <= 3000
+    np.testing.assert_allclose(floor[:, 2], -1.5)
+    assert np.all(np.hypot(floor[:, 0], floor[:, 1]) < radius)
+    # a point was last seen when the blind disc's leading edge (flying +x) passed it: the
+    # leading edge is fresh, the trailing edge 2 r / v old, the centre line r / v at x = 0
+    assert ages.min() >= 0.0
+    assert ages.max() == pytest.approx(2.0 * radius / MEMORY_FLOOR_SPEED_MPS, rel=0.1)
+    centre = np.abs(floor[:, 1]) < 0.1
+    np.testing.assert_allclose(
+        ages[centre], (radius - floor[centre, 0]) / MEMORY_FLOOR_SPEED_MPS, atol=0.05
+    )
+    # the bench cloud replaces as many scan points, whose age is 0
+    pts, all_ages = bench_cloud(30000, scale=scale)
+    assert pts.shape == (30000, 3)
+    assert all_ages.shape == (30000,)
+    np.testing.assert_array_equal(all_ages[-floor.shape[0] :], ages)
+    assert not np.any(all_ages[: -floor.shape[0]])
 
 
 def test_vehicle_state_from_kinematics_hovers_and_validates_shape():

@@ -46,17 +46,19 @@ DIAG = 5.0 / math.sqrt(2.0)
 PX4_SLIDE_REASON = (
     "found by this harness, open in issue 9 (direction-aware blend): with px4-v1.16, its hold "
     "backup and estimator tube the barrier engages far out (the bias tube keeps ~1.5 m around "
-    "a held vehicle) and the blend (eq. 22) removes the parallel speed with the approach: "
-    "re-measured on the 80 ms coarse step (stop 18): retention 0.095, min clearance 1.19 m "
-    "(the floor), no violation; it never reached the wall (stopped 8.6 m short, the escape "
-    "having lifted it from 1.5 to 2.2 m)"
+    "a held vehicle) and the blend (eq. 22) removes the parallel speed with the approach; "
+    "re-measured with the memory's point ages covered (stop 20): retention 0.24, min "
+    "clearance 1.19 m (the floor), no violation; after 8 s it was 4.7 m short of the wall, "
+    "approaching at 1.7 m/s, the escape having lifted it from 1.4 to 3.7 m (the floor out of "
+    "view grows 0.27 m/s with age)"
 )
 PX4_CORRIDOR_REASON = (
     "found by this harness, open in issue 9 (corridor retention >= 0.9): radius 0.25 + hard "
     "margin 0.2 + the estimator tube (rho 0.13 m + the bias tube, ~1.25 m once a hold begins, "
     "+ the integral's interval) on each side leave no room in the 1.5 m corridor, so "
-    "px4-v1.16 stops at its mouth: re-measured on the 80 ms coarse step (stop 18) x = "
-    "-2.0 m after 8 s (wanted > 15 m), retention 0.07, no violation"
+    "px4-v1.16 stops at its mouth; re-measured with the memory's point ages covered (stop "
+    "20): x = -3.0 m after 8 s (wanted > 15 m), retention 0.10, no violation, lifted from 1.4 "
+    "to 5.2 m by the aged floor's growth"
 )
 
 

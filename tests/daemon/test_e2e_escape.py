@@ -31,18 +31,20 @@ from sitl_shim.harness.planner import Planner
 from tests.daemon._e2e_helpers import log_tails, relayed_system, wait_for
 
 ESCAPE_REASON = (
-    "measured with the held points in the decision log (issue 8, stop 17): quiet, 0, 1, 7 and "
-    "7 of 424-450 escape steps (zero failing, the planner commanding away) were not sent away, "
-    "3 of 443 under CI load (stop 16: 11 of 258, the holds undecidable); every one a "
-    "candidate velocity that passed its commit check and has no component away from the wall "
-    "(_sends_away judges a velocity by it alone), never zero nor a hold. Checked after the "
-    "safety assertions, which stay hard"
+    "open in issue 9 (direction-aware blend: a command away from the binding obstacle keeps "
+    "its away component); measured with the held points in the decision log: quiet, 0, 1, 7 "
+    "and 7 of 424-450 escape steps (zero failing, the planner commanding away) were not sent "
+    "away, 3 of 443 under CI load (stop 17), none and 1 of 590 in two runs (stop 20); every "
+    "one a candidate velocity that passed its commit check and has no component away from the "
+    "wall (_sends_away judges a velocity by it alone), never zero nor a hold. Checked after "
+    "the safety assertions, which stay hard"
 )
 
 RATE_REASON = (
-    "measured after the integral observer merged (issue 8, open; issue 9's cheaper steps): "
-    "82 setpoints in the 3 s after the release on a quiet 2-core machine, against > 120 "
-    "expected at 50 Hz: a step where no plan passes also ranks three kept plans"
+    "open in issue 9 (cheaper steps): measured after the integral observer merged, 82 "
+    "setpoints in the 3 s after the release on a quiet 2-core machine, against > 120 "
+    "expected at 50 Hz: a step where no plan passes also ranks the kept plans (stop 17: "
+    "about 180, stop 20: 206; the pin not firing)"
 )
 
 pytestmark = [

@@ -76,6 +76,7 @@ proves it at or above that level too. The ranking of a step where no plan passes
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -957,34 +958,23 @@ def trajectory_barrier(
 
 @njit(cache=True)
 def plan_barrier(
-    x0,
-    cmd_a,
-    steps_a,
-    cmd_b,
-    steps_b,
-    p,
-    dt_s,
-    n_backup,
-    anchor,
-    tube,
-    traj,
-    tree,
-    clear_radius_m,
-    stop_speed_mps,
-    hb_time_s,
-    tail_box_m,
-    upper_m,
-    ck,
-    box,
-    k_vel_rank,
-    floor_m,
-):
-    """Roll out a plan (cmd_a, cmd_b, then backup) and return its trajectory_barrier tuple.
+    x0, cmd_a, steps_a, cmd_b, steps_b, n_backup, k_vel_rank, floor_m, judge_stop, tree, traj,
+    cfg, ws,
+):  # fmt: skip
+    """Roll out a plan (cmd_a for steps_a, cmd_b for steps_b, then the backup for n_backup)
+    into traj and return its trajectory_barrier tuple (cfg: StepConfig, ws: Workspace).
 
     k_vel_rank >= 0: the estimator tube counts the plan velocity-controlled for that many
     steps (the ranking judges every plan with one tube); -1: the plan's own. floor_m: see
-    trajectory_barrier (the commit checks pass tube[TUBE_COMMIT_FLOOR])."""
-    n = plan_rollout(x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, dt_s, n_backup, traj, tube)
+    trajectory_barrier (the commit checks pass tube[TUBE_COMMIT_FLOOR]). judge_stop: h_b
+    checks the stop at T (cfg.stop_speed_mps, cfg.hb_time_s); False: h_b is not judged (the
+    ranking's kept plans)."""
+    anchor = ws.anchor
+    tube = ws.tube
+    p = cfg.p
+    n = plan_rollout(
+        x0, cmd_a, steps_a, cmd_b, steps_b, anchor, p, cfg.dt_s, n_backup, traj, tube
+    )  # fmt: skip
     # Velocity-controlled steps: all of them under a zero-velocity backup; up to the hold
     # otherwise (none if a hold is under way and no new candidate follows it).
     k_vel = n
@@ -994,9 +984,33 @@ def plan_barrier(
             k_vel = 0
     if k_vel_rank >= 0:
         k_vel = min(k_vel_rank, n)
+    stop_speed_mps = cfg.stop_speed_mps if judge_stop else 0.0
+    hb_time_s = cfg.hb_time_s if judge_stop else 0.0
     return trajectory_barrier(
-        traj, n, tree, clear_radius_m, stop_speed_mps, hb_time_s, tube, k_vel,
-        tail_box_m, upper_m, ck, box, floor_m,
+        traj, n, tree, cfg.radius_m + cfg.hard_m, stop_speed_mps, hb_time_s, tube, k_vel,
+        cfg.tail_box_m, cfg.upper_m, ws.ck, ws.box, floor_m,
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _commit_plan(x0, prev_cmd, cmd, floor_m, tree, cfg, ws):
+    """plan_barrier of the commit check of cmd: prev_cmd for the latency (still in flight),
+    cmd for the commit hold, then the backup, in ws.traj[0], with the plan's own tube and
+    the stop judged at T."""
+    return plan_barrier(
+        x0, prev_cmd, cfg.lat_steps, cmd, cfg.per_steps, cfg.n_backup, -1, floor_m, True,
+        tree, ws.traj[0], cfg, ws,
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _constrain(v, n_dirs, out_v, cfg, ws):
+    """constrain_velocity of v into out_v against the step's n_dirs directions in ws (their
+    braking-limit shares in ws.planes); returns its "limited" flag."""
+    return constrain_velocity(
+        v, ws.dirs, ws.clear, n_dirs, cfg.soft_m, cfg.band_m, cfg.band_table, cfg.band_dv,
+        ws.planes, cfg.approach_tol, cfg.push_gain, cfg.push_max, ws.b0, ws.push, ws.bvec,
+        out_v,
     )  # fmt: skip
 
 
@@ -1006,59 +1020,35 @@ def plan_barrier(
 
 
 @njit(cache=True)
-def filter_core(
-    x0,
-    v_des,
-    yaw_des,
-    prev_cmd,
-    p,
-    dt_s,
-    lat_steps,
-    per_steps,
-    n_backup,
-    tree,
-    ptree,
-    radius_m,
-    hard_m,
-    soft_m,
-    band_m,
-    band_table,
-    band_dv,
-    approach_tol,
-    push_gain,
-    push_max,
-    max_dirs,
-    cover_slack_m,
-    cover_tilt,
-    stop_speed_mps,
-    hb_time_s,
-    tail_box_m,
-    upper_m,
-    idx,
-    stack,
-    planes,
-    dirs,
-    clear,
-    b0,
-    push,
-    bvec,
-    anchor,
-    tube,
-    trajs,
-    ck,
-    box,
-    cmd,
-    out,
-):
-    """One safety-filter step on validated inputs; writes the O_* entries of ``out``.
+def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
+    """One safety-filter step on validated inputs; writes the O_* entries of ``ws.out``.
 
-    Plans are "prev_cmd for lat_steps (still in flight), candidate for per_steps, then the
-    backup for n_backup steps", on the tube's two-rate schedule. h_T^Ω of x0 is that of the
-    plan with the zero candidate: the backup from lat_steps on, to the same last sample.
-    trajs (2, rows, MODEL_DIM): [0] for the plans judged, [1] keeps the zero plan's.
+    cfg: the filter's StepConfig; ws: its Workspace (make_workspace). Plans are "prev_cmd
+    for lat_steps (still in flight), candidate for per_steps, then the backup for n_backup
+    steps", on the tube's two-rate schedule. h_T^Ω of x0 is that of the plan with the zero
+    candidate: the backup from lat_steps on, to the same last sample. ws.traj (2, rows,
+    MODEL_DIM): [0] for the plans judged, [1] keeps the zero plan's.
     """
-    traj = trajs[0]
-    traj0 = trajs[1]
+    traj0 = ws.traj[1]
+    lat_steps = cfg.lat_steps
+    per_steps = cfg.per_steps
+    n_backup = cfg.n_backup
+    radius_m = cfg.radius_m
+    hard_m = cfg.hard_m
+    soft_m = cfg.soft_m
+    band_m = cfg.band_m
+    upper_m = cfg.upper_m
+    tail_box_m = cfg.tail_box_m
+    p = cfg.p
+    dirs = ws.dirs
+    clear = ws.clear
+    planes = ws.planes
+    anchor = ws.anchor
+    tube = ws.tube
+    ck = ws.ck
+    box = ws.box
+    cmd = ws.cmd
+    out = ws.out
     px = x0[0]
     py = x0[1]
     pz = x0[2]
@@ -1072,8 +1062,8 @@ def filter_core(
     for i in range(4):
         cmd[i] = 0.0
     h_t, h_min, h_b, _, q0, _ = plan_barrier(
-        x0, prev_cmd, lat_steps, cmd, 0, p, dt_s, per_steps + n_backup, anchor, tube, traj0,
-        tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box, -1, math.inf,
+        x0, prev_cmd, lat_steps, cmd, 0, per_steps + n_backup, -1, math.inf, True, tree, traj0,
+        cfg, ws,
     )  # fmt: skip
     out[O_H_T] = h_t
     out[O_H_B] = h_b
@@ -1085,10 +1075,10 @@ def filter_core(
     # Performance filter: v_perf for v_des, v_b for the zero command (DESIGN §3.4).
     # Reach: the widest band any direction can get, that of an approach at the full command.
     v_des_speed = math.sqrt(v_des[0] ** 2 + v_des[1] ** 2 + v_des[2] ** 2)
-    reach = radius_m + soft_m + band_at(v_des_speed, 1.0, band_m, band_table, band_dv)
+    reach = radius_m + soft_m + band_at(v_des_speed, 1.0, band_m, cfg.band_table, cfg.band_dv)
     n_dirs = tree_directions(
-        ptree, px, py, pz, reach, radius_m, cover_slack_m, cover_tilt, max_dirs, idx, stack,
-        dirs, clear, planes,
+        ptree, px, py, pz, reach, radius_m, cfg.cover_slack_m, cfg.cover_tilt, cfg.max_dirs,
+        ws.idx, ws.stack, dirs, clear, planes,
     )  # fmt: skip
     if n_dirs > 0 and i_now >= 0:
         # A coarse ptree moves points by up to a voxel: the nearest direction gets the exact
@@ -1105,14 +1095,8 @@ def filter_core(
         planes[j] = band_weight(dirs[j, 0], dirs[j, 1])
     v_perf = out[O_V_PERF : O_V_PERF + 3]
     v_b = out[O_V_B : O_V_B + 3]
-    out[O_PERF_LIMITED] = constrain_velocity(
-        v_des, dirs, clear, n_dirs, soft_m, band_m, band_table, band_dv, planes, approach_tol,
-        push_gain, push_max, b0, push, bvec, v_perf,
-    )  # fmt: skip
-    constrain_velocity(
-        cmd[0:3], dirs, clear, n_dirs, soft_m, band_m, band_table, band_dv, planes,
-        approach_tol, push_gain, push_max, b0, push, bvec, v_b,
-    )  # fmt: skip
+    out[O_PERF_LIMITED] = _constrain(v_des, n_dirs, v_perf, cfg, ws)
+    _constrain(cmd[0:3], n_dirs, v_b, cfg, ws)
 
     # The blend (eqs. 22-23).
     # sample 0's tightened h in the zero plan (the recovery rule needs it)
@@ -1167,11 +1151,7 @@ def filter_core(
         # sample's bound is below sample 0's (its tightened h: the sampling interval around
         # now, which no command can change) by more than RECOVER_TOL_M.
         _load(cmd, v_perf)
-        h_p, hm_p, hb_p, _, q, _ = plan_barrier(
-            x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-            tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
-            box, -1, floor_rec,
-        )  # fmt: skip
+        h_p, hm_p, hb_p, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_rec, tree, cfg, ws)
         queries += q
         h_v = h_p  # v_b's own plan, if v_b is v_perf
         if hm_p >= h0_zero - RECOVER_TOL_M and hb_p >= 0.0:
@@ -1180,11 +1160,7 @@ def filter_core(
             h_c = h_p
         elif not vb_is_zero and not vp_is_vb:
             _load(cmd, v_b)
-            h_v, hm_v, hb_v, _, q, _ = plan_barrier(
-                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                upper_m, ck, box, -1, floor_rec,
-            )  # fmt: skip
+            h_v, hm_v, hb_v, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_rec, tree, cfg, ws)
             queries += q
             if hm_v >= h0_zero - RECOVER_TOL_M and hb_v >= 0.0:
                 commit = C_V_B
@@ -1202,11 +1178,7 @@ def filter_core(
             # through processes: zero sent while the planner commanded away). Judge the wish
             # first (yaw rate 0, as λ = 0 gives).
             _load(cmd, v_perf)
-            h_p, _, _, _, q, _ = plan_barrier(
-                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
-                box, -1, floor_ok,
-            )  # fmt: skip
+            h_p, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_ok, tree, cfg, ws)
             queries += q
             p_checked = True
             if h_p >= 0.0:
@@ -1217,11 +1189,7 @@ def filter_core(
                 cmd[i] = 0.0  # the blend again: v_b = 0, yaw rate 0
             cmd[3] = 0.0
         if commit < 0:
-            h_k, _, _, _, q, _ = plan_barrier(
-                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck,
-                box, -1, floor_ok,
-            )  # fmt: skip
+            h_k, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_ok, tree, cfg, ws)
             queries += q
             if h_k >= 0.0:
                 commit = C_CANDIDATE
@@ -1230,11 +1198,7 @@ def filter_core(
                 h_v = h_k  # λ = 0: the blend is v_b, whose plan was just judged
                 if not blend_is_vb:
                     _load(cmd, v_b)
-                    h_v, _, _, _, q, _ = plan_barrier(
-                        x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor,
-                        tube, traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                        upper_m, ck, box, -1, floor_ok,
-                    )  # fmt: skip
+                    h_v, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_ok, tree, cfg, ws)
                     queries += q
                 if h_v >= 0.0:
                     commit = C_V_B
@@ -1245,11 +1209,7 @@ def filter_core(
             h_c = h_t
         if commit < 0 and not vp_is_zero and not vp_is_vb and not p_checked:
             _load(cmd, v_perf)  # the escape (yaw rate 0, as λ = 0 gives)
-            h_p, _, _, _, q, _ = plan_barrier(
-                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube,
-                traj, tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m,
-                upper_m, ck, box, -1, floor_ok,
-            )  # fmt: skip
+            h_p, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_ok, tree, cfg, ws)
             queries += q
             if h_p >= 0.0:
                 commit = C_CANDIDATE
@@ -1263,17 +1223,12 @@ def filter_core(
         # a plan that fails only at T (h_b, not stopped) is not fled from a point far away.
         # Judged by the recovery rule when recovering, else by h_T^Ω >= 0.
         have_e = _escape_velocity(
-            tree, i_now, d_now, px, py, pz, v_b, v_perf, dirs, clear, n_dirs, soft_m, band_m,
-            band_table, band_dv, planes, approach_tol, push_gain, push_max, b0, push, bvec,
-            cmd, v_esc,
+            tree, i_now, d_now, px, py, pz, v_b, v_perf, n_dirs, v_esc, cfg, ws
         )  # fmt: skip
         if have_e:
             _load(cmd, v_esc)
-            h_e, hm_e, hb_e, _, q, _ = plan_barrier(
-                x0, prev_cmd, lat_steps, cmd, per_steps, p, dt_s, n_backup, anchor, tube, traj,
-                tree, clear_radius, stop_speed_mps, hb_time_s, tail_box_m, upper_m, ck, box,
-                -1, floor_rec if recovering else floor_ok,
-            )  # fmt: skip
+            floor_e = floor_rec if recovering else floor_ok
+            h_e, hm_e, hb_e, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_e, tree, cfg, ws)
             queries += q
             if recovering:
                 passes = hm_e >= h0_zero - RECOVER_TOL_M and hb_e >= 0.0
@@ -1308,19 +1263,10 @@ def filter_core(
             tail_box_m, upper_m, ck, box, math.inf,
         )  # fmt: skip
         have_v = not vb_is_zero
-        k_v, hm_v, q_v = _kept_plan(
-            have_v, v_b, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj,
-            tree, clear_radius, tail_box_m, upper_m, ck, box, k_rank,
-        )  # fmt: skip
+        k_v, hm_v, q_v = _kept_plan(have_v, v_b, x0, prev_cmd, keep, k_rank, tree, cfg, ws)
         have_p = not vp_is_zero and not vp_is_vb
-        k_p, hm_p, q_p = _kept_plan(
-            have_p, v_perf, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj,
-            tree, clear_radius, tail_box_m, upper_m, ck, box, k_rank,
-        )  # fmt: skip
-        k_e, hm_e, q_e = _kept_plan(
-            have_e, v_esc, x0, prev_cmd, lat_steps, cmd, keep, p, dt_s, anchor, tube, traj,
-            tree, clear_radius, tail_box_m, upper_m, ck, box, k_rank,
-        )  # fmt: skip
+        k_p, hm_p, q_p = _kept_plan(have_p, v_perf, x0, prev_cmd, keep, k_rank, tree, cfg, ws)
+        k_e, hm_e, q_e = _kept_plan(have_e, v_esc, x0, prev_cmd, keep, k_rank, tree, cfg, ws)
         queries += q_z + q_v + q_p + q_e
         ux, uy, uz = _unit_towards(tree, i_now, d_now, px, py, pz)
         ap_v = v_b[0] * ux + v_b[1] * uy + v_b[2] * uz
@@ -1365,22 +1311,21 @@ def filter_core(
 
 
 @njit(cache=True)
-def _kept_plan(
-    use, v, x0, prev_cmd, lat_steps, cmd, keep_steps, p, dt_s, anchor, tube, traj, tree,
-    clear_radius_m, tail_box_m, upper_m, ck, box, k_vel,
-):  # fmt: skip
+def _kept_plan(use, v, x0, prev_cmd, keep_steps, k_vel, tree, cfg, ws):
     """(entry sample, h_min, queries) of the ranking's plan for the command v (3,; loaded into
-    cmd with yaw rate 0; v may be cmd itself): prev_cmd for the latency (still in flight),
-    then v kept for keep_steps; for a zero v, the backup instead (what a zero commit sends).
-    (-1, -inf, 0) if not use. The estimator tube counts k_vel velocity-controlled steps."""
+    ws.cmd with yaw rate 0; v may be ws.cmd itself): prev_cmd for the latency (still in
+    flight), then v kept for keep_steps; for a zero v, the backup instead (what a zero commit
+    sends). (-1, -inf, 0) if not use. The estimator tube counts k_vel velocity-controlled
+    steps; h_b is not judged."""
     if not use:
         return -1, -math.inf, 0
+    cmd = ws.cmd
     _load(cmd, v)
     is_zero = cmd[0] == 0.0 and cmd[1] == 0.0 and cmd[2] == 0.0 and cmd[3] == 0.0
     steps_b = 0 if is_zero else keep_steps
     _, h_min, _, _, q, k_enter = plan_barrier(
-        x0, prev_cmd, lat_steps, cmd, steps_b, p, dt_s, keep_steps - steps_b, anchor, tube,
-        traj, tree, clear_radius_m, 0.0, 0.0, tail_box_m, upper_m, ck, box, k_vel, math.inf,
+        x0, prev_cmd, cfg.lat_steps, cmd, steps_b, keep_steps - steps_b, k_vel, math.inf, False,
+        tree, ws.traj[0], cfg, ws,
     )  # fmt: skip
     return k_enter, h_min, q
 
@@ -1427,22 +1372,17 @@ def _rank(k_a, hm_a, ap_a, k_b, hm_b, ap_b):
 
 
 @njit(cache=True)
-def _escape_velocity(
-    tree, i_near, d_near, px, py, pz, v_b, v_perf, dirs, clear, n_dirs, soft_m, band_m,
-    band_table, band_dv, bw, approach_tol, push_gain, push_max, b0, push, bvec, scratch, out,
-):  # fmt: skip
-    """The escape into out (3,): push_max away from the nearest point, through the performance
-    filter (so that it does not run into another surface it sees); True if it is a command of
-    its own (not zero, not v_b, not v_perf), else out is zeroed. scratch: (>= 3,),
+def _escape_velocity(tree, i_near, d_near, px, py, pz, v_b, v_perf, n_dirs, out, cfg, ws):
+    """The escape into out (3,): cfg.push_max away from the nearest point, through the
+    performance filter (so that it does not run into another surface it sees); True if it is
+    a command of its own (not zero, not v_b, not v_perf), else out is zeroed. ws.cmd is
     overwritten."""
     ux, uy, uz = _unit_towards(tree, i_near, d_near, px, py, pz)
-    scratch[0] = -push_max * ux
-    scratch[1] = -push_max * uy
-    scratch[2] = -push_max * uz
-    constrain_velocity(
-        scratch[0:3], dirs, clear, n_dirs, soft_m, band_m, band_table, band_dv, bw,
-        approach_tol, push_gain, push_max, b0, push, bvec, out,
-    )  # fmt: skip
+    scratch = ws.cmd
+    scratch[0] = -cfg.push_max * ux
+    scratch[1] = -cfg.push_max * uy
+    scratch[2] = -cfg.push_max * uz
+    _constrain(scratch[0:3], n_dirs, out, cfg, ws)
     own = (
         abs(out[0]) + abs(out[1]) + abs(out[2]) > _SAME_MPS
         and abs(out[0] - v_b[0]) + abs(out[1] - v_b[1]) + abs(out[2] - v_b[2]) > _SAME_MPS
@@ -1517,23 +1457,71 @@ def _tube(n_traj_rows):
     return tube
 
 
-def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> dict:
+class StepConfig(NamedTuple):
+    """filter_core's packed configuration, one per filter (``SafetyFilter`` replaces hard_m
+    and soft_m for a step whose cloud is stale). numba types it as one struct, so a kernel
+    takes it whole instead of a list of positional arguments; keep every field's Python type
+    as annotated (an int where int), or numba compiles another version."""
+
+    p: np.ndarray  # the model's parameter array (ModelParams.as_array)
+    dt_s: float  # the fine integration step, s
+    lat_steps: int  # steps of the setpoint still in flight (the command latency)
+    per_steps: int  # steps of the commit hold
+    n_backup: int  # steps of the backup, to the horizon
+    radius_m: float  # the vehicle's radius
+    hard_m: float  # the hard margin (barrier), with the stale-cloud inflation
+    soft_m: float  # the soft margin (performance filter), with the stale-cloud inflation
+    band_m: float  # the performance filter's band beyond the soft margin
+    band_table: np.ndarray  # its stopping-distance table (safety_filter.band_table)
+    band_dv: float  # that table's speed step, m/s
+    approach_tol: float  # the approach always allowed, m/s
+    push_gain: float  # the push-out's gain inside the soft margin, 1/s
+    push_max: float  # and its largest speed, m/s
+    max_dirs: int  # the most directions the performance filter keeps
+    cover_slack_m: float  # a direction's cover slack
+    cover_tilt: float  # and tilt (tan), performance filter step 1
+    stop_speed_mps: float  # h_b: "stopped" at T below this speed
+    hb_time_s: float  # h_b's time scale, s
+    tail_box_m: float  # the barrier's stationary tail box
+    upper_m: float  # an upper bound on every distance the queries return
+
+
+class Workspace(NamedTuple):
+    """Scratch arrays for filter_core, allocated once per filter (make_workspace)."""
+
+    idx: np.ndarray  # (max_neighbours,) int64
+    stack: np.ndarray  # (256,) int64, the tree walks' stack
+    planes: np.ndarray  # (max_dirs,)
+    dirs: np.ndarray  # (max_dirs, 3)
+    clear: np.ndarray  # (max_dirs,)
+    b0: np.ndarray  # (max_dirs,)
+    push: np.ndarray  # (max_dirs,)
+    bvec: np.ndarray  # (max_dirs,)
+    anchor: np.ndarray  # (4,) the hold under way: point, flag
+    tube: np.ndarray  # the estimator tube and the schedule (TUBE_*)
+    traj: np.ndarray  # (2, rows, MODEL_DIM): [0] the plan being judged, [1] the zero plan's
+    ck: np.ndarray  # (3, rows) per-sample tightening (_tightening)
+    box: np.ndarray  # (6,) a sample's box
+    cmd: np.ndarray  # (CMD_DIM,) the command being judged
+    out: np.ndarray  # (OUT_DIM,) the step's results (O_*)
+
+
+def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> Workspace:
     """Scratch arrays for filter_core (allocated once per filter)."""
-    return {
-        "idx": np.empty(max_neighbours, dtype=np.int64),
-        "stack": np.empty(256, dtype=np.int64),
-        "planes": np.zeros(max_dirs),
-        "dirs": np.zeros((max_dirs, 3)),
-        "clear": np.zeros(max_dirs),
-        "b0": np.zeros(max_dirs),
-        "push": np.zeros(max_dirs),
-        "bvec": np.zeros(max_dirs),
-        "anchor": np.zeros(4),
-        "tube": _tube(n_traj_rows),
-        # [0]: the plan being judged; [1]: the zero plan's, kept for the ranking
-        "traj": np.zeros((2, n_traj_rows, mk.MODEL_DIM)),
-        "ck": np.zeros((3, n_traj_rows)),
-        "box": np.zeros(6),
-        "cmd": np.zeros(mk.CMD_DIM),
-        "out": np.zeros(OUT_DIM),
-    }
+    return Workspace(
+        idx=np.empty(max_neighbours, dtype=np.int64),
+        stack=np.empty(256, dtype=np.int64),
+        planes=np.zeros(max_dirs),
+        dirs=np.zeros((max_dirs, 3)),
+        clear=np.zeros(max_dirs),
+        b0=np.zeros(max_dirs),
+        push=np.zeros(max_dirs),
+        bvec=np.zeros(max_dirs),
+        anchor=np.zeros(4),
+        tube=_tube(n_traj_rows),
+        traj=np.zeros((2, n_traj_rows, mk.MODEL_DIM)),
+        ck=np.zeros((3, n_traj_rows)),
+        box=np.zeros(6),
+        cmd=np.zeros(mk.CMD_DIM),
+        out=np.zeros(OUT_DIM),
+    )

@@ -309,16 +309,40 @@ class SafetyFilter:
         )
         self.sample_times_s = fine_index * self.dt_s
         self.sample_times_s.setflags(write=False)
-        self._cover_tilt = config.cover_tilt
-        self._band_table = band_table(self.config, self.model_params)
+        cfg = self.config
+        # filter_core's packed configuration (the margins are replaced per step when the
+        # cloud is stale: step)
+        self._step_config = fk.StepConfig(
+            p=self._p,
+            dt_s=float(self.dt_s),
+            lat_steps=int(self.latency_steps),
+            per_steps=int(self.commit_steps),
+            n_backup=int(self.n_backup),
+            radius_m=self.vehicle_radius_m,
+            hard_m=float(cfg.hard_margin_m),
+            soft_m=float(cfg.soft_margin_m),
+            band_m=float(cfg.band_m),
+            band_table=band_table(cfg, self.model_params),
+            band_dv=float(BAND_TABLE_DV_MPS),
+            approach_tol=float(cfg.approach_tolerance_mps),
+            push_gain=float(cfg.push_gain_per_s),
+            push_max=float(cfg.push_max_mps),
+            max_dirs=int(cfg.max_directions),
+            cover_slack_m=float(cfg.cover_slack_m),
+            cover_tilt=float(cfg.cover_tilt),
+            stop_speed_mps=float(cfg.stop_speed_mps),
+            hb_time_s=float(cfg.stop_barrier_time_s),
+            tail_box_m=float(cfg.tail_box_m),
+            upper_m=_UPPER_M,
+        )
         self._prev_cmd = np.zeros(4)
         self._v_des = np.zeros(3)
         self._x = np.zeros(mk.MODEL_DIM)
         # The hold under way (position-hold backups): [x, y, z, 1] while the last sent
         # setpoint was a hold of that point, [.., 0] otherwise.
-        self._anchor = self._ws["anchor"]
+        self._anchor = self._ws.anchor
         self.estimate_error = config.resolved_estimate_error(model_params)
-        tube = self._ws["tube"]
+        tube = self._ws.tube
         tube[fk.TUBE_RHO0] = self.estimate_error.position_error_m
         tube[fk.TUBE_RHO_RATE] = self.estimate_error.position_drift_mps
         tube[fk.TUBE_RHO_MAX] = self.estimate_error.position_error_max_m
@@ -469,16 +493,16 @@ class SafetyFilter:
 
         # The fused kernel.
         ws = self._ws
-        ws["tube"][fk.TUBE_AGE] = abs(c_age)
-        ws["tube"][fk.TUBE_POINT] = cloud.point_error_m
-        out = ws["out"]
+        ws.tube[fk.TUBE_AGE] = abs(c_age)
+        ws.tube[fk.TUBE_POINT] = cloud.point_error_m
+        out = ws.out
         x = self._x
         x[0:16] = state.x
         # PX4's velocity integral: observed (with a finite interval), or its steady-state
         # prior (see __init__); its half-width goes into the tube (module doc).
         bound = state.integral_bound_mps2
         observed = state.velocity_integral_mps2 is not None and 0.0 <= bound < math.inf
-        tube = ws["tube"]
+        tube = ws.tube
         if observed and self._px4_loop:
             x[16:19] = state.velocity_integral_mps2
             b_xy = b_z = bound
@@ -504,19 +528,12 @@ class SafetyFilter:
             tube[fk.TUBE_INT_BOUND_Z] = 0.0
         x[19:22] = state.x[3:6]  # the derivative filter at rest
         self._v_des[:] = v_des
-        fk.filter_core(
-            x, self._v_des, yaw_des, self._prev_cmd, self._p, self.dt_s,
-            self.latency_steps, self.commit_steps, self.n_backup, tree, ptree,
-            self.vehicle_radius_m, cfg.hard_margin_m + inflation,
-            cfg.soft_margin_m + inflation, cfg.band_m, self._band_table, BAND_TABLE_DV_MPS,
-            cfg.approach_tolerance_mps,
-            cfg.push_gain_per_s, cfg.push_max_mps,
-            cfg.max_directions, cfg.cover_slack_m, self._cover_tilt, cfg.stop_speed_mps,
-            cfg.stop_barrier_time_s, cfg.tail_box_m,
-            _UPPER_M, ws["idx"], ws["stack"], ws["planes"], ws["dirs"],
-            ws["clear"], ws["b0"], ws["push"], ws["bvec"], ws["anchor"], ws["tube"],
-            ws["traj"], ws["ck"], ws["box"], ws["cmd"], out,
-        )  # fmt: skip
+        step_config = self._step_config
+        if inflation != 0.0:
+            step_config = step_config._replace(
+                hard_m=cfg.hard_margin_m + inflation, soft_m=cfg.soft_margin_m + inflation
+            )
+        fk.filter_core(x, self._v_des, yaw_des, self._prev_cmd, tree, ptree, step_config, ws)
         self.last_queries = int(out[fk.O_QUERIES])
         v_safe = out[fk.O_V_SAFE : fk.O_V_SAFE + 3].copy()
         yaw_safe = float(out[fk.O_YAW_SAFE])

@@ -99,7 +99,7 @@ def test_the_two_rate_rollout_stays_within_its_bound_of_a_1_ms_rollout(preset):
     filt = SafetyFilter(FilterConfig(), params)
     model = PredictionModel(params)
     p = np.ascontiguousarray(params.as_array())
-    tube = filt._ws["tube"]
+    tube = filt._ws.tube
     lat, per, n_b = filt.latency_steps, filt.commit_steps, filt.n_backup
     n = lat + per + n_b
     dt_ref = filt.dt_s / REF_SPLIT
@@ -159,7 +159,7 @@ def test_the_schedule_is_fine_through_the_commands_and_the_backup_transient():
     t_backup = t[n] - t[filt.latency_steps + filt.commit_steps]
     assert filt.horizon_s <= t_backup < filt.horizon_s + filt.coarse_dt_s
     # AND the kernel's tube carries the same schedule and the error bound
-    tube = filt._ws["tube"]
+    tube = filt._ws.tube
     assert tube[fk.TUBE_K_FINE] == k_fine
     assert tube[fk.TUBE_ROLLOUT] == ROLLOUT_ERROR_PER_M
     assert tube[fk.TUBE_CHORD] == ROLLOUT_CHORD

@@ -158,8 +158,8 @@ def brute_h(
 def filter_bias_radii(filt: SafetyFilter) -> tuple:
     """The bias tube's four radius tables in a filter's tube (r_h_vel, r_h_hold, r_v_vel,
     r_v_hold; bias_tube.bias_radii of its preset's bounds)."""
-    tube = filt._ws["tube"]
-    rows = filt._ws["ck"].shape[1]
+    tube = filt._ws.tube
+    rows = filt._ws.ck.shape[1]
     at = int(tube[fk.TUBE_BIAS_AT])
     return tuple(tube[at + i * rows : at + (i + 1) * rows].copy() for i in range(4))
 
@@ -193,8 +193,8 @@ def filter_tables(filt: SafetyFilter) -> dict:
     """A filter's per-sample tube tables and schedule: its integral tables ``int_g`` (g_xy)
     and ``int_gz``, the four bias radius tables ``bias``, ``rollout_per_m`` and
     ``rollout_chord``, as brute_h takes them, plus the samples' times ``times``."""
-    tube = filt._ws["tube"]
-    rows = filt._ws["ck"].shape[1]
+    tube = filt._ws.tube
+    rows = filt._ws.ck.shape[1]
     gz_at = int(tube[fk.TUBE_INT_GZ_AT])
     return dict(
         int_g=tube[fk.TUBE_INT_G : fk.TUBE_INT_G + rows].copy(),
@@ -961,7 +961,7 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
     inside the hard margin), ``never`` (n + 1) if none.
     approach: the command's speed towards the nearest point."""
     cfg = filt.config
-    ws_tube = filt._ws["tube"]  # the estimator tube of this step (the cloud's age in it)
+    ws_tube = filt._ws.tube  # the estimator tube of this step (the cloud's age in it)
     tube = tuple(ws_tube[: fk.TUBE_POINT + 1])
     gz_at = int(ws_tube[fk.TUBE_INT_GZ_AT])
     integral = dict(  # and the integral's interval, per sample
@@ -997,7 +997,7 @@ def _brute_plans(filt: SafetyFilter, d: Decision, cloud: CloudSnapshot) -> dict:
         plans["v_b"] = d.v_b
     if np.any(d.v_perf != 0.0) and np.abs(d.v_perf - d.v_b).sum() > fk._SAME_MPS:
         plans["candidate"] = d.v_perf
-    escape = filt._ws["out"][fk.O_V_ESC : fk.O_V_ESC + 3].copy()  # zero unless it was tried
+    escape = filt._ws.out[fk.O_V_ESC : fk.O_V_ESC + 3].copy()  # zero unless it was tried
     if np.any(escape != 0.0):
         plans["escape"] = escape
     out = {}

@@ -55,6 +55,11 @@ which the daemon never sees.
 over the guarded flight (the paper: 3.28 / 4.09 = 0.80). The shim's own recorder divides by
 the setpoint it received (the filtered one); that ratio is reported as
 ``truth["speed_retention"]`` and says how well the autopilot follows the guard.
+
+``filter["chatter"]`` is ``sitl_shim.harness.metrics.chatter`` over the guarded steps: the
+sent setpoints that jump by more than 1 m/s while v_des holds, more than 0.5 s into an
+intervention. A hold is sent here without a velocity feed-forward, so its sent velocity is
+zero.
 """
 
 from __future__ import annotations
@@ -74,6 +79,7 @@ from companion.core.params import ModelParams, get_preset
 from companion.core.safety_filter import SafetyFilter
 from sitl_shim.autopilot import FRAME_LOCAL_NED, PositionTarget
 from sitl_shim.estimator import EstimatorModel
+from sitl_shim.harness.metrics import FilterStep, chatter
 from sitl_shim.lidar import R_SENSOR_TO_BODY, LidarConfig, depth_camera, vlp16
 from sitl_shim.pairings import pairing
 from sitl_shim.params import DEFAULT_AIRFRAME, AirframeParams, ControllerGains
@@ -355,7 +361,8 @@ def run_closed_loop(
     Returns a JSON-ready dict (arrays only under ``trace`` when ``record_trace``): truth
     (``min_clearance_m``, ``collisions``, ``violations``, ``distance_m``, ``duration_s`` of
     the guarded flight, ``speed_retention`` per DESIGN §6, final position/velocity in the
-    core frame) and ``filter`` (steps, interventions, reasons, step p50/p99 µs, cloud size).
+    core frame) and ``filter`` (steps, interventions, reasons, step p50/p99 µs, cloud size,
+    setpoint ``chatter``: :meth:`metrics.Chatter.as_dict`).
     """
     if not (math.isfinite(duration_s) and 0.0 < duration_s <= 3600.0):
         raise ValueError(f"duration_s = {duration_s!r}: accepted (0, 3600] s")
@@ -430,6 +437,7 @@ def run_closed_loop(
     commanded_speed_sum = 0.0
     true_speed_sum = 0.0
     n_ticks = 0
+    sent_steps: list[FilterStep] = []
     trace: dict[str, list] = {k: [] for k in _TRACE_KEYS}
 
     def tick(now_s: float, guarded: bool, t_rel: float) -> None:
@@ -465,6 +473,11 @@ def run_closed_loop(
         step_us.append(dt_us)
         reasons[decision.reason.value] = reasons.get(decision.reason.value, 0) + 1
         interventions += int(decision.intervening)
+        # what went out: the velocity setpoint, or a hold (sent without a feed-forward: zero)
+        sent = (0.0, 0.0, 0.0) if hold is not None else tuple(decision.v_safe)
+        sent_steps.append(
+            FilterStep(now_s, tuple(decision.v_des), sent, decision.intervening, hold is not None)
+        )
         commanded_speed_sum += float(np.linalg.norm(decision.v_des))
         true_speed_sum += float(np.linalg.norm(sim.velocity_ned))
         n_ticks += 1
@@ -562,6 +575,7 @@ def run_closed_loop(
             "interventions": interventions,
             "intervention_fraction": interventions / max(n_ticks, 1),
             "holds_sent": holds_sent,
+            "chatter": chatter(sent_steps).as_dict(),
             "reasons": dict(sorted(reasons.items())),
             "step_us_p50": float(np.percentile(step, 50)),
             "step_us_p99": float(np.percentile(step, 99)),

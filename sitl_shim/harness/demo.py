@@ -10,6 +10,11 @@ then away. While it flies a status line shows the daemon's desired, filtered and
 λ (eq. 22) and clearance, next to the shim's true clearance. At the end it prints a summary
 from the shim's ground truth (``--summary FILE``) and draws a plot like the paper's Fig. 1.
 
+The daemon keeps its decision log in ``OUT/decisions.bdl`` (``log.decision_log``; every filter
+step and every cloud it used, so ``backstop replay`` re-runs the flight). After the flight the
+demo reads it back with ``backstop replay --dump`` for the setpoint chatter of its summary
+(``sitl_shim.harness.metrics.chatter``), over the steps while Backstop flew (offboard).
+
 Everything is talked to over its public interface: processes, MAVLink (the planner), Zenoh
 (``backstop/status`` from the daemon, ``sim/truth`` from the shim). Ctrl-C (SIGINT) or SIGTERM
 stops the children in order (planner, daemon, shim: SIGINT, a wait, SIGKILL on timeout); the
@@ -38,11 +43,13 @@ import threading
 import time
 from pathlib import Path
 
+from sitl_shim.harness.metrics import FilterStep, chatter, steps_from_decision_log
 from sitl_shim.harness.processes import (
     EXAMPLE_CONFIG,
     Ports,
     daemon_args,
     planner_args,
+    replay_dump_args,
     shim_args,
     start_process,
     stop_process_group,
@@ -59,6 +66,11 @@ SOFT_MARGIN_M = 0.4
 READY_TIMEOUT_S = 180.0
 """Daemon start (kernels compile on the first start, then come from numba's cache)."""
 STOP_TIMEOUT_S = 10.0
+DECISION_LOG = "decisions.bdl"
+DECISION_LOG_ROTATE_BYTES = 1 << 30
+"""The daemon's log rotates at 1 GiB (not its 64 MiB default): a demo flight's log, about
+2 MB per second with its clouds, stays in one file (rotated files are read too)."""
+DUMP_TIMEOUT_S = 120.0
 PAIRINGS = {
     "px4-v1.16": ("px4-v1.16", "px4-v1.16"),
     "paper": ("paper", "paper"),
@@ -227,6 +239,11 @@ class Demo:
         self.summary_path = self.out / "truth_summary.json"
         with contextlib.suppress(FileNotFoundError):
             self.summary_path.unlink()
+        # absolute: the daemon runs in the repository, not in the demo's folder
+        self.decision_log = (self.out / DECISION_LOG).resolve()
+        for old in decision_log_files(self.decision_log):  # a log of an earlier run
+            old.unlink()
+        self.decision_steps: list[FilterStep] | None = None
         self.ports = Ports()
         self.children = Children(self.log_dir)
         self.monitor: Monitor | None = None
@@ -268,6 +285,9 @@ class Demo:
             codes = self.children.stop_all()
             if self.monitor is not None:
                 self.monitor.close()
+            self.decision_steps = read_decision_steps(
+                self.decision_log, self.log_dir / "decision_log_dump.log"
+            )
             self.stop.restore()
         return self._report(outcome, codes)
 
@@ -280,7 +300,12 @@ class Demo:
         self.children.start(
             "shim", shim_args(self.ports, self.args.world, shim_pairing, self.summary_path)
         )
-        sets = [f'filter.model_preset="{preset}"', *self.args.set]
+        sets = [
+            f'filter.model_preset="{preset}"',
+            f"log.decision_log={json.dumps(str(self.decision_log))}",
+            f"log.rotate_bytes={DECISION_LOG_ROTATE_BYTES}",
+            *self.args.set,
+        ]
         self.children.start("daemon", daemon_args(self.ports, Path(self.args.config), sets))
         time.sleep(0.3)
         self.monitor = Monitor(self.ports)
@@ -335,7 +360,11 @@ class Demo:
             self.say(f"failed ({outcome})")
             for name in ("shim", "daemon", "planner"):
                 print(f"--- {name}.log (tail)\n{self.children.tail(name)}", file=sys.stderr)
-        summary = build_summary(outcome, shim, truth, status, codes, self.args)
+        summary = build_summary(
+            outcome, shim, truth, status, codes, self.args, decision_steps=self.decision_steps
+        )
+        if self.decision_steps is not None:
+            summary["decision_log"] = str(self.decision_log)
         summary["wall_time_s"] = round(time.monotonic() - self.t0, 2)
         summary["child_pids"] = self.pids  # each the leader of its own process group
         path = self.out / "summary.json"
@@ -347,6 +376,42 @@ class Demo:
         if outcome == "interrupted":
             return 130
         return 0 if outcome == "done" and summary["safe"] else 1
+
+
+def decision_log_files(path: Path) -> list[Path]:
+    """The decision log at ``path`` and its rotated files, oldest first (``path.N`` ...
+    ``path.1``, ``path``), those that exist."""
+    rotated = [
+        p for p in path.parent.glob(f"{path.name}.*") if p.suffix[1:].isdigit() and p.is_file()
+    ]
+    rotated.sort(key=lambda p: int(p.suffix[1:]), reverse=True)
+    return [*rotated, path] if path.is_file() else rotated
+
+
+def read_decision_steps(path: Path, log_path: Path) -> list[FilterStep] | None:
+    """The filter steps of the daemon's decision log at ``path`` (rotated files too), read with
+    ``backstop replay --dump`` (its stderr to ``log_path``); None when there is no log or it
+    could not be read."""
+    files = decision_log_files(path)
+    if not files:
+        return None
+    try:
+        proc = start_process(replay_dump_args(files), log_path, stdout=subprocess.PIPE)
+    except OSError:
+        return None
+    try:
+        out, _ = proc.communicate(timeout=DUMP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return None
+    finally:
+        stop_process_group(proc, signal.SIGKILL, 1.0)  # closes its log; a no-op once exited
+    if proc.returncode != 0:
+        return None
+    records = []
+    for line in out.splitlines():
+        with contextlib.suppress(ValueError):
+            records.append(json.loads(line))
+    return steps_from_decision_log(records)
 
 
 def _offboard(truth: list[dict]) -> list[dict]:
@@ -376,8 +441,46 @@ def _desired_retention(status: list[dict], truth: list[dict]) -> float | None:
     return round(sum(d["speed_actual_mps"] for d in docs) / desired, 3) if desired > 0 else None
 
 
-def build_summary(outcome, shim, truth, status, codes, args) -> dict:
-    """The demo's record: the shim's ground truth, plus the daemon's last status counters."""
+def _offboard_vehicle_window(status: list[dict], truth: list[dict]) -> tuple | None:
+    """(first, last) vehicle time of the daemon's decisions while Backstop flew: the
+    ``t_vehicle_s`` of the status documents received within the offboard truth (10 Hz: the
+    edges are within 0.1 s)."""
+    flown = _offboard(truth)
+    if not flown:
+        return None
+    t_start, t_end = flown[0]["_rx"], flown[-1]["_rx"]
+    times = [
+        d["t_vehicle_s"]
+        for d in status
+        if t_start <= d["_rx"] <= t_end and d.get("t_vehicle_s") is not None
+    ]
+    return (min(times), max(times)) if times else None
+
+
+def _offboard_chatter(
+    decision_steps: list[FilterStep] | None, status: list[dict], truth: list[dict]
+) -> dict | None:
+    """Setpoint chatter (``metrics.chatter``) of the logged steps while Backstop flew; an
+    intervention already under way at the switch to offboard starts at the window's start."""
+    if decision_steps is None:
+        return None
+    window = _offboard_vehicle_window(status, truth)
+    if window is None:
+        return None
+    first, last = window
+    steps = [s for s in decision_steps if first <= s.t_s <= last]
+    return {
+        **chatter(steps).as_dict(),
+        "steps": len(steps),
+        "window_vehicle_s": [round(first, 3), round(last, 3)],
+    }
+
+
+def build_summary(
+    outcome, shim, truth, status, codes, args, decision_steps: list[FilterStep] | None = None
+) -> dict:
+    """The demo's record: the shim's ground truth, plus the daemon's last status counters and
+    the chatter of its logged setpoints (``decision_steps``; None: no log, no chatter)."""
     flown = _offboard(truth)
     last = status[-1] if status else {}
     counters = last.get("counters", {}).get("daemon", {})
@@ -394,6 +497,7 @@ def build_summary(outcome, shim, truth, status, codes, args) -> dict:
         "offboard_truth_samples": len(flown),
         "desired_speed_retention": _desired_retention(status, truth),
         "interventions": counters.get("interventions"),
+        "chatter": _offboard_chatter(decision_steps, status, truth),
         "setpoints_sent": last.get("setpoints_sent"),
         "latency_ms": last.get("latency_ms"),
     }
@@ -451,6 +555,7 @@ def print_summary(summary: dict, path: Path, plot: Path | None, truth_path: Path
             f"{_fmt(summary.get('desired_speed_retention'), '.3f', '-')} (daemon status)",
         ),
         ("interventions", f"{summary.get('interventions', '-')}"),
+        ("setpoint chatter", _chatter_text(summary.get("chatter"))),
         ("setpoint latency p50/p99", f"{lat.get('p50', '-')} / {lat.get('p99', '-')} ms"),
         ("offboard losses", f"{t.get('offboard_losses', '-')}"),
         ("safe", "yes" if summary["safe"] else "NO"),
@@ -463,8 +568,17 @@ def print_summary(summary: dict, path: Path, plot: Path | None, truth_path: Path
     print(f"  {'summary file':<{width}}  {path}")
     if truth_path is not None:
         print(f"  {'shim summary':<{width}}  {truth_path}")
+    if summary.get("decision_log"):
+        print(f"  {'decision log':<{width}}  {summary['decision_log']}")
     if plot is not None:
         print(f"  {'plot':<{width}}  {plot}")
+
+
+def _chatter_text(c: dict | None) -> str:
+    if not c:
+        return "-"
+    rate = "-" if c["rate"] is None else f"{c['rate']:.3f}"
+    return f"{c['count']} of {c['eligible_steps']} eligible steps ({rate}; jumps > 1 m/s)"
 
 
 def plot_flight(truth: list[dict], status: list[dict], path: Path) -> Path | None:

@@ -144,6 +144,12 @@ def daemon_args(ports: Ports, config: Path, extra_sets: Iterable[str] = ()) -> l
     return out
 
 
+def replay_dump_args(logs: Iterable[Path]) -> list[str]:
+    """``backstop replay --dump LOG...``: every record of the decision logs ``logs`` (in the
+    order given) as one JSON line on stdout."""
+    return ["-m", "companion.cli", "replay", "--dump", *(str(p) for p in logs)]
+
+
 def planner_args(
     ports: Ports,
     *,

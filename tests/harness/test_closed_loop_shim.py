@@ -21,6 +21,7 @@ from companion.core.model import STOPPED_SPEED_MPS
 from companion.core.params import get_preset
 from companion.core.safety_filter import SafetyFilter
 from sitl_shim.autopilot import FRAME_LOCAL_NED
+from sitl_shim.harness import closed_loop
 from sitl_shim.harness import crosscheck as cc
 from sitl_shim.harness.campaign import LongestFreeRayPlanner
 from sitl_shim.harness.closed_loop import (
@@ -31,6 +32,7 @@ from sitl_shim.harness.closed_loop import (
     scan_to_core,
     shim_vehicle,
 )
+from sitl_shim.harness.metrics import chatter
 from sitl_shim.lidar import Lidar, vlp16
 from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS
 from sitl_shim.physics import rotation_ned_from_frd
@@ -293,6 +295,14 @@ def test_a_hold_decision_is_sent_as_a_position_setpoint(monkeypatch):
         original(sim, target)
 
     monkeypatch.setattr(Simulation, "set_offboard_target", record)
+    # (and the steps the harness counts the setpoint chatter over)
+    counted = []
+
+    def count_chatter(steps):
+        counted.extend(steps)
+        return chatter(steps)
+
+    monkeypatch.setattr(closed_loop, "chatter", count_chatter)
     # WHEN it flies at 3 m/s at the wall long enough for the filter to hold
     r = run_closed_loop(
         "wall", ConstantVelocity([3.0, 0.0, 0.0]), duration_s=6.0, preset="px4-v1.16",
@@ -302,6 +312,21 @@ def test_a_hold_decision_is_sent_as_a_position_setpoint(monkeypatch):
     # yaw rate 0), at the hold's point in NED, and the autopilot accepted every setpoint
     holds = np.array(r["trace"]["hold"])
     held = np.all(np.isfinite(holds), axis=1)
+    # AND the chatter is counted over every guarded step as it went out: v_safe, or a hold as
+    # zero velocity (sent without a feed-forward); intervening wherever the reason is not
+    # "pass" (no step here lacks a command)
+    tr = r["trace"]
+    assert "no_command" not in tr["reason"]
+    assert len(counted) == len(tr["t_s"]) == r["filter"]["steps"]
+    for step, t, v_des, v_safe, reason, h in zip(
+        counted, tr["t_s"], tr["v_des"], tr["v_safe"], tr["reason"], held, strict=True
+    ):
+        assert step.t_s == t
+        np.testing.assert_array_equal(step.v_des, v_des)
+        np.testing.assert_array_equal(step.sent, np.zeros(3) if h else v_safe)
+        assert (step.intervening, step.hold) == (reason != "pass", bool(h))
+    assert r["filter"]["chatter"] == chatter(counted).as_dict()
+    assert r["filter"]["chatter"]["eligible_steps"] > 0
     assert r["filter"]["holds_sent"] == int(held.sum()) > 0, r["filter"]
     assert r["setpoints_rejected"] == 0
     by_time = {round(t, 6): target for t, target in sent}

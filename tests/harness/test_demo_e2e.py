@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from sitl_shim.harness import demo
+from sitl_shim.harness.metrics import FilterStep
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 HARD_MARGIN_M = 0.2
@@ -39,9 +40,10 @@ def _truth(rx: float, clearance_m, mode: str = "OFFBOARD", speed_mps: float = 1.
             "velocity_ned": [speed_mps, 0.0, 0.0], "on_ground": False}  # fmt: skip
 
 
-def _status(rx: float, des: float, actual: float) -> dict:
+def _status(rx: float, des: float, actual: float, t_vehicle_s: float | None = None) -> dict:
     return {"_rx": rx, "speed_des_mps": des, "speed_safe_mps": des, "speed_actual_mps": actual,
-            "lambda": 1.0, "clearance_m": 2.0, "reason": "pass"}  # fmt: skip
+            "lambda": 1.0, "clearance_m": 2.0, "reason": "pass",
+            "t_vehicle_s": t_vehicle_s}  # fmt: skip
 
 
 _SHIM_OK = {"collisions": 0, "violations": 0, "min_clearance_m": 0.5, "hard_margin_m": 0.2,
@@ -74,6 +76,45 @@ def test_summary_judges_only_the_offboard_truth_and_needs_the_shims_record():
         assert not demo.build_summary("done", {**_SHIM_OK, key: 1}, truth, status, {}, _args())[
             "safe"
         ]
+
+
+def test_summary_counts_the_chatter_of_the_logged_steps_while_backstop_flew(capsys):
+    # GIVEN Backstop flying offboard from rx 1.0 to 2.0, the status mapping rx to the daemon's
+    # vehicle time (rx + 100 s), and a logged 0/5 m/s bang-bang under a constant v_des, one
+    # intervention at 50 Hz from vehicle time 100 to 103 s
+    truth = [_truth(0.5, 1.0, mode="AUTO.TAKEOFF"), _truth(1.0, 1.0), _truth(2.0, 1.0),
+             _truth(2.5, 1.0, mode="AUTO.LAND")]  # fmt: skip
+    status = [_status(rx, 5.0, 1.0, 100.0 + rx) for rx in (0.5, 1.0, 1.5, 2.0, 3.0)]
+    steps = [
+        FilterStep(100.0 + k / 50.0, (5.0, 0.0, 0.0), (5.0 * (k % 2), 0.0, 0.0), True)
+        for k in range(151)
+    ]
+    # WHEN summarised
+    s = demo.build_summary("done", _SHIM_OK, truth, status, {}, _args(), decision_steps=steps)
+    # THEN only the steps in the offboard window [101, 102] s count (51 of them), the
+    # intervention starting at the window: every jump after its first 0.5 s (101.52 ... 102.0)
+    c = s["chatter"]
+    assert c["window_vehicle_s"] == [101.0, 102.0]
+    assert c["steps"] == 51
+    assert (c["count"], c["eligible_steps"], c["rate"]) == (25, 25, 1.0)
+    # AND the table prints it
+    demo.print_summary({**s, "wall_time_s": 1.0}, Path("summary.json"), None, None)
+    assert "setpoint chatter" in capsys.readouterr().out
+    # AND without a decision log (or without an offboard flight) there is no figure
+    assert demo.build_summary("done", _SHIM_OK, truth, status, {}, _args())["chatter"] is None
+    flown_none = [_truth(1.0, 1.0, mode="AUTO.TAKEOFF")]
+    s = demo.build_summary("done", _SHIM_OK, flown_none, status, {}, _args(), decision_steps=steps)
+    assert s["chatter"] is None
+
+
+def test_decision_log_files_are_read_oldest_first(tmp_path):
+    # GIVEN a rotated decision log and a file that is not one of its rotations
+    for name in ("d.bdl", "d.bdl.1", "d.bdl.2", "d.bdl.10", "d.bdl.txt", "e.bdl.1"):
+        (tmp_path / name).write_bytes(b"")
+    # THEN the rotations come first, the highest number (oldest) first, the live file last
+    names = [p.name for p in demo.decision_log_files(tmp_path / "d.bdl")]
+    assert names == ["d.bdl.10", "d.bdl.2", "d.bdl.1", "d.bdl"]
+    assert demo.decision_log_files(tmp_path / "none.bdl") == []
 
 
 def test_status_line_shows_speeds_lambda_and_both_clearances_or_dashes():
@@ -189,6 +230,12 @@ def test_demo_flies_at_the_obstacles_safely_and_leaves_its_outputs_and_no_proces
     assert truth["distance_m"] > 10.0
     assert summary["interventions"] >= 1
     assert truth["autopilot"]["offboard_losses"] == 0
+    # AND the setpoint chatter of the daemon's decision log, over the steps while it flew
+    chatter = summary["chatter"]
+    assert (tmp_path / "decisions.bdl").stat().st_size > 0
+    assert 0 <= chatter["count"] <= chatter["eligible_steps"] <= chatter["steps"]
+    assert chatter["steps"] > 500  # 50 Hz over the 22 s flight
+    assert "setpoint chatter" in text
     # AND the live status line, the summary table, the plot and both summaries are there
     for word in ("v_des", "v_safe", "actual", "lambda", "clearance"):
         assert word in text

@@ -412,6 +412,14 @@ KEY_SPECS: dict[str, dict[str, KeySpec]] = {
         "decision_log": S(
             "str", "", "", "decision log file (one record per filter step); empty = off"
         ),
+        "decision_log_clouds": S(
+            "bool",
+            True,
+            "",
+            "the decision log keeps every cloud the filter used, so that `backstop replay` "
+            "re-runs the steps (~2 MB/s); false: steps only, a few kB/s (replay then counts "
+            "them as missing clouds; --dump still prints them)",
+        ),
         "rotate_bytes": S(
             "int",
             64 * 1024 * 1024,
@@ -588,6 +596,7 @@ class CloudConfig:
 @dataclass(frozen=True)
 class LogConfig:
     decision_log: str = ""
+    decision_log_clouds: bool = True
     rotate_bytes: int = 64 * 1024 * 1024
     rotate_keep: int = 5
     level: str = "info"

@@ -392,7 +392,7 @@ class Runtime:
         snap = self.clouds.snapshot
         self.filter.prepare_cloud(snap)  # (its O(M) part here, not in the control loop)
         self._snapshot_id += 1
-        if self._decision_log is not None:
+        if self._decision_log is not None and self.cfg.log.decision_log_clouds:
             self._decision_log.write_cloud(self._snapshot_id, snap.stamp_s, snap.index)
         self._snapshot = (self._snapshot_id, snap)
         if isinstance(self.clouds, _CloudProcess):

@@ -11,7 +11,8 @@ then away. While it flies a status line shows the daemon's desired, filtered and
 from the shim's ground truth (``--summary FILE``) and draws a plot like the paper's Fig. 1.
 
 The daemon keeps its decision log in ``OUT/decisions.bdl`` (``log.decision_log``; every filter
-step and every cloud it used, so ``backstop replay`` re-runs the flight). After the flight the
+step, without the clouds: ``log.decision_log_clouds = false``, so it stays under a megabyte and
+the cloud thread does not compress scans beside the flight). After the flight the
 demo reads it back with ``backstop replay --dump`` for the setpoint chatter of its summary
 (``sitl_shim.harness.metrics.chatter``), over the steps while Backstop flew (offboard).
 
@@ -67,9 +68,8 @@ READY_TIMEOUT_S = 180.0
 """Daemon start (kernels compile on the first start, then come from numba's cache)."""
 STOP_TIMEOUT_S = 10.0
 DECISION_LOG = "decisions.bdl"
-DECISION_LOG_ROTATE_BYTES = 1 << 30
-"""The daemon's log rotates at 1 GiB (not its 64 MiB default): a demo flight's log, about
-2 MB per second with its clouds, stays in one file (rotated files are read too)."""
+"""The daemon's decision log (steps only, ~15 kB/s: one file at the 64 MiB rotation; rotated
+files are read too)."""
 DUMP_TIMEOUT_S = 120.0
 PAIRINGS = {
     "px4-v1.16": ("px4-v1.16", "px4-v1.16"),
@@ -303,7 +303,7 @@ class Demo:
         sets = [
             f'filter.model_preset="{preset}"',
             f"log.decision_log={json.dumps(str(self.decision_log))}",
-            f"log.rotate_bytes={DECISION_LOG_ROTATE_BYTES}",
+            "log.decision_log_clouds=false",
             *self.args.set,
         ]
         self.children.start("daemon", daemon_args(self.ports, Path(self.args.config), sets))
@@ -364,7 +364,7 @@ class Demo:
             outcome, shim, truth, status, codes, self.args, decision_steps=self.decision_steps
         )
         if self.decision_steps is not None:
-            summary["decision_log"] = str(self.decision_log)
+            summary["decision_log"] = str(self.out / DECISION_LOG)
         summary["wall_time_s"] = round(time.monotonic() - self.t0, 2)
         summary["child_pids"] = self.pids  # each the leader of its own process group
         path = self.out / "summary.json"

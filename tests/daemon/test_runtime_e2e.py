@@ -782,3 +782,23 @@ def test_the_sent_setpoint_reaches_the_integral_observer(offboard):
         assert np.all(half[:2] < 0.3)
     else:
         assert np.all(half[:2] > 3.0)
+
+
+@pytest.mark.parametrize("keep_clouds", [True, False])
+def test_the_decision_log_keeps_clouds_unless_told_not_to(tmp_path, keep_clouds):
+    from companion.decision_log import DecisionLogWriter, read_log
+
+    # GIVEN a runtime whose decision log keeps its clouds, or (log.decision_log_clouds =
+    # false) only its steps
+    rt = fake_runtime(f"[log]\ndecision_log_clouds = {str(keep_clouds).lower()}\n")
+    assert rt.cfg.log.decision_log_clouds is keep_clouds
+    path = tmp_path / "decisions.bdl"
+    rt._decision_log = DecisionLogWriter(path)
+    # WHEN a pose and a scan arrive
+    rt._handle("autopilot", Peer(1, 1)(odometry(10.0)), rt.local_s())
+    rt._ingest_cloud(encode_pointcloud2(np.array([[5.0, 0.0, 0.0]]), 10.0))
+    assert rt.clouds.counters["accepted"] == 1, rt.clouds.counters
+    rt._decision_log.close()
+    # THEN the log holds the cloud the filter will use, or no cloud at all
+    clouds = [r for r in read_log(path) if r["kind"] == "cloud"]
+    assert len(clouds) == (1 if keep_clouds else 0)

@@ -1,7 +1,7 @@
 """How far PX4's velocity-estimate bias moves the true vehicle from a plan: the bias tube (pure).
 
-PX4 regulates its estimate. Its velocity estimate is v + b (b the bias, |b| <= beta, slow
-against the horizon, so constant over it); its position estimate is GPS-anchored, so it
+PX4 regulates its estimate. Its velocity estimate is v + b (b the bias, |b| <= beta, taken
+constant over the horizon; see "A varying bias" below); its position estimate is GPS-anchored, so it
 follows the true position (the change of that error is the tube's rho, not this). The filter
 plans in the estimate: its x0 velocity is v + b. In true coordinates the same loop is the
 model with
@@ -42,6 +42,14 @@ offset, the 0.21 s of drift before the hold, the transient), the vertical one at
 (MPC_Z_P = 1), the cross terms at a few cm; 0 under a model without a hold or with
 beta = 0. The test (tests/core/test_bias_tube.py) checks both against the nonlinear rollout
 with biases of 0.3 and 1 m/s in every direction.
+
+A varying bias: in the PX4 SIH recordings b decorrelates in 3-5 s, within px4-v1.16's 6 s
+horizon (a bias predicted from the last 0.5 s, mean velocity estimate less the position
+estimate's slope, is off by 0.43 m/s p99.9 at once but 0.9 m/s 2 s on). The loop is linear in
+b, so a bias that varies within |b| <= beta moves the vehicle by at most beta x the total
+variation of the response Phi to a bias step; where Phi does not turn back, that is its peak,
+the constant bias's bound. px4-v1.16's hold answers monotonically (1.04 m per m/s with the
+hold under way, 1.24 after the commit hold; the test checks the total variation).
 """
 
 from __future__ import annotations

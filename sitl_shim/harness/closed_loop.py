@@ -58,8 +58,8 @@ the setpoint it received (the filtered one); that ratio is reported as
 
 ``filter["chatter"]`` is ``sitl_shim.harness.metrics.chatter`` over the guarded steps: the
 sent setpoints that jump by more than 1 m/s while v_des holds, more than 0.5 s into an
-intervention. A hold is sent here without a velocity feed-forward, so its sent velocity is
-zero.
+intervention. A hold is sent as the daemon sends it, with v_safe as its velocity feed-forward
+(zero for a static hold), and that is its sent velocity.
 """
 
 from __future__ import annotations
@@ -71,7 +71,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.codecs.mavlink_codec import POSITION_TYPE_MASK_YAW_RATE
+from companion.codecs.mavlink_codec import (
+    POSITION_TYPE_MASK_YAW_RATE,
+    POSITION_VELOCITY_TYPE_MASK_YAW_RATE,
+)
 from companion.core.cloud_memory import CloudMemory, SensorView
 from companion.core.decision import CloudSnapshot, Command, VehicleState
 from companion.core.filter_config import FilterConfig
@@ -454,13 +457,17 @@ def run_closed_loop(
         dt_us = 1e6 * (time.perf_counter() - t0)
         hold = decision.hold_position_m
         if hold is not None:
-            # As the daemon's control_step: a position setpoint at the hold (core -> NED).
+            # As the daemon's control_step: a position setpoint at the hold (core -> NED),
+            # with v_safe as its velocity feed-forward where non-zero (a moving hold).
             hold_ned = (float(hold[0]), -float(hold[1]), -float(hold[2]))
+            v = decision.v_safe
+            moving = bool(np.any(v != 0.0))
             sim.set_offboard_target(
                 PositionTarget(
                     FRAME_LOCAL_NED,
-                    POSITION_TYPE_MASK_YAW_RATE,
+                    POSITION_VELOCITY_TYPE_MASK_YAW_RATE if moving else POSITION_TYPE_MASK_YAW_RATE,
                     position_ned=hold_ned,
+                    velocity_ned=(float(v[0]), -float(v[1]), -float(v[2])),
                     yaw_rate_radps=0.0,
                 )
             )
@@ -473,8 +480,9 @@ def run_closed_loop(
         step_us.append(dt_us)
         reasons[decision.reason.value] = reasons.get(decision.reason.value, 0) + 1
         interventions += int(decision.intervening)
-        # what went out: the velocity setpoint, or a hold (sent without a feed-forward: zero)
-        sent = (0.0, 0.0, 0.0) if hold is not None else tuple(decision.v_safe)
+        # what went out: the velocity setpoint, or a hold's feed-forward (v_safe, zero for a
+        # static hold)
+        sent = tuple(decision.v_safe)
         sent_steps.append(
             FilterStep(now_s, tuple(decision.v_des), sent, decision.intervening, hold is not None)
         )

@@ -108,3 +108,24 @@ def test_the_nonlinear_model_with_a_biased_estimate_stays_inside_it(tables, spee
                 # and the hold really leaves it b / K_p off its point (it is not slack)
                 if size == 1.0 and abs(u[0]) == 1.0 and steps_vel == 0 and speed_mps == 0.0:
                     assert dp[-1] == pytest.approx(1.0 / P116.px4_loop.MPC_XY_P, rel=0.05)
+
+
+@pytest.mark.parametrize("axis", [0, 2])
+@pytest.mark.parametrize("steps_vel", [0, VEL_STEPS])
+def test_the_hold_answers_a_bias_monotonically_so_a_varying_bias_stays_inside(axis, steps_vel):
+    # GIVEN px4-v1.16 hovering, the hold under way (or beginning after the commit hold)
+    p, x = _steady(0.0)
+    plus = np.zeros((N + 1, mk.MODEL_DIM))
+    minus = np.zeros((N + 1, mk.MODEL_DIM))
+    cmd = np.zeros(4)
+    # WHEN the response Phi(t) of the position to a bias step on one axis is differentiated
+    e = np.zeros(3)
+    e[axis] = 0.01
+    biased_rollout(p, x, cmd, steps_vel, N, DT_S, e, plus)
+    biased_rollout(p, x, cmd, steps_vel, N, DT_S, -e, minus)
+    phi = (plus[:, axis] - minus[:, axis]) / 0.02
+    # THEN it never turns back (its total variation is its peak): by superposition a bias
+    # that varies within |b| <= beta (PX4's decorrelates in 3-5 s, within the horizon) moves
+    # the vehicle by at most beta x the total variation, so the constant-bias tube covers it
+    variation = np.abs(np.diff(phi)).sum()
+    assert variation <= 1.01 * np.abs(phi).max() + 1e-3, (variation, np.abs(phi).max())

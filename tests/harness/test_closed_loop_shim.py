@@ -14,7 +14,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.codecs.mavlink_codec import POSITION_TYPE_MASK_YAW_RATE
+from companion.codecs.mavlink_codec import (
+    POSITION_TYPE_MASK_YAW_RATE,
+    POSITION_VELOCITY_TYPE_MASK_YAW_RATE,
+)
 from companion.core.bias_tube import bias_radii, velocity_bias_blocks
 from companion.core.filter_config import FilterConfig
 from companion.core.model import STOPPED_SPEED_MPS
@@ -49,18 +52,18 @@ PX4_SLIDE_REASON = (
     "found by this harness, open in issue 9 (direction-aware blend): with px4-v1.16, its hold "
     "backup and estimator tube the barrier engages far out (the bias tube keeps ~1.5 m around "
     "a held vehicle) and the blend (eq. 22) removes the parallel speed with the approach; "
-    "re-measured with the memory's point ages covered (stop 20): retention 0.24, min "
-    "clearance 1.19 m (the floor), no violation; after 8 s it was 4.7 m short of the wall, "
-    "approaching at 1.7 m/s, the escape having lifted it from 1.4 to 3.7 m (the floor out of "
-    "view grows 0.27 m/s with age)"
+    "re-measured with the memory's point ages covered and moving holds sent as the daemon "
+    "sends them (stop 20): retention 0.28, min clearance 1.19 m (the floor), no violation; "
+    "after 8 s it was 3.7 m short of the wall, approaching at 1.3 m/s, the escape having "
+    "lifted it from 1.4 to 3.7 m (the floor out of view grows 0.27 m/s with age)"
 )
 PX4_CORRIDOR_REASON = (
     "found by this harness, open in issue 9 (corridor retention >= 0.9): radius 0.25 + hard "
     "margin 0.2 + the estimator tube (rho 0.13 m + the bias tube, ~1.25 m once a hold begins, "
     "+ the integral's interval) on each side leave no room in the 1.5 m corridor, so "
-    "px4-v1.16 stops at its mouth; re-measured with the memory's point ages covered (stop "
-    "20): x = -3.0 m after 8 s (wanted > 15 m), retention 0.10, no violation, lifted from 1.4 "
-    "to 5.2 m by the aged floor's growth"
+    "px4-v1.16 stops at its mouth; re-measured with the memory's point ages covered and "
+    "moving holds sent as the daemon sends them (stop 20): x = -3.0 m after 8 s (wanted > "
+    "15 m), retention 0.10, no violation, lifted from 1.4 to 4.5 m by the aged floor's growth"
 )
 
 
@@ -284,7 +287,19 @@ def test_waypoint_planner_flies_towards_each_waypoint_in_turn():
         WaypointPlanner(np.zeros((0, 3)))
 
 
-def test_a_hold_decision_is_sent_as_a_position_setpoint(monkeypatch):
+@pytest.mark.parametrize(
+    ("v_cmd", "start_ned", "moving_holds"),
+    [
+        # head-on at 3 m/s: static holds only (zero feed-forward)
+        ((3.0, 0.0, 0.0), None, False),
+        # 45 degrees at 5 m/s: the escape from the aged floor while a hold is under way sends
+        # moving holds
+        ((DIAG, DIAG, 0.0), (0.0, 8.0, 0.0), True),
+    ],
+)
+def test_a_hold_decision_is_sent_as_a_position_setpoint(
+    monkeypatch, v_cmd, start_ned, moving_holds
+):
     # GIVEN the px4-v1.16 preset (position-hold backup) guarding the px4-v1.16 pairing, and
     # every offboard target the harness streams to the simulated autopilot recorded
     sent = []
@@ -303,18 +318,19 @@ def test_a_hold_decision_is_sent_as_a_position_setpoint(monkeypatch):
         return chatter(steps)
 
     monkeypatch.setattr(closed_loop, "chatter", count_chatter)
-    # WHEN it flies at 3 m/s at the wall long enough for the filter to hold
+    # WHEN it flies at the wall long enough for the filter to hold
     r = run_closed_loop(
-        "wall", ConstantVelocity([3.0, 0.0, 0.0]), duration_s=6.0, preset="px4-v1.16",
-        shim_gains="px4-v1.16", record_trace=True,
+        "wall", ConstantVelocity(list(v_cmd)), duration_s=6.0, preset="px4-v1.16",
+        shim_gains="px4-v1.16", record_trace=True, start_ned=start_ned,
     )  # fmt: skip
-    # THEN each hold went out as the daemon sends it: LOCAL_NED, mask 0x05F8 (position only,
-    # yaw rate 0), at the hold's point in NED, and the autopilot accepted every setpoint
+    # THEN each hold went out as the daemon sends it: LOCAL_NED at the hold's point in NED, yaw
+    # rate 0, mask 0x05F8 (position only) for a static hold (v_safe zero) and 0x05C0 with
+    # v_safe as the feed-forward for a moving one, and the autopilot accepted every setpoint
     holds = np.array(r["trace"]["hold"])
     held = np.all(np.isfinite(holds), axis=1)
-    # AND the chatter is counted over every guarded step as it went out: v_safe, or a hold as
-    # zero velocity (sent without a feed-forward); intervening wherever the reason is not
-    # "pass" (no step here lacks a command)
+    # AND the chatter is counted over every guarded step as it went out: v_safe (a hold's
+    # feed-forward, zero for a static one); intervening wherever the reason is not "pass" (no
+    # step here lacks a command)
     tr = r["trace"]
     assert "no_command" not in tr["reason"]
     assert len(counted) == len(tr["t_s"]) == r["filter"]["steps"]
@@ -323,22 +339,30 @@ def test_a_hold_decision_is_sent_as_a_position_setpoint(monkeypatch):
     ):
         assert step.t_s == t
         np.testing.assert_array_equal(step.v_des, v_des)
-        np.testing.assert_array_equal(step.sent, np.zeros(3) if h else v_safe)
+        np.testing.assert_array_equal(step.sent, v_safe)
         assert (step.intervening, step.hold) == (reason != "pass", bool(h))
     assert r["filter"]["chatter"] == chatter(counted).as_dict()
     assert r["filter"]["chatter"]["eligible_steps"] > 0
     assert r["filter"]["holds_sent"] == int(held.sum()) > 0, r["filter"]
     assert r["setpoints_rejected"] == 0
     by_time = {round(t, 6): target for t, target in sent}
-    for t, hold, is_hold in zip(r["trace"]["t_s"], holds, held, strict=True):
+    n_moving = 0
+    for t, hold, is_hold, v_safe in zip(tr["t_s"], holds, held, tr["v_safe"], strict=True):
         target = by_time[round(t, 6)]
         if is_hold:
-            assert target.type_mask == POSITION_TYPE_MASK_YAW_RATE == 0x05F8
+            if np.any(np.asarray(v_safe) != 0.0):
+                n_moving += 1
+                assert target.type_mask == POSITION_VELOCITY_TYPE_MASK_YAW_RATE == 0x05C0
+                np.testing.assert_allclose(target.velocity_ned, v_safe * np.array([1, -1, -1]))
+            else:
+                assert target.type_mask == POSITION_TYPE_MASK_YAW_RATE == 0x05F8
             assert target.frame == FRAME_LOCAL_NED
             np.testing.assert_allclose(target.position_ned, hold * [1.0, -1.0, -1.0])
             assert target.yaw_rate_radps == 0.0
         else:
             assert target.type_mask == VELOCITY_TYPE_MASK  # velocity + yaw rate
+    # AND the flight sent the kinds of hold it was chosen for
+    assert (n_moving > 0) is moving_holds, n_moving
 
 
 def test_scans_are_placed_with_the_estimated_pose():

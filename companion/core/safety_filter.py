@@ -110,23 +110,25 @@ assumes"):
      transformed with the estimated pose at its stamp, so what separates true from planned
      clearance is the change of the position error since the scan, min(ρ0 + ρ' w, ρmax) over
      the window w (the cloud's age, plus the held time up to ``window_s`` under a hold), plus
-     the velocity bias b (|b_h| ≤ β_h, |b_v| ≤ β_v): velocity-controlled the vehicle drifts
-     ~b t from the plan; under a hold PX4 regulates its *estimate*, which the bias leaves
-     b / MPC_XY_P short of the point (1.05 m at 1 m/s; vertically b / MPC_Z_P), so each
-     sample becomes a z-aligned cylinder, the bias tube's (``bias_tube``: the linearised
-     loop's blocks; radius ~1.25 m, half-height ~0.72 m under a hold), and h is the cylinder's
-     signed distance to the cloud (``_index_kernels.nearest_to_cylinder``) less the rest.
-     A point the memory kept out of view (the floor under a hover, placed with the pose of
-     its scan up to 30 s earlier) is older than the cloud by its own age a, and its window
-     is longer by a: the index grows the cylinder for that point by min(ρ' a, ρmax − ρ0)
-     horizontally and vertically by its own figures (``estimate_cover_point_age``, on by
-     default; ``_index_kernels.with_growth``), and the vertical change's excess over ρ(w)
-     lengthens every cylinder. The px4-v1.16 defaults are the p99.9 figures of PX4 SIH's
-     truth − estimate (0.05 m + 0.25 m/s·w, ≤ 1.1 m; vertically 0.05 m + 0.27 m/s·w,
-     ≤ 1.6 m, over windows of 0.1-30 s; β_h = 1.0 m/s, β_v = 0.6 m/s). Not covered: the
-     0.1 % tail; the horizontal and vertical changes together (each is bounded apart, ρ is
-     round: a change at both bounds at once is up to √2 ρ); PX4's attitude error (about 4°
-     p99: a point at range r moves by up to 0.07 r); an estimate stream that stops
+     the velocity bias b (|b_h| ≤ β_h, |b_v| ≤ β_v): velocity-controlled the vehicle drifts ~b
+     t from the plan; under a hold PX4 regulates its *estimate*, which the bias leaves b /
+     MPC_XY_P short of the point (1.05 m at 1 m/s; vertically b / MPC_Z_P), so each sample
+     becomes a z-aligned cylinder, the bias tube's (``bias_tube``: the linearised loop's
+     blocks; radius ~1.25 m, half-height ~0.72 m under a hold), and h is the cylinder's signed
+     distance to the cloud (``_index_kernels.nearest_to_cylinder``) less the rest. The bias is
+     taken constant over the horizon, though PX4's decorrelates in 3-5 s; a bias varying within
+     its bound is covered too, since the hold's response to a bias step never turns back
+     (``bias_tube``, "A varying bias"). A point the memory kept out of view (the floor under a
+     hover, placed with the pose of its scan up to 30 s earlier) is older than the cloud by its
+     own age a, and its window is longer by a: the index grows the cylinder for that point by
+     min(ρ' a, ρmax − ρ0) horizontally and vertically by its own figures
+     (``estimate_cover_point_age``, on by default; ``_index_kernels.with_growth``), and the
+     vertical change's excess over ρ(w) lengthens every cylinder. The px4-v1.16 defaults are
+     the p99.9 figures of PX4 SIH's truth − estimate (0.05 m + 0.25 m/s·w, ≤ 1.1 m; vertically
+     0.05 m + 0.27 m/s·w, ≤ 1.6 m, over windows of 0.1-30 s; β_h = 1.0 m/s, β_v = 0.6 m/s). Not
+     covered: the 0.1 % tail; the horizontal and vertical changes together (each is bounded
+     apart, ρ is round: a change at both bounds at once is up to √2 ρ); PX4's attitude error
+     (about 4° p99: a point at range r moves by up to 0.07 r); an estimate stream that stops
      (stale-state fail-safe).
 (A3) Cloud: static, and every surface near the vehicle is in it. Not covered: the voxel
      memory's shift (a point moves up to the 0.1 m voxel diagonal, 0.17 m; a snapshot given

@@ -28,6 +28,7 @@ from companion.core.safety_filter import (
     VehicleState,
 )
 from companion.demo_world import DemoWorld
+from companion.metrics import FilterStep, chatter
 
 FILTER_PERIOD_S = 0.02
 PLANT_DT_S = 0.002
@@ -115,6 +116,7 @@ def run_demo(
     command_sent = np.zeros(4)
     log: dict[str, list[float]] = {k: [] for k in ("t", "v_des", "v_safe", "speed", "clr", "lam")}
     step_us: list[float] = []
+    sent_steps: list[FilterStep] = []  # for the setpoint chatter
     interventions = 0
     was_intervening = False
     reasons: dict[str, int] = {}
@@ -135,6 +137,12 @@ def run_demo(
         decision = safety.step(VehicleState(t_s, x), snapshot, Command(t_s, v_des), t_s)
         step_us.append((time.perf_counter() - wall0) * 1e6)
         command_sent = decision.command
+        hold = decision.hold_position_m is not None
+        sent_steps.append(
+            FilterStep(
+                t_s, tuple(decision.v_des), tuple(decision.v_safe), decision.intervening, hold
+            )
+        )
         reasons[decision.reason.name] = reasons.get(decision.reason.name, 0) + 1
         if decision.intervening and not was_intervening:
             interventions += 1
@@ -166,6 +174,7 @@ def run_demo(
         print()
 
     summary = _summary(log, step_us, interventions, reasons, min_clearance_m, config, preset_name)
+    summary["chatter"] = chatter(sent_steps).as_dict()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -210,6 +219,11 @@ def _print_summary(summary: dict, json_path: Path, plot_path: Path | None) -> No
         ("mean actual speed", f"{summary['mean_speed_mps']:.2f} m/s"),
         ("speed retention", f"{summary['speed_retention']}"),
         ("interventions", f"{summary['interventions']}"),
+        (
+            "setpoint chatter",
+            f"{summary['chatter']['count']} of {summary['chatter']['eligible_steps']} eligible"
+            " steps (jumps > 1 m/s)",
+        ),
         (
             "filter step p50 / p99",
             f"{summary['filter_step_p50_us']:.0f} / {summary['filter_step_p99_us']:.0f} us",

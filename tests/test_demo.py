@@ -16,4 +16,7 @@ def test_demo_head_on_leg_keeps_the_hard_margin_and_writes_its_outputs(tmp_path)
     assert summary["collisions"] == 0
     assert summary["min_clearance_m"] >= summary["hard_margin_m"]
     assert summary["interventions"] >= 1
+    # AND the summary counts the setpoint chatter over its steps (companion.metrics)
+    assert summary["chatter"]["eligible_steps"] > 0
+    assert 0 <= summary["chatter"]["count"] <= summary["chatter"]["eligible_steps"]
     assert (tmp_path / "demo.png").stat().st_size > 10_000

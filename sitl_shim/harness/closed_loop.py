@@ -56,7 +56,7 @@ over the guarded flight (the paper: 3.28 / 4.09 = 0.80). The shim's own recorder
 the setpoint it received (the filtered one); that ratio is reported as
 ``truth["speed_retention"]`` and says how well the autopilot follows the guard.
 
-``filter["chatter"]`` is ``sitl_shim.harness.metrics.chatter`` over the guarded steps: the
+``filter["chatter"]`` is ``companion.metrics.chatter`` over the guarded steps: the
 sent setpoints that jump by more than 1 m/s while v_des holds, more than 0.5 s into an
 intervention. A hold is sent as the daemon sends it, with v_safe as its velocity feed-forward
 (zero for a static hold), and that is its sent velocity.
@@ -80,9 +80,9 @@ from companion.core.decision import CloudSnapshot, Command, VehicleState
 from companion.core.filter_config import FilterConfig
 from companion.core.params import ModelParams, get_preset
 from companion.core.safety_filter import SafetyFilter
+from companion.metrics import FilterStep, chatter
 from sitl_shim.autopilot import FRAME_LOCAL_NED, PositionTarget
 from sitl_shim.estimator import EstimatorModel
-from sitl_shim.harness.metrics import FilterStep, chatter
 from sitl_shim.lidar import R_SENSOR_TO_BODY, LidarConfig, depth_camera, vlp16
 from sitl_shim.pairings import pairing
 from sitl_shim.params import DEFAULT_AIRFRAME, AirframeParams, ControllerGains

@@ -14,7 +14,7 @@ The daemon keeps its decision log in ``OUT/decisions.bdl`` (``log.decision_log``
 step, without the clouds: ``log.decision_log_clouds = false``, so it stays under a megabyte and
 the cloud thread does not compress scans beside the flight). After the flight the
 demo reads it back with ``backstop replay --dump`` for the setpoint chatter of its summary
-(``sitl_shim.harness.metrics.chatter``), over the steps while Backstop flew (offboard).
+(``companion.metrics.chatter``), over the steps while Backstop flew (offboard).
 
 Everything is talked to over its public interface: processes, MAVLink (the planner), Zenoh
 (``backstop/status`` from the daemon, ``sim/truth`` from the shim). Ctrl-C (SIGINT) or SIGTERM
@@ -44,7 +44,7 @@ import threading
 import time
 from pathlib import Path
 
-from sitl_shim.harness.metrics import FilterStep, chatter, steps_from_decision_log
+from companion.metrics import FilterStep, chatter, steps_from_decision_log
 from sitl_shim.harness.processes import (
     EXAMPLE_CONFIG,
     Ports,

@@ -23,6 +23,7 @@ from companion.core.filter_config import FilterConfig
 from companion.core.model import STOPPED_SPEED_MPS
 from companion.core.params import get_preset
 from companion.core.safety_filter import SafetyFilter
+from companion.metrics import chatter
 from sitl_shim.autopilot import FRAME_LOCAL_NED
 from sitl_shim.harness import closed_loop
 from sitl_shim.harness import crosscheck as cc
@@ -35,7 +36,6 @@ from sitl_shim.harness.closed_loop import (
     scan_to_core,
     shim_vehicle,
 )
-from sitl_shim.harness.metrics import chatter
 from sitl_shim.lidar import Lidar, vlp16
 from sitl_shim.params import DEFAULT_AIRFRAME, PAPER_GAINS
 from sitl_shim.physics import rotation_ned_from_frd

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pytest
 
+from companion.metrics import FilterStep
 from sitl_shim.harness import demo
-from sitl_shim.harness.metrics import FilterStep
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 HARD_MARGIN_M = 0.2

@@ -1,4 +1,4 @@
-"""Setpoint chatter (``sitl_shim.harness.metrics``) on hand-built step sequences."""
+"""Setpoint chatter (``companion.metrics``) on hand-built step sequences."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from sitl_shim.harness.metrics import FilterStep, chatter, steps_from_decision_log
+from companion.metrics import FilterStep, chatter, steps_from_decision_log
 
 V_DES = (5.0, 0.0, 0.0)
 

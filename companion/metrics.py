@@ -1,9 +1,9 @@
 """Figures of a guarded flight computed from its filter steps (pure: no I/O, no clock).
 
-Harness code: it imports neither ``companion`` nor the shim's internals (standard library
-only), so that the demo (``demo.py``, which knows the daemon only through its processes and
-their outputs) and the in-process closed loop (``closed_loop.py``) compute the same figure
-with the same function.
+Standard library only, so that every summary computes the same figure with the same
+function: the in-process ``backstop demo`` (``companion/demo_inprocess.py``), the shim's
+in-process closed loop (``sitl_shim/harness/closed_loop.py``) and ``make demo``
+(``sitl_shim/harness/demo.py``, which reads the daemon's decision log after the flight).
 
 Setpoint chatter (:func:`chatter`): how often the setpoint sent jumps while the planner's wish
 holds still, once an intervention has had time to settle. Each step is a :class:`FilterStep`;

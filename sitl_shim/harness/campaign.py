@@ -9,17 +9,20 @@ the px4-sih estimator, PX4 v1.16's loop) guarded by the companion's filter with 
 along), 1.5 m corridors, corners, windows and slots, speeds 1-5 m/s::
 
     python -m sitl_shim.harness.campaign --scenarios mixed --runs 500 [--seed S] [--workers N]
-                                         [--json [PATH]] [--records FILE] [--quiet]
+                                         [--scheduler ADDRESS] [--json [PATH]]
+                                         [--records FILE] [--quiet]
     python -m sitl_shim.harness.campaign --refly corridor:37 [--json]
 
-prints a markdown table (runs, collisions, hard-margin violations, min clearance p0 / p1 /
-p50, speed retention = mean flown speed / mean commanded speed; definitions in
+prints a markdown table (runs, collisions, hard-margin violations, min clearance p0 / p1 / p50,
+speed retention = mean flown speed / mean commanded speed; definitions in
 ``scenario_campaign``), one progress line per run on stderr, and with ``--json`` everything,
-including one record per run (to PATH, or stdout without one); ``--records`` writes the
-records as JSON lines. The filter gets the autopilot's velocity integral (the shim exposes
-it); ``--integral-prior`` leaves it unknown (the filter's prior, as the daemon today).
-Diagnostic: ``--true-scan-pose`` (place scans with the true pose). Exit status 1 if a run
-crashed.
+including one record per run (to PATH, or stdout without one); ``--records`` writes the records
+as JSON lines. ``--scheduler ADDRESS`` flies the runs on a Dask distributed cluster (e.g.
+``tcp://10.0.0.5:8786``; its workers need this repository's packages) instead of a local
+process pool: the records are the same, apart from their wall-clock fields. The filter gets the
+autopilot's velocity integral (the shim exposes it); ``--integral-prior`` leaves it unknown
+(the filter's prior, as the daemon today). Diagnostic: ``--true-scan-pose`` (place scans with
+the true pose). Exit status 1 if a run crashed.
 
 Cave campaign (``--scenarios cave``, the default)::
 
@@ -302,6 +305,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--runs", type=int, default=20, help="scenario campaign: number of runs")
     ap.add_argument("--seed", type=int, default=0, help="scenario campaign: run i has seed+i")
     ap.add_argument("--workers", type=int, default=1, help="scenario campaign: processes")
+    ap.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="scenario campaign: fly on the Dask distributed cluster at this scheduler address",
+    )
     ap.add_argument("--records", metavar="FILE", help="scenario campaign: JSON lines per run")
     ap.add_argument(
         "--refly", type=parse_refly, metavar="TYPE:SEED", help="fly one scenario run again"
@@ -415,7 +424,13 @@ def _main_scenarios(args, options: dict) -> int:
             print(_progress_line(done, total, rec, t0), file=sys.stderr, flush=True)
 
     out = run_scenarios(
-        args.scenarios, args.runs, args.seed, workers=args.workers, progress=progress, **options
+        args.scenarios,
+        args.runs,
+        args.seed,
+        workers=args.workers,
+        progress=progress,
+        scheduler=args.scheduler,
+        **options,
     )
     if args.records:
         with open(args.records, "w", encoding="utf-8") as fh:
@@ -428,8 +443,9 @@ def _main_scenarios(args, options: dict) -> int:
     print(
         f"{out['runs']} runs ({args.scenarios}, seeds {args.seed}-{args.seed + out['runs'] - 1}),"
         f" shim {out['shim_pairing']} / preset {out['preset']}, scan pose {out['scan_pose']},"
-        f" integral {out['integral']}: {out['wall_s']:.0f} s wall on {out['workers']} worker(s),"
-        f" {out['sim_s']:.0f} s guarded flight\n"
+        f" integral {out['integral']}: {out['wall_s']:.0f} s wall on "
+        + (f"Dask {out['scheduler']}," if out["scheduler"] else f"{out['workers']} worker(s),")
+        + f" {out['sim_s']:.0f} s guarded flight\n"
     )
     print(out["markdown"])
     bad = [r for r in out["records"] if r.get("violation")]

@@ -37,7 +37,17 @@ from sitl_shim.harness.scenarios import (
     subtype,
 )
 
-__all__ = ["markdown_table", "run_scenarios", "summarize"]
+__all__ = ["TIMING_FIELDS", "deterministic", "markdown_table", "run_scenarios", "summarize"]
+
+TIMING_FIELDS = ("step_us_p50", "step_us_p99", "wall_s")
+"""A record's wall-clock measurements: everything else depends on (type, seed) alone."""
+
+
+def deterministic(record: dict) -> dict:
+    """``record`` without its :data:`TIMING_FIELDS`: equal for equal (type, seed, options),
+    wherever and however the run was flown."""
+    return {k: v for k, v in record.items() if k not in TIMING_FIELDS}
+
 
 Progress = Callable[[int, int, dict], None]
 """progress(runs done, runs in all, the record just finished)."""
@@ -128,7 +138,29 @@ def _single_threaded_children() -> None:
         os.environ.setdefault(key, "1")
 
 
-def _fly_all(tasks: list[tuple], workers: int, progress: Progress | None) -> list[dict]:
+def _fly_on_dask(tasks: list[tuple], scheduler: str, progress: Progress | None) -> list[dict]:
+    """Fly the tasks on the Dask distributed cluster at ``scheduler`` (its workers need this
+    repository's packages), in any order; the records come back in run order."""
+    from distributed import Client, as_completed
+
+    records: list[dict | None] = [None] * len(tasks)
+    with Client(scheduler) as client:
+        # pure=False: every task is flown, never taken from a cache of an earlier result
+        futures = client.map(_fly_task, tasks, pure=False)
+        index = {fut.key: i for i, fut in enumerate(futures)}
+        for done, fut in enumerate(as_completed(futures), start=1):
+            i = index[fut.key]
+            records[i] = fut.result()
+            if progress is not None:
+                progress(done, len(tasks), records[i])
+    return [r for r in records if r is not None]
+
+
+def _fly_all(
+    tasks: list[tuple], workers: int, progress: Progress | None, scheduler: str | None = None
+) -> list[dict]:
+    if scheduler:
+        return _fly_on_dask(tasks, scheduler, progress)
     records: list[dict | None] = [None] * len(tasks)
     if workers == 1:
         for i, task in enumerate(tasks):
@@ -162,10 +194,12 @@ def run_scenarios(
     autopilot_integral: bool = True,
     cover_point_age: bool | None = None,
     progress: Progress | None = None,
+    scheduler: str | None = None,
 ) -> dict:
     """``runs`` seeded runs of ``scenarios`` ("mixed" or one of :data:`SCENARIOS`), flown in
-    order (``workers`` > 1: a process pool; records keep the run order). Returns the
-    settings, the summary, its markdown table and every run's record."""
+    order (``workers`` > 1: a process pool; ``scheduler``: the address of a Dask distributed
+    scheduler, whose workers fly them instead; records keep the run order either way).
+    Returns the settings, the summary, its markdown table and every run's record."""
     from companion.core.filter_config import FilterConfig
 
     kinds = SCENARIOS if scenarios == "mixed" else (scenarios,)
@@ -183,7 +217,7 @@ def run_scenarios(
     tasks = [(kinds[i % len(kinds)], int(seed) + i, options) for i in range(int(runs))]
     load_start = _load_average()
     t0 = time.perf_counter()
-    recs = _fly_all(tasks, int(workers), progress)
+    recs = _fly_all(tasks, int(workers), progress, scheduler)
     wall = time.perf_counter() - t0
     summary = summarize(recs)
     hard_margin = FilterConfig().hard_margin_m
@@ -193,6 +227,7 @@ def run_scenarios(
         "runs": len(recs),
         "seed": int(seed),
         "workers": int(workers),
+        "scheduler": scheduler or None,
         "shim_pairing": shim_pairing,
         "preset": preset,
         "scan_pose": "truth" if true_scan_pose else "estimate",

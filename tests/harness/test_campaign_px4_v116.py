@@ -21,14 +21,13 @@ import pytest
 
 from companion.core.filter_config import FilterConfig
 from companion.core.params import get_preset
-from sitl_shim.harness.scenario_campaign import run_scenarios, summarize
+from sitl_shim.harness.scenario_campaign import deterministic, run_scenarios, summarize
 from sitl_shim.harness.scenarios import NARROW_OPENING_M, SCENARIOS, scenario
 from sitl_shim.worlds import load_world
 
 SEED = 40
 RUNS = 12
 COMMAND_PERIOD_S = 0.02
-TIMING_KEYS = ("wall_s", "step_us_p50", "step_us_p99")
 
 
 @pytest.fixture(scope="module")
@@ -108,8 +107,7 @@ def test_same_seed_same_records(campaign):
     again = run_scenarios("mixed", 2, SEED)
     # THEN every record is the same, but for the wall-clock timings
     for a, b in zip(campaign["records"][:2], again["records"], strict=True):
-        strip = {k: v for k, v in a.items() if k not in TIMING_KEYS}
-        assert strip == {k: v for k, v in b.items() if k not in TIMING_KEYS}
+        assert deterministic(a) == deterministic(b)
 
 
 def test_scenarios_cover_the_issue():

@@ -415,7 +415,7 @@ def _progress_line(done: int, total: int, rec: dict, t0: float) -> str:
 
 
 def _main_scenarios(args, options: dict) -> int:
-    from sitl_shim.harness.scenario_campaign import run_scenarios
+    from sitl_shim.harness.scenario_campaign import SchedulerError, run_scenarios
 
     t0 = time.perf_counter()
 
@@ -423,15 +423,19 @@ def _main_scenarios(args, options: dict) -> int:
         if not args.quiet:
             print(_progress_line(done, total, rec, t0), file=sys.stderr, flush=True)
 
-    out = run_scenarios(
-        args.scenarios,
-        args.runs,
-        args.seed,
-        workers=args.workers,
-        progress=progress,
-        scheduler=args.scheduler,
-        **options,
-    )
+    try:
+        out = run_scenarios(
+            args.scenarios,
+            args.runs,
+            args.seed,
+            workers=args.workers,
+            progress=progress,
+            scheduler=args.scheduler,
+            **options,
+        )
+    except SchedulerError as exc:
+        print(f"campaign: {exc}", file=sys.stderr)
+        return 2
     if args.records:
         with open(args.records, "w", encoding="utf-8") as fh:
             for rec in out["records"]:

@@ -37,10 +37,25 @@ from sitl_shim.harness.scenarios import (
     subtype,
 )
 
-__all__ = ["TIMING_FIELDS", "deterministic", "markdown_table", "run_scenarios", "summarize"]
+__all__ = [
+    "TIMING_FIELDS",
+    "SchedulerError",
+    "deterministic",
+    "markdown_table",
+    "run_scenarios",
+    "summarize",
+]
 
 TIMING_FIELDS = ("step_us_p50", "step_us_p99", "wall_s")
 """A record's wall-clock measurements: everything else depends on (type, seed) alone."""
+
+
+DASK_CONNECT_TIMEOUT_S = 30.0
+"""How long the campaign waits for a Dask scheduler before it gives up with a clear error."""
+
+
+class SchedulerError(RuntimeError):
+    """The Dask scheduler given to the campaign cannot be reached or its address is invalid."""
 
 
 def deterministic(record: dict) -> dict:
@@ -144,7 +159,11 @@ def _fly_on_dask(tasks: list[tuple], scheduler: str, progress: Progress | None) 
     from distributed import Client, as_completed
 
     records: list[dict | None] = [None] * len(tasks)
-    with Client(scheduler) as client:
+    try:
+        client = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT_S)
+    except (OSError, ValueError, TypeError) as exc:
+        raise SchedulerError(f"cannot use the Dask scheduler at {scheduler!r}: {exc}") from exc
+    with client:
         # pure=False: every task is flown, never taken from a cache of an earlier result
         futures = client.map(_fly_task, tasks, pure=False)
         index = {fut.key: i for i, fut in enumerate(futures)}

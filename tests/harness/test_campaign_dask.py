@@ -61,3 +61,18 @@ def test_a_distributed_run_gives_the_local_runs_records(cluster):
     assert local["scheduler"] is None
     assert sorted(s for _, _, s in seen) == list(range(SEED, SEED + RUNS))
     assert [d for d, _, _ in seen] == [1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("address", ["tcp://127.0.0.1:9", "not-an-address"])
+def test_an_unreachable_or_invalid_scheduler_is_a_clear_error(monkeypatch, capsys, address):
+    from sitl_shim.harness import campaign, scenario_campaign
+
+    # GIVEN a scheduler address where nothing listens (the discard port), or no address at all
+    monkeypatch.setattr(scenario_campaign, "DASK_CONNECT_TIMEOUT_S", 1.0)
+    # WHEN the campaign is asked to fly on it
+    with pytest.raises(scenario_campaign.SchedulerError, match="Dask scheduler"):
+        run_scenarios("wall", 1, SEED, scheduler=address)
+    # THEN the command line says so and exits 2, without a traceback
+    rc = campaign.main(["--scenarios", "wall", "--runs", "1", "--scheduler", address, "--quiet"])
+    assert rc == 2
+    assert "cannot use the Dask scheduler" in capsys.readouterr().err

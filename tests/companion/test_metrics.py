@@ -123,12 +123,12 @@ def test_the_settle_time_is_strictly_more_than_half_a_second_from_the_runs_first
     jump = (0.0, 0.0, 0.0), (5.0, 0.0, 0.0)
     steps = [
         FilterStep(10.0, (1.0, 0.0, 0.0), jump[0], False),  # before the run: no start
-        FilterStep(10.2, (1.0, 0.0, 0.0), jump[1], True),  # the run starts here
+        # (times with exact binary fractions: 10.75 - 10.25 is exactly 0.5)
+        FilterStep(10.25, (1.0, 0.0, 0.0), jump[1], True),  # the run starts here
         FilterStep(10.5, (1.0, 0.0, 0.0), jump[0], True),
-        FilterStep(10.7, (1.0, 0.0, 0.0), jump[1], True),  # exactly 0.5 s after 10.2
-        FilterStep(10.7000001, (1.0, 0.0, 0.0), jump[0], True),  # more than 0.5 s
+        FilterStep(10.75, (1.0, 0.0, 0.0), jump[1], True),  # exactly 0.5 s after 10.25
+        FilterStep(10.7500001, (1.0, 0.0, 0.0), jump[0], True),  # more than 0.5 s
     ]
-    assert 10.7 - 10.2 <= 0.5  # (the float difference does not exceed it)
     c = chatter(steps)
     assert (c.count, c.eligible_steps, c.runs) == (1, 1, 1)
     # AND the settle time and thresholds are parameters

@@ -127,5 +127,7 @@ def test_the_hold_answers_a_bias_monotonically_so_a_varying_bias_stays_inside(ax
     # THEN it never turns back (its total variation is its peak): by superposition a bias
     # that varies within |b| <= beta (PX4's decorrelates in 3-5 s, within the horizon) moves
     # the vehicle by at most beta x the total variation, so the constant-bias tube covers it
+    # (1 % + 1 mm per m/s: room for the central differences' rounding and the nonlinear
+    # model's curvature over +-0.01 m/s, not for a turn back, which would add its depth twice)
     variation = np.abs(np.diff(phi)).sum()
     assert variation <= 1.01 * np.abs(phi).max() + 1e-3, (variation, np.abs(phi).max())

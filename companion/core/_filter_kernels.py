@@ -91,6 +91,9 @@ _OPPOSITE_COS = math.cos(math.radians(10.0))  # snap directions closer than 10°
 _CHUNK = 8  # samples per chunk of the barrier's box pruning
 _CAP_COS = 0.8  # cos of the half-angle of the cap that estimates a direction's normal
 _SAME_MPS = 1e-9  # commands closer than this (sum of |component differences|) are one
+_GRADED_ITERS = 2  # secant steps of the graded commit's search (each one check rollout)
+_GRADED_AIM = 0.1  # the secant aims this share of the allowed decrease above the limit
+_GRADED_MIN_LAMBDA = 1e-3  # smaller graded λ are not tried (the λ = 0 fallbacks follow)
 # The braking limit is for the slow horizontal (tilt) loop against near-vertical surfaces.
 # A lidar sees the ground below as a ring of points, each a direction ~35-40° down
 # that a horizontal command "approaches": those keep the fixed band (else they lift the
@@ -122,7 +125,8 @@ O_RECOVERING = 23  # 1.0 when h(x0) < 0 and plans were judged by the recovery ru
 O_ANCHOR = 24  # (3,) the point the backup holds (position-hold backups; see rollout)
 O_T_ENTRY = 27  # s, when the sent command, kept, enters the hard margin (inf: not within T)
 O_V_ESC = 28  # (3,) the escape, away from the nearest point (zero unless tried: _escape_velocity)
-OUT_DIM = 31
+O_LAMBDA_MAX = 31  # eq. (23)'s λ of h_T^Ω; O_LAMBDA is the blend's sent (0 if none is)
+OUT_DIM = 32
 # The estimator tube's packed parameters (see _tightening), one float64 array.
 TUBE_RHO0 = 0  # m, position-error change at a zero window
 TUBE_RHO_RATE = 1  # m/s, its growth with the window
@@ -1014,6 +1018,225 @@ def _constrain(v, n_dirs, out_v, cfg, ws):
     )  # fmt: skip
 
 
+@njit(cache=True)
+def _blend(lam, v_hi, v_b, yaw_des, n_dirs, directional, cmd, ws):
+    """The candidate of blend factor lam between v_b and v_hi into cmd (yaw rate lam yaw_des).
+
+    directional: v_b + the projection of w = v_hi - v_b onto {w' : w'·u_j <= lam max(w·u_j,
+    0), j < n_dirs} (the blend's directions u_j, ws.gdirs: _blend_directions): (1 - lam) of
+    w's approach towards
+    each direction is removed and its motion along them is kept. One projection onto all the
+    half-spaces at once, so corners and facing walls do not ping-pong; the set holds 0 (the
+    bounds are >= 0), so it is never empty, and at lam = 1 it holds w (v_hi is sent). Else
+    eq. (22): lam v_hi + (1 - lam) v_b."""
+    cmd[3] = lam * yaw_des
+    if not directional or lam >= 1.0:
+        for i in range(3):
+            cmd[i] = lam * v_hi[i] + (1.0 - lam) * v_b[i]
+        return
+    w = ws.wv
+    for i in range(3):
+        w[i] = v_hi[i] - v_b[i]
+    dirs = ws.gdirs
+    gb = ws.gb
+    for j in range(n_dirs):
+        a = dirs[j, 0] * w[0] + dirs[j, 1] * w[1] + dirs[j, 2] * w[2]
+        gb[j] = lam * max(a, 0.0)
+    if not project_halfspaces(w, dirs, gb, n_dirs, cmd[0:3]):
+        for i in range(3):  # cannot happen (0 is feasible); eq. (22) then
+            cmd[i] = lam * w[i]
+    for i in range(3):
+        cmd[i] += v_b[i]
+
+
+@njit(cache=True)
+def _graded_search(x0, prev_cmd, lam, h_lam, h0, target, v_hi, v_b, yaw_des, n_dirs,
+                   directional, tree, cfg, ws):  # fmt: skip
+    """The graded commit's search below lam (_blend's family from v_b to v_hi), whose
+    candidate's plan has the exact h_T^Ω h_lam < target: (λ found or -1, its plan's h_T^Ω,
+    queries, the largest λ judged whose plan is safe (exact h_T^Ω >= 0) or -1, that h_T^Ω).
+    At most _GRADED_ITERS secant steps on h_T^Ω(λ) between (0, h0) (h0: the plan under
+    way's, which λ = 0 approximates) and the last λ judged, each aiming _GRADED_AIM of
+    (h0 - target) above the limit, judged with one check rollout (and again exactly where
+    it fails, for the next secant). A λ found leaves its candidate in ws.cmd."""
+    cmd = ws.cmd
+    lam_hi = lam
+    h_hi = h_lam
+    queries = 0
+    safe_lam = -1.0
+    safe_h = -math.inf
+    floor_c = target if ws.tube[TUBE_COMMIT_FLOOR] < math.inf else math.inf
+    aim = target + _GRADED_AIM * (h0 - target)
+    for _ in range(_GRADED_ITERS):
+        if not h0 - h_hi > 1e-9 or not h0 > aim:
+            break
+        lam_s = lam_hi * min((h0 - aim) / (h0 - h_hi), 0.95)
+        if not lam_s >= _GRADED_MIN_LAMBDA:
+            break
+        _blend(lam_s, v_hi, v_b, yaw_des, n_dirs, directional, cmd, ws)
+        h_s, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_c, tree, cfg, ws)
+        queries += q
+        if h_s >= target:
+            return lam_s, h_s, queries, safe_lam, safe_h
+        if floor_c < math.inf:
+            h_s, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, math.inf, tree, cfg, ws)
+            queries += q
+        if safe_lam < 0.0 and h_s >= 0.0:
+            safe_lam = lam_s
+            safe_h = h_s
+        lam_hi = lam_s
+        h_hi = h_s
+    return -1.0, -math.inf, queries, safe_lam, safe_h
+
+
+@njit(cache=True)
+def _blend_directions(n_dirs, ws):
+    """ws.gdirs[:n_dirs]: the step's directions (ws.dirs) as the blend uses them, each
+    snapped to horizontal if within 45° of it, else to vertical: a wall's approach is then
+    removed without adding a climb or a descent (a lidar ring's nearest point on a wall is
+    seldom level with the vehicle), a floor's without adding sideways motion."""
+    for j in range(n_dirs):
+        _snap_into(ws.dirs[j, 0], ws.dirs[j, 1], ws.dirs[j, 2], ws.gdirs, j)
+    return n_dirs
+
+
+@njit(cache=True)
+def _snap_into(ux, uy, uz, dirs, j):
+    uh = math.sqrt(ux * ux + uy * uy)
+    if uh >= abs(uz):
+        dirs[j, 0] = ux / uh
+        dirs[j, 1] = uy / uh
+        dirs[j, 2] = 0.0
+    else:
+        dirs[j, 0] = 0.0
+        dirs[j, 1] = 0.0
+        dirs[j, 2] = 1.0 if uz > 0.0 else -1.0
+
+
+@njit(cache=True)
+def _binding_direction(tree, x0, k_min, n_dirs, cfg, ws):
+    """Add to the blend's directions (ws.gdirs, after its n_dirs) the direction in which the
+    plan in ws.traj[0] is bound, as _add_direction does: from its sample k_min to that
+    sample's nearest point (the obstacle's normal there) while the sample's body is clear
+    of it, else (a plan through the obstacle, where that direction means nothing) from x0
+    to that point. Returns the new count."""
+    if k_min < 0:
+        return n_dirs
+    traj = ws.traj[0]
+    sx = traj[k_min, 0]
+    sy = traj[k_min, 1]
+    sz = traj[k_min, 2]
+    _, i = ik.nearest_to_point(tree, sx, sy, sz, math.inf)
+    if i < 0:
+        return n_dirs
+    pts = tree[0]
+    d2 = (pts[i, 0] - sx) ** 2 + (pts[i, 1] - sy) ** 2 + (pts[i, 2] - sz) ** 2
+    if d2 > cfg.radius_m * cfg.radius_m:
+        return _add_direction(sx, sy, sz, tree, i, n_dirs, ws)
+    return _add_direction(x0[0], x0[1], x0[2], tree, i, n_dirs, ws)
+
+
+@njit(cache=True)
+def _add_direction(px, py, pz, tree, i, n_dirs, ws):
+    """Add the direction from (px, py, pz) to the point i (if any) to ws.gdirs after its
+    n_dirs, snapped as _blend_directions does, unless within ~10° of one already there.
+    Returns the new count."""
+    if i < 0:
+        return n_dirs
+    pts = tree[0]
+    dx = pts[i, 0] - px
+    dy = pts[i, 1] - py
+    dz = pts[i, 2] - pz
+    if dx * dx + dy * dy + dz * dz <= 1e-18:
+        return n_dirs
+    dirs = ws.gdirs
+    _snap_into(dx, dy, dz, dirs, n_dirs)
+    for j in range(n_dirs):
+        c = dirs[j, 0] * dirs[n_dirs, 0] + dirs[j, 1] * dirs[n_dirs, 1]
+        c += dirs[j, 2] * dirs[n_dirs, 2]
+        if c > _OPPOSITE_COS:
+            return n_dirs
+    return n_dirs + 1
+
+
+@njit(cache=True)
+def _graded_commit(x0, prev_cmd, lam, h_t, target, v_perf, v_b, yaw_des, n_dirs, tree, cfg,
+                   ws):  # fmt: skip
+    """The graded commit (filter_core) once eq. (23)'s blend (in ws.cmd) has failed its
+    target: (h_T^Ω of the candidate chosen, its λ, queries); h_T^Ω = -inf if none, else the
+    candidate is in ws.cmd.
+
+    In order, the first whose plan keeps h_T^Ω >= target: the blend again with the direction
+    its plan is bound in (directional), a smaller λ (_graded_search), λ = 0 (the motion along
+    the obstacles only: directional), that motion scaled towards v_b (eq. 22's family on it).
+    Else the largest-λ candidate judged whose plan is safe (h_T^Ω >= 0; the plain rule),
+    else none (filter_core then judges v_b, zero and the escape)."""
+    cmd = ws.cmd
+    directional = cfg.directional
+    h_k, _, _, k_bind, queries, _ = _commit_plan(x0, prev_cmd, cmd, math.inf, tree, cfg, ws)
+    n_g = n_dirs
+    if directional:
+        # the nearest point's direction (a wall's normal; the performance filter's
+        # directions reach only the band) and the binding one
+        n_g = _add_direction(x0[0], x0[1], x0[2], tree, int(ws.out[O_I_NOW]), n_dirs, ws)
+        n_g = _binding_direction(tree, x0, k_bind, n_g, cfg, ws)
+        queries += 1
+        if n_g > n_dirs:
+            _blend(lam, v_perf, v_b, yaw_des, n_g, True, cmd, ws)
+            h_k, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, math.inf, tree, cfg, ws)
+            queries += q
+    if h_k >= target:
+        return h_k, lam, queries
+    # the fallback: (λ, kind: 0 the blend, 1 the motion along scaled, h_T^Ω), safe plans only
+    best_lam = -1.0
+    best_kind = 0
+    best_h = -math.inf
+    if h_k >= 0.0:
+        best_lam = lam
+        best_h = h_k
+    lam_g, h_g, q, safe_lam, safe_h = _graded_search(
+        x0, prev_cmd, lam, h_k, h_t, target, v_perf, v_b, yaw_des, n_g, directional, tree,
+        cfg, ws,
+    )  # fmt: skip
+    queries += q
+    if lam_g > 0.0:
+        return h_g, lam_g, queries
+    if best_lam < 0.0 and safe_lam > 0.0:
+        best_lam = safe_lam
+        best_h = safe_h
+    v_along = ws.va
+    if directional:
+        _blend(0.0, v_perf, v_b, yaw_des, n_g, True, cmd, ws)
+        for i in range(3):
+            v_along[i] = cmd[i]
+        if abs(cmd[0] - v_b[0]) + abs(cmd[1] - v_b[1]) + abs(cmd[2] - v_b[2]) > _SAME_MPS:
+            h_a, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, math.inf, tree, cfg, ws)
+            queries += q
+            if h_a >= target:
+                return h_a, 0.0, queries
+            s_g, h_g, q, safe_s, safe_h = _graded_search(
+                x0, prev_cmd, 1.0, h_a, h_t, target, v_along, v_b, 0.0, 0, False, tree, cfg,
+                ws,
+            )  # fmt: skip
+            queries += q
+            if s_g > 0.0:
+                return h_g, 0.0, queries
+            if best_lam < 0.0 and h_a >= 0.0:
+                best_lam = 0.0
+                best_h = h_a
+            elif best_lam < 0.0 and safe_s > 0.0:
+                best_lam = safe_s
+                best_kind = 1
+                best_h = safe_h
+    if best_lam < 0.0:
+        return -math.inf, 0.0, queries
+    if best_kind == 1:
+        _blend(best_lam, v_along, v_b, 0.0, 0, False, cmd, ws)
+        return best_h, 0.0, queries
+    _blend(best_lam, v_perf, v_b, yaw_des, n_g, directional, cmd, ws)
+    return best_h, best_lam, queries
+
+
 # --------------------------------------------------------------------------------------------
 # The fused step
 # --------------------------------------------------------------------------------------------
@@ -1083,10 +1306,7 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
     if n_dirs > 0 and i_now >= 0:
         # A coarse ptree moves points by up to a voxel: the nearest direction gets the exact
         # clearance when it points at the exact nearest point.
-        pts = tree[0]
-        ex = (pts[i_now, 0] - px) / max(d_now, 1e-12)
-        ey = (pts[i_now, 1] - py) / max(d_now, 1e-12)
-        ez = (pts[i_now, 2] - pz) / max(d_now, 1e-12)
+        ex, ey, ez = _unit_towards(tree, i_now, d_now, px, py, pz)
         if ex * dirs[0, 0] + ey * dirs[0, 1] + ez * dirs[0, 2] > 0.85:
             clear[0] = d_now - radius_m
     out[O_N_DIRS] = n_dirs
@@ -1109,10 +1329,10 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
     lam = 0.0
     if h_t > 0.0:
         lam = 1.0 - math.exp(-3.0 * h_t / gap)
-    out[O_LAMBDA] = lam
-    for i in range(3):
-        cmd[i] = lam * v_perf[i] + (1.0 - lam) * v_b[i]
-    cmd[3] = lam * yaw_des
+    out[O_LAMBDA_MAX] = lam
+    _blend_directions(n_dirs, ws)
+    _blend(lam, v_perf, v_b, yaw_des, n_dirs, cfg.directional, cmd, ws)
+    lam_sent = lam  # the blend's λ if it is sent (the graded commit may lower it)
 
     # Discrete-time commit (DESIGN §3.5): hold the candidate for the commit hold, then back
     # up. Order: the blend, v_b, zero, then v_perf itself (the escape: zero failing means
@@ -1185,18 +1405,35 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
                 commit = C_CANDIDATE
                 send_perf = True
                 h_c = h_p
-            for i in range(3):
-                cmd[i] = 0.0  # the blend again: v_b = 0, yaw rate 0
-            cmd[3] = 0.0
+            _blend(lam, v_perf, v_b, yaw_des, n_dirs, cfg.directional, cmd, ws)  # again
         if commit < 0:
-            h_k, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_ok, tree, cfg, ws)
+            # The graded commit: the blend passes if its plan keeps (1 - γ) of the h_T^Ω of
+            # the plan under way (the zero plan: its tail), else the largest smaller λ that
+            # does (_graded_search), else λ = 0's candidates below (the zero plan passes
+            # whenever h_t >= 0, so the rule is recursively feasible). Plain: h_T^Ω >= 0.
+            target = 0.0
+            if cfg.graded:
+                target = cfg.decay * max(h_t, 0.0)
+            floor_c = target if floor_ok < math.inf else math.inf
+            h_k, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_c, tree, cfg, ws)
             queries += q
-            if h_k >= 0.0:
+            # v_b's check, if the blend is v_b and was judged at v_b's floor
+            vb_judged = blend_is_vb and floor_c == floor_ok
+            h_v = h_k
+            if h_k >= target:
                 commit = C_CANDIDATE
                 h_c = h_k
-            elif not vb_is_zero:
-                h_v = h_k  # λ = 0: the blend is v_b, whose plan was just judged
-                if not blend_is_vb:
+            elif cfg.graded and lam > 0.0 and h_t > target:
+                h_g, lam_g, q = _graded_commit(
+                    x0, prev_cmd, lam, h_t, target, v_perf, v_b, yaw_des, n_dirs, tree, cfg, ws
+                )  # fmt: skip
+                queries += q
+                if h_g >= 0.0:
+                    commit = C_CANDIDATE
+                    h_c = h_g
+                    lam_sent = lam_g
+            if commit < 0 and not vb_is_zero:
+                if not vb_judged:
                     _load(cmd, v_b)
                     h_v, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, floor_ok, tree, cfg, ws)
                     queries += q
@@ -1297,10 +1534,8 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
         _load(cmd, v_esc)
     elif send_perf:
         _load(cmd, v_perf)
-    else:
-        for i in range(3):
-            cmd[i] = lam * v_perf[i] + (1.0 - lam) * v_b[i]
-        cmd[3] = lam * yaw_des
+    # else: a blend, which cmd holds since its check
+    out[O_LAMBDA] = lam_sent if commit == C_CANDIDATE and not send_perf else 0.0
     out[O_V_SAFE] = cmd[0]
     out[O_V_SAFE + 1] = cmd[1]
     out[O_V_SAFE + 2] = cmd[2]
@@ -1340,15 +1575,19 @@ def _load(cmd, v):
 
 @njit(cache=True)
 def _unit_towards(tree, i_near, d_near, px, py, pz):
-    """The unit vector from (px, py, pz) to the nearest point i_near at d_near (0 if none)."""
+    """The unit vector from (px, py, pz) to the nearest point i_near (0 if none). d_near,
+    the query's distance, counts the point's growth (with_growth): it only says whether
+    there is a point; the vector is normalised by the point's own distance."""
     if i_near < 0 or d_near <= 1e-12:
         return 0.0, 0.0, 0.0
     pts = tree[0]
-    return (
-        (pts[i_near, 0] - px) / d_near,
-        (pts[i_near, 1] - py) / d_near,
-        (pts[i_near, 2] - pz) / d_near,
-    )
+    dx = pts[i_near, 0] - px
+    dy = pts[i_near, 1] - py
+    dz = pts[i_near, 2] - pz
+    d = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if d <= 1e-12:
+        return 0.0, 0.0, 0.0
+    return dx / d, dy / d, dz / d
 
 
 @njit(cache=True)
@@ -1484,6 +1723,9 @@ class StepConfig(NamedTuple):
     hb_time_s: float  # h_b's time scale, s
     tail_box_m: float  # the barrier's stationary tail box
     upper_m: float  # an upper bound on every distance the queries return
+    directional: bool  # the blend removes the approach only (_blend)
+    graded: bool  # the graded commit (filter_core's commit)
+    decay: float  # its 1 - γ: exp(-barrier_decay_rate_per_s commit_hold_s)
 
 
 class Workspace(NamedTuple):
@@ -1504,6 +1746,10 @@ class Workspace(NamedTuple):
     box: np.ndarray  # (6,) a sample's box
     cmd: np.ndarray  # (CMD_DIM,) the command being judged
     out: np.ndarray  # (OUT_DIM,) the step's results (O_*)
+    gdirs: np.ndarray  # (max_dirs + 2, 3) the blend's directions (_blend_directions)
+    gb: np.ndarray  # (max_dirs + 2,) the directional blend's bounds
+    wv: np.ndarray  # (3,) the directional blend's v_perf - v_b
+    va: np.ndarray  # (3,) the graded commit's motion along the obstacles
 
 
 def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> Workspace:
@@ -1524,4 +1770,8 @@ def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> Work
         box=np.zeros(6),
         cmd=np.zeros(mk.CMD_DIM),
         out=np.zeros(OUT_DIM),
+        gdirs=np.zeros((max_dirs + 2, 3)),
+        gb=np.zeros(max_dirs + 2),
+        wv=np.zeros(3),
+        va=np.zeros(3),
     )

@@ -214,7 +214,9 @@ class Decision:
         v_perf: the performance filter's output for v_des (DESIGN §3.6).
         v_b: the blend target, the performance filter's answer to a zero command.
         v_safe, yaw_rate_safe: what is sent to the autopilot. Always finite.
-        lambda_: blend factor of eqs. (22)-(23), in [0, 1] (0 for fail-safes).
+        lambda_: blend factor of the blend sent, in [0, 1]: eq. (23)'s, or the graded
+            commit's smaller one (safety_filter, step 4); 0 when no blend is sent (v_b,
+            zero, the escape, v_perf at λ = 0, the fail-safes).
         h_now_m: h at the current position, nearest distance − (radius + hard margin).
             With ``estimate_cover_point_age``, each point's distance less its own growth
             (a point the memory kept out of view: its age's share of the estimator tube).

@@ -73,6 +73,28 @@ FIELD_SPECS: dict[str, FieldSpec] = {
         "a committed candidate is checked held this long (at least one command period): the "
         "longest a setpoint can stay in force at the autopilot (measured gaps 25-164 ms)",
     ),
+    "directional_blend": FieldSpec(
+        0,
+        1,
+        "1: the blend removes (1 - λ) of the command's approach towards the obstacle "
+        "directions only and keeps its motion along them; 0: eq. (22), the whole command "
+        "scaled",
+        integer=True,
+    ),
+    "graded_commit": FieldSpec(
+        0,
+        1,
+        "1: the candidate sent is the largest blend, up to eq. (23)'s λ, whose plan keeps "
+        "h_T^Ω >= exp(-barrier_decay_rate_per_s commit_hold_s) h_T^Ω of the plan under way "
+        "(a discrete-time barrier condition); 0: eq. (23)'s blend or none",
+        integer=True,
+    ),
+    "barrier_decay_rate_per_s": FieldSpec(
+        0.01,
+        1000.0,
+        "the graded commit's rate α: a plan may lower h_T^Ω by at most the share "
+        "1 - exp(-α commit_hold_s) of it, so h_T^Ω decays no faster than exp(-α t)",
+    ),
     "estimate_position_error_m": FieldSpec(
         0.0,
         5.0,
@@ -208,6 +230,10 @@ class FilterConfig:
     stop_speed_mps: float = 0.3
     stop_barrier_time_s: float = 10.0
     commit_hold_s: float = 0.2
+    # The blend and the commit (safety_filter, step 3).
+    directional_blend: int = 1
+    graded_commit: int = 1
+    barrier_decay_rate_per_s: float = 5.0
     # The estimator tube (safety_filter, "Estimator error"); None: the model preset's.
     estimate_position_error_m: float | None = None
     estimate_position_drift_mps: float | None = None

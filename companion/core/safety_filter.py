@@ -14,10 +14,23 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    grown by the estimator tube and the rollout's error bound (see ``_filter_kernels``), and
    ``h_b = (stop_speed − |v_T|) · stop_barrier_time`` (metres; ≥ 0 iff stopped at T).
 3. Blend, eqs. (22)–(23): ``λ = 1 − exp(−3 h_T^Ω / Δm)`` (0 where h_T^Ω ≤ 0), Δm = soft −
-   hard margin; ``v_safe = λ v_perf + (1 − λ) v_b``, yaw rate ``λ · yaw_rate_des``.
+   hard margin; yaw rate ``λ · yaw_rate_des``. ``directional_blend`` (default): ``v_safe =
+   v_b + P(v_perf − v_b)``, P the projection onto {w : w·u_j ≤ λ max((v_perf − v_b)·u_j, 0)}
+   over the obstacle directions u_j (the performance filter's, the nearest point's, and the
+   one the failing plan is bound in; each snapped to horizontal or vertical): (1 − λ) of the
+   approach towards each is removed, the motion along them kept (one projection onto all at
+   once: no ping-pong in corners). Else eq. (22): ``v_safe = λ v_perf + (1 − λ) v_b``.
 4. Discrete-time commit (DESIGN §3.5, beyond the paper): the plan "the previously sent
    command for the link latency (it is still in flight), then the candidate for the commit
-   hold, then the backup for T" must have h_T^Ω ≥ 0. At λ = 0 outside the soft margin the
+   hold, then the backup for T" must have h_T^Ω ≥ 0. ``graded_commit`` (default): the blend
+   must keep h_T^Ω ≥ (1 − γ) h_T^Ω(zero plan), 1 − γ = exp(−barrier_decay_rate_per_s ·
+   commit_hold_s), a discrete-time barrier condition on the plan under way (the zero plan is
+   its tail, and keeps it whenever h_T^Ω ≥ 0: recursively feasible); if eq. (23)'s blend does
+   not, the largest smaller λ that does (secant steps on h_T^Ω(λ), each one check), then
+   λ = 0 (the motion along the obstacles), then that motion scaled towards ``v_b``; if none
+   keeps it, the largest-λ of those whose plan is safe (h_T^Ω ≥ 0). ``Decision.lambda_`` is
+   the λ sent (0 if no blend is). No bang-bang between the wish and the backup: the approach
+   slows as h_T^Ω does. Then, or without it, as follows. At λ = 0 outside the soft margin the
    blend is ``v_b`` = 0, a zero velocity: a ``v_perf`` that does not approach the nearest
    point is judged before it, so a wish that leaves is not sent as zero (measured through
    processes). Otherwise try ``v_b`` as candidate.
@@ -336,6 +349,9 @@ class SafetyFilter:
             hb_time_s=float(cfg.stop_barrier_time_s),
             tail_box_m=float(cfg.tail_box_m),
             upper_m=_UPPER_M,
+            directional=bool(cfg.directional_blend),
+            graded=bool(cfg.graded_commit),
+            decay=math.exp(-cfg.barrier_decay_rate_per_s * cfg.commit_hold_s),
         )
         self._prev_cmd = np.zeros(4)
         self._v_des = np.zeros(3)
@@ -550,7 +566,8 @@ class SafetyFilter:
             commit = 2
         v_perf = out[fk.O_V_PERF : fk.O_V_PERF + 3].copy()
         lam = float(out[fk.O_LAMBDA])
-        reason = self._reason(commit, least_unsafe, lam, v_safe, v_perf, v_des, cmd_reason)
+        lam_max = float(out[fk.O_LAMBDA_MAX])
+        reason = self._reason(commit, least_unsafe, lam_max, v_safe, v_perf, v_des, cmd_reason)
         self._prev_cmd[0:3] = v_safe
         self._prev_cmd[3] = yaw_safe
         i_now = int(out[fk.O_I_NOW])

@@ -7,6 +7,7 @@ depends on how far the preset needs to stop are placed by its stopping distance.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -62,6 +63,11 @@ EXACT_ESTIMATE = FilterConfig(
     estimate_velocity_bias_z_mps=0.0,
     integral_fallback_bound_mps2=0.0,  # the steady prior is PX4's integral at hover
 )
+
+
+# The paper's blend and commit: eq. (22) scales the whole command, and eq. (23)'s candidate
+# is the only blend judged (no graded commit).
+PAPER_BLEND = FilterConfig(directional_blend=0, graded_commit=0)
 
 
 def preset_rig(name: str, cfg: FilterConfig | None = None, *, exact_h: bool = False):
@@ -458,6 +464,30 @@ def test_a_floor_seen_long_ago_grows_the_tube_by_its_age_when_covered():
     assert on_old.h_now_m == pytest.approx(off_fresh.h_now_m - growth, abs=1e-9)
 
 
+@pytest.mark.parametrize("height_m", [1.6, 2.2, 3.0])
+def test_the_escape_from_an_old_floor_is_no_faster_than_the_performance_filter_allows(height_m):
+    # GIVEN px4-v1.16 hovering over a floor 10 s old, low enough that the floor's grown tube
+    # (1.55 m of vertical growth) takes the backup into the hard margin, 0.05-1.45 m of the
+    # distance left
+    grid = np.arange(-3.0, 3.01, 0.1)
+    floor = np.array([[x, y, 0.0] for x in grid for y in grid])
+    old = CloudSnapshot(0.0, PointIndex.build(floor, ages_s=np.full(len(floor), 10.0)))
+    filt, model = preset_rig("px4-v1.16")
+    x = model.hover_state(np.array([0.0, 0.0, height_m]))
+    d = filt.step(VehicleState(0.0, x), old, Command(0.0, (0.0,) * 3), 0.0)
+    escape = filt._ws.out[fk.O_V_ESC : fk.O_V_ESC + 3].copy()
+    # THEN the escape is sent, away from the nearest point and up, at push_max through the
+    # performance filter, whose push-outs add at most sqrt(3) push_max (its cap): the grown
+    # distance of the query is not the vector's length (once it was taken for it, and the
+    # escape grew as 1 / (distance - growth): 33 m/s at 1.6 m, hundreds in a cave)
+    assert d.commit == "escape"
+    np.testing.assert_array_equal(d.v_safe, escape)
+    push_max = filt.config.push_max_mps
+    assert push_max - 1e-9 <= np.linalg.norm(escape) <= 2.0 * push_max
+    assert float(escape @ (d.nearest_point - x[0:3])) < 0.0
+    assert escape[2] > 0.5 * push_max
+
+
 def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_hold():
     # GIVEN px4-v1.16 holding its point 0.3 m (clearance) from a wall, the estimate exact
     filt, model = preset_rig("px4-v1.16", EXACT_ESTIMATE)
@@ -587,9 +617,10 @@ def test_default_horizon_stops_each_preset_from_max_speed(name):
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
 def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
-    # GIVEN the vehicle at 3 m/s towards a wall, at a range of distances from inside the
-    # soft margin to about twice where the backup from 3 m/s reaches the hard margin
-    filt, model = preset_rig(name)
+    # GIVEN the paper's blend and commit (eq. 22, one candidate: PAPER_BLEND), the vehicle at
+    # 3 m/s towards a wall, at a range of distances from inside the soft margin to about
+    # twice where the backup from 3 m/s reaches the hard margin
+    filt, model = preset_rig(name, PAPER_BLEND)
     radius = model.params.airframe.vehicle_radius_m
     reach_m = radius + filt.config.hard_margin_m + stop_distance_m(name, 3.0)
     seen = set()
@@ -602,8 +633,9 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
         d = filt.step(state, wall_cloud(dist), Command(0.0, (4.0, 1.0, 0.0)), 0.0)
         seen.add(d.commit)
         lam = 0.0 if d.h_T_m <= 0 else 1.0 - math.exp(-3.0 * d.h_T_m / filt.config.margin_gap_m)
-        # THEN λ is eq. (23) of h_T^Ω
-        assert d.lambda_ == pytest.approx(lam, abs=1e-12)
+        # THEN the blend sent is eq. (23)'s of h_T^Ω (0 when no blend is sent)
+        blend_sent = d.commit == "candidate" and not (lam == 0.0 and np.any(d.v_safe != d.v_b))
+        assert d.lambda_ == pytest.approx(lam if blend_sent else 0.0, abs=1e-12)
         if d.commit == "candidate" and lam == 0.0 and np.any(d.v_safe != d.v_b):
             # (the escape of safety_filter step 4: at λ = 0, v_perf itself)
             np.testing.assert_array_equal(d.v_safe, d.v_perf)
@@ -627,6 +659,60 @@ def test_blend_follows_eqs_22_23_whenever_the_candidate_is_committed(name):
     # the scan crosses from "pass" through blending to the commit fallback
     assert "candidate" in seen
     assert seen & {"v_b", "zero"}
+
+
+def _scan_at_45_degrees(cfg: FilterConfig) -> list[tuple[float, Decision]]:
+    # paper preset (exact estimate): at 3 m/s towards a wall straight ahead (+x), the pilot
+    # commanding 5 m/s at 45° to it, from where the backup enters the hard margin to where
+    # the command passes unblended
+    filt, model = preset_rig("paper", cfg)
+    out = []
+    for dist in np.linspace(1.8, 3.2, 29):
+        filt.reset()
+        x = model.hover_state(np.zeros(3))
+        x[3] = 3.0
+        state = VehicleState(0.0, x, _steady_integral(model, x), 0.0)
+        out.append((dist, filt.step(state, wall_cloud(dist), Command(0.0, (3.5, 3.5, 0.0)), 0.0)))
+    return out
+
+
+def test_the_graded_commit_sends_a_smaller_blend_where_the_paper_commit_falls_back():
+    cfg = FilterConfig()
+    decay = math.exp(-cfg.barrier_decay_rate_per_s * cfg.commit_hold_s)
+    graded = _scan_at_45_degrees(cfg)
+    paper = _scan_at_45_degrees(PAPER_BLEND)
+    fell_back = 0
+    kept = 0
+    approach = []
+    for (dist, g), (_, p) in zip(graded, paper, strict=True):
+        assert g.h_T_m == p.h_T_m  # the same state and cloud
+        lam_23 = 0.0 if g.h_T_m <= 0 else 1.0 - math.exp(-3.0 * g.h_T_m / cfg.margin_gap_m)
+        # THEN every plan sent is safe, and the blend is never above eq. (23)'s
+        assert g.h_commit_m >= 0.0
+        assert g.lambda_ <= lam_23 + 1e-12
+        if g.commit == "candidate" and g.lambda_ > 0.0:
+            # a graded blend keeps the discrete-time barrier condition: its plan keeps
+            # (1 - γ) of h_T^Ω (the zero plan's: the tail of the plan under way)
+            assert g.h_commit_m >= decay * g.h_T_m - 1e-12
+            approach.append((dist, g.v_safe[0]))
+            # and the directional blend keeps more of the motion along the wall than eq. (22)
+            # (λ of it), all of it where the wall's normal is the only direction bound (a
+            # plan through the wall adds the direction to its point, at a slant)
+            assert g.v_safe[1] >= g.lambda_ * g.v_perf[1] - 1e-9
+            kept += g.v_safe[1] == pytest.approx(g.v_perf[1], abs=1e-9)
+        if p.commit in ("zero", "v_b") and p.h_T_m > 0.0:
+            # where the paper's commit falls back to the backup, the graded one still sends a
+            # command of the pilot's (no bang-bang between it and the backup)
+            fell_back += 1
+            assert g.commit == "candidate"
+            assert g.v_safe[1] > 0.1 * p.v_perf[1]
+    assert fell_back >= 3
+    # AND the approach speed sent grows with the distance to the wall (graded, not 0 or 5)
+    speeds = [v for _, v in approach]
+    assert len(speeds) >= 8
+    assert kept >= len(speeds) // 2
+    assert all(b >= a - 1e-9 for a, b in itertools.pairwise(speeds))
+    assert 0.0 < speeds[0] < 0.5 * speeds[-1]
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
@@ -674,7 +760,9 @@ def test_feasible_or_not_commit_checks_decide_as_the_exact_ones(name):
         if b.commit == "zero":
             assert a.h_commit_m == b.h_commit_m == b.h_T_m
         elif not b.recovering and b.h_commit_m >= 0.0:
-            assert a.h_commit_m == 0.0
+            # (the threshold a check passed: 0, or the graded commit's target; the graded
+            # fallbacks report their exact h)
+            assert 0.0 <= a.h_commit_m <= b.h_commit_m + 1e-12
         elif not b.recovering:
             assert b.h_commit_m - 1e-12 <= a.h_commit_m < 0.0
     # (the scan saw passes, fallbacks, least-unsafe steps and recovery)
@@ -1309,8 +1397,9 @@ def test_a_failing_blend_with_a_passing_zero_plan_is_not_least_unsafe(name):
     # GIVEN a fine scan towards a wall across the distance where the blend starts failing:
     # from where h_T^Ω of the backup from 3 m/s is 0 (h_T^Ω moves 1:1 with a wall straight
     # ahead once the wall is outside the tube's cylinder, so a few steps from the
-    # level-flight stopping distance locate it), 15 cm on
-    filt, model = preset_rig(name)
+    # level-flight stopping distance locate it), 15 cm on; the paper's commit (one
+    # candidate), whose fallbacks this scan reaches (the graded commit finds smaller blends)
+    filt, model = preset_rig(name, PAPER_BLEND)
     radius = model.params.airframe.vehicle_radius_m
     x = model.hover_state(np.zeros(3))
     x[3] = 3.0

@@ -194,13 +194,16 @@ def test_close_to_wall_commanding_away_px4_moves_away():
     r = run_closed_loop(
         "wall", ConstantVelocity([-2.0, 0.0, 0.0]), duration_s=3.0, start_ned=(9.3, 0.0, 0.0)
     )
-    # THEN the truth keeps the margin and the vehicle moves away (no trap near the wall), and
-    # is still moving away at the end. Not at the commanded speed: 1.5 m up, the floor the
-    # lidar sees ~2 m ahead-down is within the estimator tube's reach under a hold (radius +
-    # hard margin + ~1.25 m of bias tube + rho), so the filter slows the flight towards it
+    # THEN the truth keeps the margin and the vehicle moves away (no trap near the wall): out
+    # of the band where the performance filter acts on the wall (soft margin + band_m), and
+    # still moving away at the end. Not at the commanded speed: 1.5 m up over a floor the
+    # memory has kept out of view since the take-off, no plan passes (the floor's grown tube)
+    # and most steps send the escape, push_max up and away from the floor (measured: 1.77 m
+    # in 3 s; 2.2 m while the escape wrongly grew past push_max)
     _assert_safe(r)
     moved = r["start_position_core_m"][0] - r["final_position_core_m"][0]
-    assert moved > 2.0, r
+    start_clearance_m = WALL_X_M - 9.3 - RADIUS_M
+    assert moved > CFG.soft_margin_m + CFG.band_m - start_clearance_m, r
     assert r["final_velocity_core_mps"][0] < 0.0, r
 
 
@@ -288,17 +291,17 @@ def test_waypoint_planner_flies_towards_each_waypoint_in_turn():
 
 
 @pytest.mark.parametrize(
-    ("v_cmd", "start_ned", "moving_holds"),
+    ("v_cmd", "start_ned", "duration_s", "moving_holds"),
     [
-        # head-on at 3 m/s: static holds only (zero feed-forward)
-        ((3.0, 0.0, 0.0), None, False),
-        # 45 degrees at 5 m/s: the escape from the aged floor while a hold is under way sends
-        # moving holds
-        ((DIAG, DIAG, 0.0), (0.0, 8.0, 0.0), True),
+        # head-on at 3 m/s for 6 s: static holds only (zero feed-forward)
+        ((3.0, 0.0, 0.0), None, 6.0, False),
+        # 45 degrees at 5 m/s for 10 s: once the wall holds it, the slide along it and the
+        # escape from the aged floor go out as moving holds
+        ((DIAG, DIAG, 0.0), (0.0, 8.0, 0.0), 10.0, True),
     ],
 )
 def test_a_hold_decision_is_sent_as_a_position_setpoint(
-    monkeypatch, v_cmd, start_ned, moving_holds
+    monkeypatch, v_cmd, start_ned, duration_s, moving_holds
 ):
     # GIVEN the px4-v1.16 preset (position-hold backup) guarding the px4-v1.16 pairing, and
     # every offboard target the harness streams to the simulated autopilot recorded
@@ -320,7 +323,7 @@ def test_a_hold_decision_is_sent_as_a_position_setpoint(
     monkeypatch.setattr(closed_loop, "chatter", count_chatter)
     # WHEN it flies at the wall long enough for the filter to hold
     r = run_closed_loop(
-        "wall", ConstantVelocity(list(v_cmd)), duration_s=6.0, preset="px4-v1.16",
+        "wall", ConstantVelocity(list(v_cmd)), duration_s=duration_s, preset="px4-v1.16",
         shim_gains="px4-v1.16", record_trace=True, start_ned=start_ned,
     )  # fmt: skip
     # THEN each hold went out as the daemon sends it: LOCAL_NED at the hold's point in NED, yaw

@@ -22,7 +22,8 @@ Performance filter (DESIGN §3.6)
    made exactly opposite.
 2. Constraints, one per direction j with clearance c_j = |n_j - p| - radius and approach
    a_j = v_des·u_j: outside the soft margin ``v·u_j <= max((1 - s_j)**2 a_j+, min(a_j+,
-   approach_tol))`` with ``s_j = clip((soft + band - c_j) / band, 0, 1)`` and a+ = max(a, 0);
+   max(approach_tol, approach_rate (c_j - soft))))`` with ``s_j = clip((soft + band - c_j) /
+   band, 0, 1)`` and a+ = max(a, 0);
    optionally (a model's stopping-distance table D, scaled by band_stop_factor) the first
    term is also capped by the braking curve ``D^-1((c_j - soft) / w_j)`` (``braking_speed``):
    no faster than a speed the model can stop from before the soft margin, so a slow-braking
@@ -32,7 +33,10 @@ Performance filter (DESIGN §3.6)
    ("more and more of the component towards the obstacle is removed", paper §II.D; squared
    so the approach slows smoothly, without overshoot, as it reaches the soft margin; an
    approach slower than approach_tol is left alone, so direction noise of a sampled surface
-   does not throttle motion along it); inside the soft margin
+   does not throttle motion along it; nor one slower than approach_rate (c_j - soft), a glide
+   that reaches the soft margin only asymptotically: the squared term alone scales with a_j,
+   which shrinks as a surface being passed turns sideways, and held a vehicle at 2 m/s at a
+   1.5 m corridor's mouth at 0.03 m/s); inside the soft margin
    ``v·u_j <= -min(push_gain (soft - c_j), push_max)`` (push back out).
 3. The output is the Euclidean projection of v_des onto the intersection of these half-spaces
    (exact: enumerate active sets of at most three independent constraints). All directions
@@ -516,8 +520,8 @@ def band_weight(ux, uy):
 
 @njit(cache=True)
 def constrain_velocity(
-    v, dirs, clear, n_dirs, soft_m, band_m, band_table, band_dv, bw, approach_tol, push_gain,
-    push_max, b0, push, b, out,
+    v, dirs, clear, n_dirs, soft_m, band_m, band_table, band_dv, bw, approach_tol,
+    approach_rate, push_gain, push_max, b0, push, b, out,
 ):  # fmt: skip
     """Performance-filter output for v (3,) given directions; returns 1 if changed, else 0.
 
@@ -539,7 +543,7 @@ def constrain_velocity(
             w = bw[j]
             if band_table.shape[0] > 0 and w > 0.0:
                 lim = min(lim, braking_speed((c - soft_m) / w, band_table, band_dv))
-            b0[j] = max(lim, min(ap, approach_tol))
+            b0[j] = max(lim, min(ap, max(approach_tol, approach_rate * (c - soft_m))))
             push[j] = 0.0
         else:
             b0[j] = 0.0
@@ -988,11 +992,29 @@ def plan_barrier(
             k_vel = 0
     if k_vel_rank >= 0:
         k_vel = min(k_vel_rank, n)
+    ws.last[0] = n
+    ws.last[1] = k_vel
+    ws.last[2] = 1 if judge_stop else 0
+    return _judge(traj, n, k_vel, judge_stop, floor_m, tree, cfg, ws)
+
+
+@njit(cache=True, inline="always")
+def _judge(traj, n, k_vel, judge_stop, floor_m, tree, cfg, ws):
+    """trajectory_barrier of a rolled-out plan (plan_barrier)."""
     stop_speed_mps = cfg.stop_speed_mps if judge_stop else 0.0
     hb_time_s = cfg.hb_time_s if judge_stop else 0.0
     return trajectory_barrier(
-        traj, n, tree, cfg.radius_m + cfg.hard_m, stop_speed_mps, hb_time_s, tube, k_vel,
+        traj, n, tree, cfg.radius_m + cfg.hard_m, stop_speed_mps, hb_time_s, ws.tube, k_vel,
         cfg.tail_box_m, cfg.upper_m, ws.ck, ws.box, floor_m,
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _judge_again(floor_m, tree, cfg, ws):
+    """The last plan rolled into ws.traj[0] judged again (at another floor, e.g. exactly
+    after its check failed) without rolling it out again."""
+    return _judge(
+        ws.traj[0], ws.last[0], ws.last[1], ws.last[2] == 1, floor_m, tree, cfg, ws
     )  # fmt: skip
 
 
@@ -1013,8 +1035,8 @@ def _constrain(v, n_dirs, out_v, cfg, ws):
     braking-limit shares in ws.planes); returns its "limited" flag."""
     return constrain_velocity(
         v, ws.dirs, ws.clear, n_dirs, cfg.soft_m, cfg.band_m, cfg.band_table, cfg.band_dv,
-        ws.planes, cfg.approach_tol, cfg.push_gain, cfg.push_max, ws.b0, ws.push, ws.bvec,
-        out_v,
+        ws.planes, cfg.approach_tol, cfg.approach_rate, cfg.push_gain, cfg.push_max, ws.b0,
+        ws.push, ws.bvec, out_v,
     )  # fmt: skip
 
 
@@ -1079,7 +1101,7 @@ def _graded_search(x0, prev_cmd, lam, h_lam, h0, target, v_hi, v_b, yaw_des, n_d
         if h_s >= target:
             return lam_s, h_s, queries, safe_lam, safe_h
         if floor_c < math.inf:
-            h_s, _, _, _, q, _ = _commit_plan(x0, prev_cmd, cmd, math.inf, tree, cfg, ws)
+            h_s, _, _, _, q, _ = _judge_again(math.inf, tree, cfg, ws)
             queries += q
         if safe_lam < 0.0 and h_s >= 0.0:
             safe_lam = lam_s
@@ -1173,7 +1195,7 @@ def _graded_commit(x0, prev_cmd, lam, h_t, target, v_perf, v_b, yaw_des, n_dirs,
     else none (filter_core then judges v_b, zero and the escape)."""
     cmd = ws.cmd
     directional = cfg.directional
-    h_k, _, _, k_bind, queries, _ = _commit_plan(x0, prev_cmd, cmd, math.inf, tree, cfg, ws)
+    h_k, _, _, k_bind, queries, _ = _judge_again(math.inf, tree, cfg, ws)
     n_g = n_dirs
     if directional:
         # the nearest point's direction (a wall's normal; the performance filter's
@@ -1714,6 +1736,7 @@ class StepConfig(NamedTuple):
     band_table: np.ndarray  # its stopping-distance table (safety_filter.band_table)
     band_dv: float  # that table's speed step, m/s
     approach_tol: float  # the approach always allowed, m/s
+    approach_rate: float  # and per metre of clearance beyond the soft margin, 1/s
     push_gain: float  # the push-out's gain inside the soft margin, 1/s
     push_max: float  # and its largest speed, m/s
     max_dirs: int  # the most directions the performance filter keeps
@@ -1750,6 +1773,7 @@ class Workspace(NamedTuple):
     gb: np.ndarray  # (max_dirs + 2,) the directional blend's bounds
     wv: np.ndarray  # (3,) the directional blend's v_perf - v_b
     va: np.ndarray  # (3,) the graded commit's motion along the obstacles
+    last: np.ndarray  # (3,) int64: the last plan in traj[0]: samples, k_vel, h_b judged
 
 
 def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> Workspace:
@@ -1774,4 +1798,5 @@ def make_workspace(n_traj_rows: int, max_neighbours: int, max_dirs: int) -> Work
         gb=np.zeros(max_dirs + 2),
         wv=np.zeros(3),
         va=np.zeros(3),
+        last=np.zeros(3, dtype=np.int64),
     )

@@ -186,6 +186,13 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "approach_tolerance_mps": FieldSpec(
         0.0, 1.0, "approach speeds up to this pass the band unreduced (direction noise)"
     ),
+    "approach_rate_per_s": FieldSpec(
+        0.0,
+        100.0,
+        "an approach up to this x (clearance - soft margin) also passes the band unreduced: a "
+        "glide to the soft margin, so a surface being passed (a corridor's mouth) does not "
+        "stop the vehicle; 0: the band's squared law alone",
+    ),
     "push_gain_per_s": FieldSpec(
         0.0, 100.0, "push-out speed per metre of soft-margin penetration (performance filter)"
     ),
@@ -258,6 +265,7 @@ class FilterConfig:
     max_abs_position_m: float = 1.0e5
     max_abs_velocity_mps: float = 50.0
     approach_tolerance_mps: float = 0.0
+    approach_rate_per_s: float = 2.0
     push_gain_per_s: float = 2.0
     push_max_mps: float = 1.0
     max_directions: int = 6

@@ -198,6 +198,7 @@ class PerformanceFilter:
         bw = np.array([fk.band_weight(float(u[0]), float(u[1])) for u in dirs])
         limited = fk.constrain_velocity(
             v, dirs, clear, k, c.soft_margin_m, c.band_m, self.band_table, BAND_TABLE_DV_MPS, bw,
-            c.approach_tolerance_mps, c.push_gain_per_s, c.push_max_mps, b0, push, b, out,
+            c.approach_tolerance_mps, c.approach_rate_per_s, c.push_gain_per_s, c.push_max_mps,
+            b0, push, b, out,
         )  # fmt: skip
         return PerfResult(out, dirs, clear, bool(limited))

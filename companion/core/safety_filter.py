@@ -340,6 +340,7 @@ class SafetyFilter:
             band_table=band_table(cfg, self.model_params),
             band_dv=float(BAND_TABLE_DV_MPS),
             approach_tol=float(cfg.approach_tolerance_mps),
+            approach_rate=float(cfg.approach_rate_per_s),
             push_gain=float(cfg.push_gain_per_s),
             push_max=float(cfg.push_max_mps),
             max_dirs=int(cfg.max_directions),

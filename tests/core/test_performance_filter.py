@@ -227,10 +227,15 @@ def test_corner_constrains_both_walls_and_frees_the_way_out():
     pos = np.array([1.0 - RADIUS_M - 0.45, 1.0 - RADIUS_M - 0.45, 0.0])
     # WHEN commanded into the corner
     r = PF.apply(pos, (3.0, 3.0, 0.0), pts)
-    # THEN two directions are constrained and almost nothing goes towards either wall
+    # THEN two directions are constrained and almost nothing goes towards either wall: the
+    # squared law's share, or the glide's approach_rate x (0.45 - soft margin), 0.1 m/s
     assert len(r.directions) >= 2
-    assert r.v_perf[0] < 0.05
-    assert r.v_perf[1] < 0.05
+    glide = CFG.approach_rate_per_s * (0.45 - CFG.soft_margin_m)
+    band_share = (1.0 - (CFG.soft_margin_m + CFG.band_m - 0.45) / CFG.band_m) ** 2 * 3.0
+    allowed = max(glide, band_share) + 1e-9
+    assert r.v_perf[0] < allowed
+    assert r.v_perf[1] < allowed
+    assert allowed < 0.15
     # WHEN commanded along one wall, away from the other
     r2 = PF.apply(pos, (-3.0, 0.0, 0.0), pts)
     # THEN it passes unchanged
@@ -492,8 +497,8 @@ def test_push_out_from_a_shallow_ring_of_directions_is_bounded(elevation_deg):
     scratch = [np.zeros(n) for _ in range(3)]
     fk.constrain_velocity(
         v, dirs, np.full(n, 0.1), n, CFG.soft_margin_m, CFG.band_m, np.zeros(0), 0.1,
-        np.zeros(n), CFG.approach_tolerance_mps, CFG.push_gain_per_s, CFG.push_max_mps,
-        *scratch, out,
+        np.zeros(n), CFG.approach_tolerance_mps, CFG.approach_rate_per_s, CFG.push_gain_per_s,
+        CFG.push_max_mps, *scratch, out,
     )  # fmt: skip
     # THEN the pushes are scaled down to at most push_max per orthogonal direction on top of
     # the command, and the output still points out (up)
@@ -520,3 +525,31 @@ def test_the_output_is_never_faster_than_the_command_plus_the_push_bound(scene):
     cap = math.sqrt(float(v @ v) + 3.0 * CFG.push_max_mps**2)
     assert np.all(np.isfinite(r.v_perf))
     assert np.linalg.norm(r.v_perf) <= cap + TOL
+
+
+@pytest.mark.parametrize("x_m", [-0.6, -0.4, -0.2, -0.1])
+def test_a_corridors_mouth_does_not_stop_the_vehicle(x_m):
+    # GIVEN the vehicle x_m before the mouth of a 1.5 m corridor (its two edges at y = ±0.75
+    # m, 0.5 m of clearance each side once inside), commanded 2 m/s straight in
+    edges = np.array([[0.0, 0.75, 0.0], [0.0, -0.75, 0.0]])
+    position = np.array([x_m, 0.0, 0.0])
+    u = edges - position
+    clear = np.linalg.norm(u, axis=1)
+    u /= clear[:, None]
+    clear -= RADIUS_M
+    v = np.array([2.0, 0.0, 0.0])
+    glide = PF.apply_directions(v, u, clear)
+    plain = PerformanceFilter(CFG.replace(approach_rate_per_s=0.0), RADIUS_M)
+    squared = plain.apply_directions(v, u, clear)
+    # THEN the approach towards each edge is allowed up to approach_rate x (clearance - soft
+    # margin), a glide that reaches the soft margin only asymptotically ...
+    for j in range(2):
+        allowed = min(float(v @ u[j]), CFG.approach_rate_per_s * (clear[j] - CFG.soft_margin_m))
+        assert float(glide.v_perf @ u[j]) >= allowed - 1e-9
+    # ... so the vehicle enters at no less than the glide's speed (the two edges' sideways
+    # components cancel), where the squared law alone (its allowance scales with the approach,
+    # which vanishes as an edge turns sideways) would hold it at a crawl
+    forward = min(2.0, CFG.approach_rate_per_s * (clear[0] - CFG.soft_margin_m) / u[0, 0])
+    assert glide.v_perf[0] >= forward - 1e-9
+    assert glide.v_perf[0] >= 0.45
+    assert squared.v_perf[0] < 0.3

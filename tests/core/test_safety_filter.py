@@ -1150,6 +1150,8 @@ _SENT = {"zero": Reason.BACKUP_COMMIT_ZERO, "v_b": Reason.BACKUP_COMMIT}
 
 
 _NO_ESCAPE = FilterConfig(push_max_mps=0.0)  # no push-outs: v_b and the escape are zero
+# and no glide: v_perf's approach is the band's squared law alone (2.5 mm/s at 0.45 m)
+_NO_GLIDE = _NO_ESCAPE.replace(approach_rate_per_s=0.0)
 
 
 @pytest.mark.parametrize(
@@ -1167,9 +1169,11 @@ _NO_ESCAPE = FilterConfig(push_max_mps=0.0)  # no push-outs: v_b and the escape 
         ("px4-v1.16", 0.6, 0.5, (0.5, 1.0, 0.0), _NO_ESCAPE, "zero", "order"),
         ("px4-v1.16", 0.6, 1.0, (1.0, 0.0, 0.0), None, "escape", "h_min"),
         # outside the soft margin (v_b = 0), commanded on: the escape enters later; without
-        # it v_perf still approaches, zero wins
+        # it v_perf still approaches: at the glide's 0.1 m/s it dips lower, and cut to the
+        # squared law's 2.5 mm/s it ties on the minimum and approaches: zero wins either way
         ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), None, "escape", "entry"),
-        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), _NO_ESCAPE, "zero", "approach"),
+        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), _NO_ESCAPE, "zero", "h_min"),
+        ("paper", 0.7, 1.0, (1.0, 0.0, 0.0), _NO_GLIDE, "zero", "approach"),
         # px4-v1.16 there: v_perf is cut to 2.5 mm/s towards, and kept it dips less than the
         # hold, whose overshoot from 1 m/s is larger (same entry sample); the escape less still
         ("px4-v1.16", 0.7, 1.0, (1.0, 0.0, 0.0), None, "escape", "h_min"),

@@ -49,21 +49,20 @@ HARD_M = CFG.hard_margin_m  # the paper's 0.2 m
 DIAG = 5.0 / math.sqrt(2.0)
 
 PX4_SLIDE_REASON = (
-    "found by this harness, open in issue 9 (direction-aware blend): with px4-v1.16, its hold "
-    "backup and estimator tube the barrier engages far out (the bias tube keeps ~1.5 m around "
-    "a held vehicle) and the blend (eq. 22) removes the parallel speed with the approach; "
-    "re-measured with the memory's point ages covered and moving holds sent as the daemon "
-    "sends them (stop 20): retention 0.28, min clearance 1.19 m (the floor), no violation; "
-    "after 8 s it was 3.7 m short of the wall, approaching at 1.3 m/s, the escape having "
-    "lifted it from 1.4 to 3.7 m (the floor out of view grows 0.27 m/s with age)"
+    "found by this harness, open in issue 9: with px4-v1.16, its hold backup and estimator "
+    "tube, the floor out of view binds first (its tube grows 0.27 m/s with age, up to 1.55 m: "
+    "no plan passes 1.4 m over it) and the escape lifts the vehicle before it reaches the "
+    "wall; re-measured with the graded commit and the directional blend (stop 21): retention "
+    "0.35 (stop 20: 0.28), min clearance 1.19 m (the floor), no violation; after 8 s at 6.8 m "
+    "(the face at 10 m), lifted from 1.4 to 3.7 m, never within 1.5 m of the wall"
 )
 PX4_CORRIDOR_REASON = (
     "found by this harness, open in issue 9 (corridor retention >= 0.9): radius 0.25 + hard "
     "margin 0.2 + the estimator tube (rho 0.13 m + the bias tube, ~1.25 m once a hold begins, "
     "+ the integral's interval) on each side leave no room in the 1.5 m corridor, so "
-    "px4-v1.16 stops at its mouth; re-measured with the memory's point ages covered and "
-    "moving holds sent as the daemon sends them (stop 20): x = -3.0 m after 8 s (wanted > "
-    "15 m), retention 0.10, no violation, lifted from 1.4 to 4.5 m by the aged floor's growth"
+    "px4-v1.16 stops at its mouth; re-measured with the graded commit, the directional blend "
+    "and the band's glide (stop 21): x = -3.0 m after 8 s (wanted > 15 m), retention 0.10, no "
+    "violation, lifted from 1.4 to 4.0 m by the aged floor's growth"
 )
 
 
@@ -145,8 +144,13 @@ def _assert_slides(r: dict) -> None:
     assert near.sum() >= 25, "the vehicle never flew along the wall"
     # Along the wall (core +y) it keeps a good part of the commanded parallel speed ...
     assert tr["vel"][near, 1].mean() > 0.5 * DIAG, tr["vel"][near].mean(axis=0)
-    # ... and the normal component towards the wall is gone.
-    assert tr["vel"][near, 0].mean() < 0.5
+    # ... and the normal component towards the wall is gone once the performance filter's
+    # glide (approach <= approach_rate x (clearance - soft margin): 1 / approach_rate s to
+    # the soft margin's reach, as a time constant) has had two time constants
+    t = np.asarray(tr["t_s"])
+    settled = near & (t > t[near][0] + 2.0 / CFG.approach_rate_per_s)
+    assert settled.sum() >= 10
+    assert tr["vel"][settled, 0].mean() < 0.5, tr["vel"][settled].mean(axis=0)
 
 
 @pytest.mark.xfail(strict=True, reason=PX4_SLIDE_REASON)

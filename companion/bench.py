@@ -76,3 +76,43 @@ def run_bench(
                 f" {row['build_ms']:>9.2f} {row['least_unsafe_share']:>8.2f}"
             )
     return 0
+
+
+def run_cave(
+    *,
+    world: str,
+    seed: int,
+    minutes: float,
+    out_dir: str | None,
+    as_json: bool,
+    preset: str = "paper",
+    shim_gains: str = "paper",
+    quiet: bool = False,
+) -> int:
+    """``backstop bench cave``: the exploration benchmark (``sitl_shim.harness.cave_bench``;
+    imported here, inside the command, so the guard's own modules never import the harness).
+    Prints the figures beside the paper's, or one JSON object with ``--json``."""
+    try:
+        from sitl_shim.harness.cave_bench import format_report, run_cave_bench, stderr_progress
+    except ImportError as exc:  # pragma: no cover - without the sim extra
+        msg = f"backstop bench cave needs the simulator (pip install '.[sim]'): {exc}"
+        raise SystemExit(msg) from None
+    import sys
+
+    report = run_cave_bench(
+        world,
+        seed,
+        minutes,
+        None if quiet else stderr_progress(),
+        preset=preset,
+        shim_gains=shim_gains,
+        out_dir=out_dir,
+    )
+    if not quiet:
+        print(file=sys.stderr)
+    report["machine"] = _machine()
+    if as_json:
+        print(json.dumps(report, default=float))
+    else:
+        print(format_report(report))
+    return 0

@@ -30,7 +30,11 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quiet", action="store_true", help="no live status line")
 
     bench = sub.add_parser("bench", help="benchmarks (JSON on stdout)")
-    bench.add_argument("target", choices=["filter"], help="what to benchmark")
+    bench.add_argument(
+        "target",
+        choices=["filter", "cave"],
+        help="filter: the filter step's timing; cave: the exploration benchmark (issue 11)",
+    )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument(
         "--sizes",
@@ -53,6 +57,14 @@ def _build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="clouds without the remembered floor under the vehicle and its point ages",
     )
+    cave = bench.add_argument_group("cave", "options of 'backstop bench cave'")
+    cave.add_argument("--world", choices=["cave", "cave-small"], default="cave-small")
+    cave.add_argument("--seed", type=int, default=1, help="the cave's seed")
+    cave.add_argument("--minutes", type=float, default=5.0, help="simulated minutes to fly")
+    cave.add_argument("--out", default=None, help="folder for the plots and the JSON report")
+    cave.add_argument("--preset", default="paper", help="the filter's model preset")
+    cave.add_argument("--shim", default="paper", help="the shim's vehicle pairing")
+    cave.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     return parser
 
 
@@ -68,6 +80,19 @@ def main(argv: list[str] | None = None) -> int:
 
         return run_demo(
             duration_s=args.duration, preset=args.preset, out_dir=args.out, quiet=args.quiet
+        )
+    if args.command == "bench" and args.target == "cave":
+        from companion.bench import run_cave
+
+        return run_cave(
+            world=args.world,
+            seed=args.seed,
+            minutes=args.minutes,
+            out_dir=args.out,
+            as_json=args.json,
+            preset=args.preset,
+            shim_gains=args.shim,
+            quiet=args.quiet,
         )
     if args.command == "bench":
         from companion.bench import run_bench

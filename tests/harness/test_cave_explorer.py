@@ -274,6 +274,7 @@ layers because no beam crossed it there; not the last measured value."""
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason=(
         "coverage: the guard (FilterConfig defaults, paper preset) stops the vehicle in"
         " passages narrower than about 1.5 m, which the reachable volume (>= 0.9 m) counts;"

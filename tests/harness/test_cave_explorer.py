@@ -276,11 +276,11 @@ layers because no beam crossed it there; not the last measured value."""
     strict=True,
     raises=AssertionError,
     reason=(
-        "coverage: the guard (FilterConfig defaults, paper preset) stops the vehicle in"
-        " passages narrower than about 1.5 m, which the reachable volume (>= 0.9 m) counts;"
-        " measured on seed 1: coverage 0.43, explored in 53 s, 0 violations, 0 collisions,"
-        " min clearance 0.41 m. The same guard does not enter the 'corridor' world"
-        " (1.5 m x 3 m) at 0.5 or 2 m/s."
+        "open in issue 11 (full coverage of cave-small): measured on seed 1 with the default"
+        " filter (paper preset, graded commit, directional blend, the band's glide): explored"
+        " in 116 s, coverage 0.939 (0.952 on the plan raster) of the 0.95 wanted, filtered /"
+        " desired speed 0.80, 0 violations, 0 collisions, min clearance 0.33 m; before the"
+        " glide the guard stopped the vehicle at passages under ~1.5 m (coverage 0.43)"
     ),
 )
 def test_explores_cave_small_fully_and_safely():

@@ -1119,7 +1119,6 @@ def _blend_directions(n_dirs, ws):
     seldom level with the vehicle), a floor's without adding sideways motion."""
     for j in range(n_dirs):
         _snap_into(ws.dirs[j, 0], ws.dirs[j, 1], ws.dirs[j, 2], ws.gdirs, j)
-    return n_dirs
 
 
 @njit(cache=True)

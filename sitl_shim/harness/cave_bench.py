@@ -244,10 +244,7 @@ def write_plots(out: Path, trace: dict, t0_s: float, explorer, reach: dict) -> l
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("speed (m/s)")
     ax.legend(loc="upper right")
-    fig.tight_layout()
-    fig.savefig(out / "speeds.png", dpi=110)
-    plt.close(fig)
-    names.append("speeds.png")
+    names.append(_save(fig, out, "speeds.png"))
 
     g = explorer.map.geometry
     labels = explorer.map.plan_labels()
@@ -269,10 +266,7 @@ def write_plots(out: Path, trace: dict, t0_s: float, explorer, reach: dict) -> l
     ax.set_ylabel("core x = north (m)")
     ax.set_title("map (grey free, black occupied, dark: reachable but unmapped), path by lambda")
     ax.set_aspect("equal")
-    fig.tight_layout()
-    fig.savefig(out / "top_view.png", dpi=110)
-    plt.close(fig)
-    names.append("top_view.png")
+    names.append(_save(fig, out, "top_view.png"))
 
     fig, ax = plt.subplots(figsize=(10, 4))
     ax.plot(t, trace["clearance_m"], lw=0.8, label="true clearance (body sphere)")
@@ -280,11 +274,18 @@ def write_plots(out: Path, trace: dict, t0_s: float, explorer, reach: dict) -> l
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("clearance (m)")
     ax.legend(loc="upper right")
-    fig.tight_layout()
-    fig.savefig(out / "clearance.png", dpi=110)
-    plt.close(fig)
-    names.append("clearance.png")
+    names.append(_save(fig, out, "clearance.png"))
     return names
+
+
+def _save(fig, out: Path, name: str) -> str:
+    """Lay out, write and close one figure; its file name."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    return name
 
 
 def format_report(report: dict) -> str:

@@ -1327,7 +1327,7 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
     if n_dirs > 0 and i_now >= 0:
         # A coarse ptree moves points by up to a voxel: the nearest direction gets the exact
         # clearance when it points at the exact nearest point.
-        ex, ey, ez = _unit_towards(tree, i_now, d_now, px, py, pz)
+        ex, ey, ez = _unit_towards(tree, i_now, px, py, pz)
         if ex * dirs[0, 0] + ey * dirs[0, 1] + ez * dirs[0, 2] > 0.85:
             clear[0] = d_now - radius_m
     out[O_N_DIRS] = n_dirs
@@ -1411,7 +1411,7 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
             h_c = h_t
     else:
         p_checked = False
-        ux, uy, uz = _unit_towards(tree, i_now, d_now, px, py, pz)
+        ux, uy, uz = _unit_towards(tree, i_now, px, py, pz)
         leaves = v_perf[0] * ux + v_perf[1] * uy + v_perf[2] * uz <= 0.0
         if lam == 0.0 and vb_is_zero and not vp_is_zero and leaves:
             # At λ = 0 outside the soft margin the blend is v_b = 0, a zero velocity, which
@@ -1481,7 +1481,7 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
         # a plan that fails only at T (h_b, not stopped) is not fled from a point far away.
         # Judged by the recovery rule when recovering, else by h_T^Ω >= 0.
         have_e = _escape_velocity(
-            tree, i_now, d_now, px, py, pz, v_b, v_perf, n_dirs, v_esc, cfg, ws
+            tree, i_now, px, py, pz, v_b, v_perf, n_dirs, v_esc, cfg, ws
         )  # fmt: skip
         if have_e:
             _load(cmd, v_esc)
@@ -1526,7 +1526,7 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
         k_p, hm_p, q_p = _kept_plan(have_p, v_perf, x0, prev_cmd, keep, k_rank, tree, cfg, ws)
         k_e, hm_e, q_e = _kept_plan(have_e, v_esc, x0, prev_cmd, keep, k_rank, tree, cfg, ws)
         queries += q_z + q_v + q_p + q_e
-        ux, uy, uz = _unit_towards(tree, i_now, d_now, px, py, pz)
+        ux, uy, uz = _unit_towards(tree, i_now, px, py, pz)
         ap_v = v_b[0] * ux + v_b[1] * uy + v_b[2] * uz
         ap_p = v_perf[0] * ux + v_perf[1] * uy + v_perf[2] * uz
         ap_e = v_esc[0] * ux + v_esc[1] * uy + v_esc[2] * uz
@@ -1595,11 +1595,14 @@ def _load(cmd, v):
 
 
 @njit(cache=True)
-def _unit_towards(tree, i_near, d_near, px, py, pz):
-    """The unit vector from (px, py, pz) to the nearest point i_near (0 if none). d_near,
-    the query's distance, counts the point's growth (with_growth): it only says whether
-    there is a point; the vector is normalised by the point's own distance."""
-    if i_near < 0 or d_near <= 1e-12:
+def _unit_towards(tree, i_near, px, py, pz):
+    """The unit vector from (px, py, pz) to the nearest point i_near (0 if none),
+    normalised by the point's own distance. Not by the query's, which counts the point's
+    growth (with_growth) and is negative inside a grown point (an old floor's, say), where
+    the direction matters most. (A zero vector there left a vehicle held low over an aged
+    floor without a push-out or an escape: 3 of 500 campaign runs went 1-3 cm inside the
+    hard margin.)"""
+    if i_near < 0:
         return 0.0, 0.0, 0.0
     pts = tree[0]
     dx = pts[i_near, 0] - px
@@ -1632,12 +1635,12 @@ def _rank(k_a, hm_a, ap_a, k_b, hm_b, ap_b):
 
 
 @njit(cache=True)
-def _escape_velocity(tree, i_near, d_near, px, py, pz, v_b, v_perf, n_dirs, out, cfg, ws):
+def _escape_velocity(tree, i_near, px, py, pz, v_b, v_perf, n_dirs, out, cfg, ws):
     """The escape into out (3,): cfg.push_max away from the nearest point, through the
     performance filter (so that it does not run into another surface it sees); True if it is
     a command of its own (not zero, not v_b, not v_perf), else out is zeroed. ws.cmd is
     overwritten."""
-    ux, uy, uz = _unit_towards(tree, i_near, d_near, px, py, pz)
+    ux, uy, uz = _unit_towards(tree, i_near, px, py, pz)
     scratch = ws.cmd
     scratch[0] = -cfg.push_max * ux
     scratch[1] = -cfg.push_max * uy

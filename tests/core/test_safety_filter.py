@@ -488,6 +488,29 @@ def test_the_escape_from_an_old_floor_is_no_faster_than_the_performance_filter_a
     assert escape[2] > 0.5 * push_max
 
 
+@pytest.mark.parametrize("height_m", [0.7, 1.0])
+def test_inside_an_old_floors_grown_tube_the_vehicle_is_sent_up(height_m):
+    # GIVEN px4-v1.16 hovering so low over a floor 10 s old that it is inside the floor's
+    # grown tube (1.55 m of vertical growth: the query's distance is negative), as a take-off
+    # that the biased estimate ended low leaves it (3 of 500 campaign runs)
+    grid = np.arange(-3.0, 3.01, 0.1)
+    floor = np.array([[x, y, 0.0] for x in grid for y in grid])
+    old = CloudSnapshot(0.0, PointIndex.build(floor, ages_s=np.full(len(floor), 10.0)))
+    filt, model = preset_rig("px4-v1.16")
+    x = model.hover_state(np.array([0.0, 0.0, height_m]))
+    # WHEN the planner asks for nothing
+    d = filt.step(VehicleState(0.0, x), old, Command(0.0, (0.0,) * 3), 0.0)
+    # THEN it is inside the hard margin by the filter's own measure, and a command up is sent
+    # (a push-out or the escape: the direction to the nearest point is the point's own, not
+    # the grown distance's; once a zero vector, and a zero velocity was held while the
+    # estimate's drift sank the vehicle 1-3 cm into the true hard margin)
+    assert d.h_now_m < 0.0
+    assert d.commit != "zero"
+    push_max = filt.config.push_max_mps
+    assert d.v_safe[2] > 0.5 * push_max
+    assert np.linalg.norm(d.v_safe) <= 2.0 * push_max
+
+
 def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_hold():
     # GIVEN px4-v1.16 holding its point 0.3 m (clearance) from a wall, the estimate exact
     filt, model = preset_rig("px4-v1.16", EXACT_ESTIMATE)

@@ -464,14 +464,19 @@ def test_a_floor_seen_long_ago_grows_the_tube_by_its_age_when_covered():
     assert on_old.h_now_m == pytest.approx(off_fresh.h_now_m - growth, abs=1e-9)
 
 
+def _old_floor(age_s: float) -> CloudSnapshot:
+    """A 6 m square floor at z = 0, points 0.1 m apart, every one age_s old."""
+    grid = np.arange(-3.0, 3.01, 0.1)
+    floor = np.array([[x, y, 0.0] for x in grid for y in grid])
+    return CloudSnapshot(0.0, PointIndex.build(floor, ages_s=np.full(len(floor), age_s)))
+
+
 @pytest.mark.parametrize("height_m", [1.6, 2.2, 3.0])
 def test_the_escape_from_an_old_floor_is_no_faster_than_the_performance_filter_allows(height_m):
     # GIVEN px4-v1.16 hovering over a floor 10 s old, low enough that the floor's grown tube
     # (1.55 m of vertical growth) takes the backup into the hard margin, 0.05-1.45 m of the
     # distance left
-    grid = np.arange(-3.0, 3.01, 0.1)
-    floor = np.array([[x, y, 0.0] for x in grid for y in grid])
-    old = CloudSnapshot(0.0, PointIndex.build(floor, ages_s=np.full(len(floor), 10.0)))
+    old = _old_floor(age_s=10.0)
     filt, model = preset_rig("px4-v1.16")
     x = model.hover_state(np.array([0.0, 0.0, height_m]))
     d = filt.step(VehicleState(0.0, x), old, Command(0.0, (0.0,) * 3), 0.0)
@@ -493,9 +498,7 @@ def test_inside_an_old_floors_grown_tube_the_vehicle_is_sent_up(height_m):
     # GIVEN px4-v1.16 hovering so low over a floor 10 s old that it is inside the floor's
     # grown tube (1.55 m of vertical growth: the query's distance is negative), as a take-off
     # that the biased estimate ended low leaves it (3 of 500 campaign runs)
-    grid = np.arange(-3.0, 3.01, 0.1)
-    floor = np.array([[x, y, 0.0] for x in grid for y in grid])
-    old = CloudSnapshot(0.0, PointIndex.build(floor, ages_s=np.full(len(floor), 10.0)))
+    old = _old_floor(age_s=10.0)
     filt, model = preset_rig("px4-v1.16")
     x = model.hover_state(np.array([0.0, 0.0, height_m]))
     # WHEN the planner asks for nothing

@@ -487,6 +487,23 @@ def _first_failing_level(a_set, p_params, sp, levels, directions, chol) -> float
     return math.inf
 
 
+def vdot_ratio(
+    ts: TerminalSet, params: ModelParams, level: float, directions: int = 2000, seed: int = 5
+) -> float:
+    """max over sampled e with V(e) = level of dV/dt / (e^T Q e) for the nonlinear loop; the
+    sampled check (module doc) passes there iff it is <= -VDOT_MARGIN (the linearisation
+    alone gives -1)."""
+    rng = np.random.default_rng(seed)
+    errors = sample_errors(ts, np.full(directions, float(level)), rng)
+    vd = np.empty(directions)
+    lin = np.empty(directions)
+    sp = _backup_setpoint(ts.hold)
+    _vdot_batch(
+        errors, ts.index, ts.equilibrium, sp, params.as_array(), ts.p_matrix, ts.q_matrix, vd, lin
+    )
+    return float(np.max(vd / lin))
+
+
 def build(params: ModelParams, directions: int = SEARCH_DIRECTIONS, seed: int = 0) -> TerminalSet:
     """Linearise, solve the Lyapunov equation, cap by the limits, search c (module doc)."""
     a, index, eq, sp = linearise(params)

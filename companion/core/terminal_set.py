@@ -682,12 +682,15 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS))
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--horizon-s", type=float, default=None, help="default: the preset's")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     params = get_preset(args.preset)
     ts = build(params)
     out = summary(ts)
-    check = validate_model(ts, params, samples=args.samples, seed=args.seed)
+    check = validate_model(
+        ts, params, samples=args.samples, seed=args.seed, horizon_s=args.horizon_s
+    )
     out["model_check"] = check.__dict__
     if args.json:
         print(json.dumps(out))

@@ -169,9 +169,10 @@ def main(argv=None) -> int:
     ap.add_argument("--pairing", default="px4-v1.16", choices=("px4-v1.16", "paper"))
     ap.add_argument("--samples", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2)
+    ap.add_argument("--horizon-s", type=float, default=None, help="default: the preset's")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    result = check(args.pairing, args.samples, args.seed)
+    result = check(args.pairing, args.samples, args.seed, args.horizon_s)
     if args.json:
         print(json.dumps(asdict(result)))
     else:

@@ -82,6 +82,31 @@ less (vehicle radius + hard margin), tightened as the samples are. A sample insi
 has its whole future in that ball, so the horizon no longer needs to be long enough to stop
 (6 s for px4-v1.16): it ends when the set is reached.
 
+Figures (this code; ``python -m companion.core.terminal_set``, seeds 1 and 4):
+
+- px4-v1.16: e has 21 entries, slowest pole -0.26 1/s (PX4's integral against the position
+  P), c = 0.226 (the cap: the horizontal acceleration demand; the sampled check first fails
+  at 0.473), travel radius at c 0.39 m; the largest speed in the set is 0.53 m/s. 2000
+  rollouts of 6 s and 2000 of 30 s: V at most 0.987 of its start after the first step,
+  distance at most 0.78 of the radius. Shim (px4-v1.16 pairing, exact estimate): 200
+  states over 6 s, 0.67 of the radius at worst; 40 over 20 s, 0.57.
+- paper: e has 12 entries, slowest pole -3.7 1/s, c = 4.74 (the cap: the tilt limit; the
+  check first fails at 9.92), travel radius 0.58 m. 2000 rollouts of 2 s and of 10 s: V at
+  most 0.988 of its start, distance (from the rest point) at most 0.90 of the radius.
+  Shim (paper pairing): 200 states over 2 s, 0.86 at worst.
+
+When a backup reaches the set (what the wiring must weigh). Under the paper's backup the
+rollout enters the set 0.6 s (3 m/s) to 0.8 s (5 m/s) into the brake, well before its 2 s
+horizon. Under px4-v1.16's hold it enters only after 5.0 s (from 1 m/s), 9.3 s (3 m/s) and
+11.2 s (5 m/s) of steady flight: the hold overshoots its anchor by ~2.5 m and comes back on
+the slow pole, and the set reaches only 0.39 m from the anchor. Weighting the position less
+in Q trades radius for entry time (position and velocity scales 5 m, 2 m/s and the
+integral's 2 m/s^2: radius 0.89 m, entry 1.9 s / 8.0 s from 1 / 5 m/s), without reaching
+today's 6 s horizon from 5 m/s. Ending px4-v1.16 rollouts at the set therefore needs a
+larger certified set (the cap is first-order and conservative: the sampled check holds to
+twice it; a set centred on the slow mode's rest point, as the paper's is, would follow the
+overshoot) or keeps T with the ball check as the end-set term in place of h_b.
+
 Assumptions left to others: the estimator tube (PX4 regulates its estimate, whose biased
 velocity leaves the true vehicle b / MPC_XY_P off the point: bias_tube), external forces and
 model error (A1, DESIGN §3.7's interval tubes), and the integration error of the rollout

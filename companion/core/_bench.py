@@ -7,8 +7,10 @@ give). The vehicle flies at 1–4 m/s in varying directions with a 5 m/s command
 (SCENES): "room", floor, ceiling and walls 0.5–3 m away, where the paper preset's steps mix
 free passes, blending and commit fallbacks but px4-v1.16's estimator tube (a hold cylinder of
 ~1.25 m radius) fits nowhere, so every step is its worst case (no plan passes, the ranking
-rolls out the kept commands); and "hall", the same three times larger (1.5–9 m), where
-px4-v1.16's steps mix passes, blending and fallbacks. Like the daemon's memory (DESIGN
+rolls out the kept commands); and "hall", the same three times larger (1.5–9 m), where the
+paper preset mostly passes. px4-v1.16's steps are the worst case in the hall too (measured:
+``least_unsafe_share`` 1.0 in both rooms), because of the remembered floor below: its points'
+age grows their tube by up to 1.55 m vertically. Like the daemon's memory (DESIGN
 §3.8), each cloud also holds the floor the lidar cannot see under the vehicle, remembered from
 earlier scans with each point's age (``remembered_floor``), so the steps take the estimator
 tube's per-point growth as the daemon's do. Garbage collection stays enabled (a

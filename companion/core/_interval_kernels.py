@@ -13,8 +13,9 @@ operation applied to every real number in its arguments.
 - The arithmetic operations and the square root are computed in round-to-nearest, then widened
   outward by one ulp (``np.nextafter``). That encloses the exact value, because a correctly
   rounded result is within half an ulp of it.
-- ``sin``, ``cos`` and ``tan`` come from the C library, which is not correctly rounded (glibc
-  stays below one ulp), so they are widened by ``TRANSCENDENTAL_ULPS``.
+- ``sin``, ``cos``, ``tan``, ``asin`` and ``atan`` come from the C library, which is not
+  correctly rounded (glibc stays below one ulp), so they are widened by
+  ``TRANSCENDENTAL_ULPS``.
 - Extrema inside an interval (sin's and cos's ±1), and poles (tan's and sec's), are found
   with a slack, so a critical point within rounding of an end counts as inside. That only
   loosens the result.
@@ -38,6 +39,8 @@ from numba import njit
 __all__ = [
     "TRANSCENDENTAL_ULPS",
     "add",
+    "asin",
+    "atan",
     "cos",
     "div",
     "imax",
@@ -54,7 +57,7 @@ __all__ = [
 ]
 
 TRANSCENDENTAL_ULPS = 2
-"""Ulps by which sin, cos and tan are widened (glibc's error is below one ulp)."""
+"""Ulps by which sin, cos, tan, asin and atan are widened (glibc's error is below one ulp)."""
 
 _TWO_PI = 2.0 * math.pi
 _HALF_PI = 0.5 * math.pi
@@ -241,3 +244,27 @@ def imin(a, b):
 def imax(a, b):
     """max(a, b), elementwise over the reals in each (exact)."""
     return (max(a[0], b[0]), max(a[1], b[1]))
+
+
+@njit(cache=True)
+def asin(a):
+    """asin a over a's part in the domain [-1, 1] (increasing there); empty (nan, nan) if a
+    misses it. The ends are clamped to +-pi/2 rounded outward, asin's exact range."""
+    if a[1] < -1.0 or a[0] > 1.0 or math.isnan(a[0]) or math.isnan(a[1]):
+        return (np.nan, np.nan)
+    n = TRANSCENDENTAL_ULPS
+    half_pi_up = _up(_HALF_PI)  # pi/2 rounds down in float64: one ulp above it holds it
+    lo = -half_pi_up if a[0] <= -1.0 else max(-half_pi_up, _down_n(math.asin(a[0]), n))
+    hi = half_pi_up if a[1] >= 1.0 else min(half_pi_up, _up_n(math.asin(a[1]), n))
+    return (lo, hi)
+
+
+@njit(cache=True)
+def atan(a):
+    """atan a: increasing, within (-pi/2, pi/2) (the ends rounded outward)."""
+    n = TRANSCENDENTAL_ULPS
+    half_pi_up = _up(_HALF_PI)
+    return (
+        max(-half_pi_up, _down_n(math.atan(a[0]), n)),
+        min(half_pi_up, _up_n(math.atan(a[1]), n)),
+    )

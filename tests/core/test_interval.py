@@ -66,6 +66,7 @@ UNARY = {
     "tan": (iv.tan, np.tan),
     "sec": (iv.sec, lambda x: LD(1) / np.cos(x)),
     "neg": (iv.neg, lambda x: -x),
+    "atan": (iv.atan, np.arctan),
 }
 BINARY = {
     "add": (iv.add, lambda x, y: x + y),
@@ -122,6 +123,38 @@ def test_sqrt_encloses_its_domain_and_is_empty_off_it(a, seed):
     assert _encloses(r, np.sqrt(x[x >= 0.0]))
 
 
+@st.composite
+def unit_intervals(draw):
+    """Intervals about asin's domain [-1, 1]: inside it, across its ends, at its ends and
+    around 0."""
+    kind = draw(st.sampled_from(["inside", "across", "end", "zero"]))
+    if kind == "inside":
+        lo, hi = sorted((draw(st.floats(-1.0, 1.0)), draw(st.floats(-1.0, 1.0))))
+    elif kind == "across":
+        lo, hi = sorted((draw(st.floats(-1.5, 1.5)), draw(st.floats(-1.5, 1.5))))
+    elif kind == "end":
+        e = draw(st.sampled_from([-1.0, 1.0]))
+        w = draw(st.floats(0.0, 0.3))
+        lo, hi = (e, e + w) if e < 0 else (e - w, e)
+    else:
+        lo, hi = -draw(st.floats(0.0, 0.5)), draw(st.floats(0.0, 0.5))
+    return (float(lo), float(hi))
+
+
+@settings(max_examples=300, deadline=None)
+@given(a=unit_intervals(), seed=st.integers(0, 2**32 - 1))
+def test_asin_encloses_its_domain_and_is_empty_off_it(a, seed):
+    x = _points(a, np.random.default_rng(seed)).astype(LD)
+    r = iv.asin(a)
+    if a[1] < -1.0 or a[0] > 1.0:
+        assert math.isnan(r[0])
+        assert math.isnan(r[1])
+        return
+    # the part of the interval in the domain is enclosed, within asin's range
+    assert -math.pi / 2 - 1e-15 <= r[0] <= r[1] <= math.pi / 2 + 1e-15
+    assert _encloses(r, np.arcsin(x[(x >= -1.0) & (x <= 1.0)]))
+
+
 def _ulps(x, y):
     return abs(int(np.float64(x).view(np.int64)) - int(np.float64(y).view(np.int64)))
 
@@ -164,3 +197,10 @@ def test_results_are_tight_where_the_exact_range_is_known():
     assert iv.imin((1.0, 5.0), (2.0, 3.0)) == (1.0, 3.0)
     assert iv.imax((1.0, 5.0), (2.0, 3.0)) == (2.0, 5.0)
     assert iv.point(2.5) == (2.5, 2.5)
+    lo, hi = iv.asin((-0.5, 0.5))
+    assert _ulps(lo, math.asin(-0.5)) <= 2
+    assert _ulps(hi, math.asin(0.5)) <= 2
+    assert iv.asin((0.9, 3.0))[1] >= math.pi / 2  # the end of the domain: asin(1)
+    lo, hi = iv.atan((-1.0, 1e300))
+    assert _ulps(lo, math.atan(-1.0)) <= 2
+    assert hi >= math.pi / 2

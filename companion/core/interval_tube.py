@@ -48,10 +48,11 @@ What is enclosed: the model's flow, for the initial box and the force box. What 
 Defaults (``TubeBounds.for_params``): position and velocity from the preset's
 ``estimate_error`` (zero for "paper": the paper's exact estimate; px4-v1.16: 0.05 m, 1.0 /
 0.6 m/s horizontally / vertically), attitude 0 ("paper") or 0.07 rad (PX4's attitude error
-p99, about 4°, the safety filter's (A2)), body rates 0, motor speeds hover ± 10 % clipped to
-the steady speeds of the ESC's voltage limits (the filter assumes hover: 10 % covers the
-thrust of a 30° tilt), PX4's velocity integral ± 0.26 m/s^2 (the daemon's observed interval's
-median half-width with a fresh stream, ``_bench.FRESH_INTEGRAL_HALF_WIDTH_MPS2``; its
+p99, about 4°, the safety filter's (A2)), body rates 0, motor speeds hover ± 2 % clipped to
+the steady speeds of the ESC's voltage limits (a configured assumption, not a measured one:
+the filter assumes hover; ± 10 %, the thrust of a 30° tilt, is a tube 2-4 times wider that
+stays valid only 0.64 s at 1 N), PX4's velocity integral ± 0.26 m/s^2 (the daemon's observed
+interval's median half-width with a fresh stream, ``_bench.FRESH_INTEGRAL_HALF_WIDTH_MPS2``; its
 derivative filter as uncertain as the velocity), force 1 N on each axis (the paper's).
 
 Command: ``python -m companion.core.interval_tube --size`` prints the position tube's
@@ -91,7 +92,7 @@ class TubeBounds:
     velocity_mps: tuple[float, float] = (0.0, 0.0)
     attitude_rad: tuple[float, float] = (0.0, 0.0)
     body_rate_radps: float = 0.0
-    motor_fraction: float = 0.1  # of the hover speed, clipped to the ESC's steady speeds
+    motor_fraction: float = 0.02  # of the hover speed, clipped to the ESC's steady speeds
     integral_mps2: tuple[float, float] = (0.0, 0.0)
     force_n: tuple[float, float, float] = (1.0, 1.0, 1.0)  # core frame x, y, z
 

@@ -13,11 +13,12 @@ nominal trajectory; that encloses the plant driven by the nominal voltages, not 
 whose controller closes the loop on its own state (``FEEDBACK_NOMINAL`` keeps the paper's
 choice for comparison). Here the error from the nominal, e = x - x_ref, is an affine form
 c + G eps, eps in [-1, 1]^m (a zonotope): every elementary operation is linearised at its
-argument's centre with a rigorous remainder (the mean-value form f(x) in f(c) + alpha (x - c)
-+ (f'(X) - alpha)(x - c), f' enclosed by ``_interval_kernels``), so the controller's feedback
-and the plant share the same noise symbols and the loop's contraction survives, and the step
-maps G by (I + h A) exactly instead of boxing it (no wrapping). Hand-written because no
-interval or affine-arithmetic library runs inside numba kernels.
+argument's centre with a rigorous remainder (products exactly up to the quadratic term;
+sqrt, 1/x, sin, cos, asin, atan by the second-order Taylor form f(c) + f'(c)(x - c) +
+f''(X)(x - c)^2 / 2, f'' enclosed by ``_interval_kernels``), so the controller's feedback and
+the plant share the same noise symbols and the loop's contraction survives, and the step maps
+G by the linearised flow exactly instead of boxing it. Hand-written because no interval or
+affine-arithmetic library runs inside numba kernels.
 
 Layout. An affine scalar is a float64 array [centre, rad, g_0 .. g_{m-1}]: the value is
 centre + sum_j g_j eps_j + r with |r| <= rad, eps_j shared between all scalars of one
@@ -31,29 +32,42 @@ sample x_k to x_{k+1} (any fixed curve works as the reference; this one keeps e 
 
 1. A-priori enclosure (the Picard operator): a box B with E_k + [0, h] G(B) <= B, where E_k
    is e_k's interval hull and G(B) the interval range of f(x_ref([t_k, t_k+h]) + B, D) -
-   (x_{k+1} - x_k) / h over the force box D. Found by iterating B <- E_k + [0, h] G(B) and
-   inflating. Then the true error stays in B over the step (the solution exists and cannot
-   leave: Lohner's a-priori test), and x_ref + B encloses the path between the samples.
-2. The step, in two evaluations of f in affine forms. x_ref(s) is written
-   mid + tau (x_{k+1} - x_k) / 2 with tau = 2 s / h - 1 a symbol of its own; e_k keeps its
-   generators; the force is in rad. E1 adds the error's change delta(s) in [0, h] G(B) as
-   symbols eta (one per state): at eta = 0 it is the derivative from e_k, and its eta
-   coefficients bound what delta changes. Integrating that form over [0, s] gives delta(s)
-   as an affine form (first order in h, its O(h^2) part in rad). E2 evaluates f on
-   x_ref + e_k + delta(tau): for every s, f(x(t_k + s)) is in c + A eps + a_tau tau(s) +
-   [-rad, rad]; over the step a_tau tau(s) integrates to 0 exactly (tau is linear in s), so
-   e_{k+1} = e_k + h (c + A eps) - (x_{k+1} - x_k) + h [-rad, rad]:
-   a second-order step (A holds h A^2 / 2 through delta) whose local error is enclosed.
+   (x_{k+1} - x_k) / h over the force box D. Found by iterating B <- E_k + [0, h] G(B) from
+   the image, inflated. Then the true error stays in B over the step (the solution exists and
+   cannot leave: Lohner's a-priori test), and x_ref + B encloses the path between the samples.
+2. The step (``_mean_derivative``). x_ref(s) is written mid + tau (x_{k+1} - x_k) / 2 with
+   tau = 2 s / h - 1 a symbol of its own; e_k keeps its generators; the error's change over
+   the step, delta(s) in [0, h] G(B), gets symbols eta (one per state), tightened twice by
+   [0, h] x the range of the resulting derivative form (_refine_delta); the force is one
+   symbol per axis (its mean over the step), and the mixer's common inputs (collective
+   voltage, attitude targets) keep their errors as shared symbols too (``_share3``: an
+   independent error per motor would be a differential thrust the vehicle never feels). One
+   evaluation E1 of f on that gives f in c + A eps + a_tau tau + C eta + F phi + rad for every
+   s. The mean over the step of tau is 0; that of eta is affine in mean(delta) =
+   (1/h) int (h - s) g(s) ds, itself affine in eps (h/2 (c0 + A eps) - h/6 a_tau, g = f -
+   slope, the rest in rad). So e_{k+1} = e_k + h (mean f) - (x_{k+1} - x_k) with
+   mean f = c + A eps + C (mean(delta) - d_mid) / d_half + F phi + [-rad, rad]: for f = A e
+   the step (I + h A + h^2 A^2 / 2) e_k, its remainder of third order in h.
 3. The initial box's generators are kept and mapped by every step (never merged: no
-   wrapping of the initial uncertainty). Each step's new rad (the force, the remainders,
-   rounding) joins a parallelepiped Q diag(b) held in NX more generators: Lohner's QR
-   method, the new box taken in the orthonormal basis of the parallelepiped's own columns as
-   the dynamics have turned them (``_lohner_merge``). Boxing in the state axes instead wraps
-   the attitude-motor loop every step and the tube grows without bound.
+   wrapping of the initial uncertainty). Each step adds one generator per force axis and
+   per shared input and one per state for the rad; beyond ``cfg[C_MAX_GEN]`` of them the
+   ones a box costs least are merged into an axis box (Girard's score in units of each
+   state's radius, ``_girard_reduce``). Lohner's QR basis for the merge (tried) wraps the
+   attitude-motor loop every step and the tube grows without bound.
 
-``VALIDATED = 0`` drops the a-priori enclosure and the tau symbol (the plain first-order
-step of affine forms from the sample: what "interval Euler" would do); it does not enclose the
-flow, which the containment test shows.
+Limits (measured, paper preset, default bounds, h = 5 ms, 400 generators): the tube stops
+(the a-priori test fails) once its width has grown past the point where the quadratic
+remainders, charged as a fresh independent error every step, outgrow the loop's
+contraction: from hover at 1.05 s for |F_i| <= 1 N, 2.7 s for 0.25 N, more than 6 s for
+0.1 N; from 5 m/s at 0.61 s and 1.36 s; px4-v1.16 (its faster derivative filter and
+thrust-direction geometry) within 0.45 s. h = 10 ms stops earlier (0.35 s at 1 N): the
+a-priori box's remainder is O(h^3 |A|^3) per step with |A| ~ 30-50 1/s. The cure is a
+higher-order enclosure of the remainders (Taylor models in time, or an interval Jacobian
+for a mean-value form of the whole step), not a smaller step.
+
+``VALIDATED = 0`` drops the a-priori enclosure and the tau and eta symbols (the plain
+first-order step of affine forms from the sample: what "interval Euler" would do); it does
+not enclose the flow, which the tests show.
 """
 
 from __future__ import annotations

@@ -27,12 +27,18 @@ Method (``_tube_kernels`` has the details and the equations):
   second. It is kept for comparison.
 - Validated steps: an a-priori enclosure B with E_k + [0, h] G(B) <= B (the Picard operator,
   found by iteration and inflation) bounds the path over the step; the step itself is the
-  first-order one e_{k+1} = e_k + h f(x_ref + e_k + [0, h] G(B)) - (x_{k+1} - x_k) with the
-  reference's motion over the step as a symbol that integrates to 0, so the integration
-  error is enclosed (interval Euler or RK4 alone does not). h = dt_s (default 0.01 s, the
-  filter's fine step); a smaller h tightens the O(h) remainder.
+  mean of f over it, in affine forms, with the reference's motion and the error's change over
+  the step as symbols of their own (a second-order step whose remainder is enclosed), so the
+  integration error is enclosed (interval Euler or RK4 alone does not). h = dt_s, default
+  5 ms: at 10 ms (the filter's fine step) the tube stops three times sooner.
 - Outward rounding throughout (``_interval_kernels``; affine operations add a relative
   2^-50 of their operands to the remainder).
+
+How far it gets (``_tube_kernels``, "Limits"): the remainders of the quadratic terms are
+charged as a fresh error every step, and once the tube is wide they outgrow the loop's
+contraction and the a-priori test fails: ``TubeResult.status`` "a-priori", ``n_valid`` the
+steps that hold. For the paper preset from hover that is 1.05 s at |F_i| <= 1 N (0.61 s from
+5 m/s), 2.7 s at 0.25 N; px4-v1.16 within 0.45 s. Past ``n_valid`` nothing is claimed.
 
 What is enclosed: the model's flow, for the initial box and the force box. What is not:
 
@@ -65,7 +71,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -260,15 +266,16 @@ def flight_state(params: ModelParams, speed_mps: float) -> np.ndarray:
 
 def tube_size(
     preset: str,
-    horizons_s: tuple[float, ...] = (2.0, 6.0),
+    horizons_s: tuple[float, ...] = (1.0, 2.0, 6.0),
     speeds_mps: tuple[float, ...] = (0.0, 5.0),
     force_n: float = 1.0,
-    dt_s: float = 0.01,
+    dt_s: float = 0.005,
     **bound_overrides,
 ) -> list[dict]:
-    """The position tube's half-width (m, per axis and the horizontal norm of the box's
-    corner) after each horizon T, for the backup from level flight at each speed, with a
-    force bound of force_n on each axis."""
+    """The position tube's half-width (m, per axis and the horizontal corner's norm) after
+    each horizon T, for the backup from level flight at each speed, with a force bound of
+    force_n on each axis. Where the tube stops before T (``valid_to_s`` < T) the row gives
+    the half-width where it stopped and ``reached`` False."""
     params = get_preset(preset)
     bounds = TubeBounds.for_params(params, force_n=(force_n,) * 3, **bound_overrides)
     rows = []
@@ -276,21 +283,21 @@ def tube_size(
         tube = propagate_tube(flight_state(params, speed), params, bounds, max(horizons_s), dt_s)
         half = tube.position_half_width_m()
         for horizon in horizons_s:
-            k = int(round(horizon / dt_s))
-            ok = k <= tube.n_valid
-            h = half[k] if ok else np.full(3, np.nan)
+            k = min(int(round(horizon / dt_s)), tube.n_valid)
+            h = half[k]
             rows.append(
                 {
                     "preset": preset,
                     "speed_mps": speed,
                     "horizon_s": horizon,
                     "force_n": force_n,
-                    "status": tube.status if not ok else "ok",
+                    "motor_fraction": bounds.motor_fraction,
+                    "reached": k * dt_s >= horizon - 1e-9,
+                    "valid_to_s": round(tube.n_valid * dt_s, 3),
                     "half_width_x_m": round(float(h[0]), 4),
                     "half_width_y_m": round(float(h[1]), 4),
                     "half_width_z_m": round(float(h[2]), 4),
                     "half_width_xy_m": round(float(math.hypot(h[0], h[1])), 4),
-                    "bounds": asdict(bounds),
                 }
             )
     return rows
@@ -301,25 +308,40 @@ def main(argv=None) -> int:
         prog="python -m companion.core.interval_tube", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument("--size", action="store_true", help="print the tube's size after T")
+    parser.add_argument("--bench", action="store_true", help="time the propagation (JSON)")
     parser.add_argument("--preset", action="append", help="preset(s); default both")
-    parser.add_argument("--force-n", type=float, default=1.0, help="force bound per axis")
+    parser.add_argument("--force-n", type=float, action="append", help="force bound(s) per axis")
+    parser.add_argument("--repeats", type=int, default=200, help="--bench calls")
     parser.add_argument("--json", action="store_true", help="one JSON record per line")
     args = parser.parse_args(argv)
+    presets = args.preset or ["paper", "px4-v1.16"]
+    forces = args.force_n or [1.0]
+    if args.bench:
+        from companion.core._bench_tube import bench_tube
+
+        for preset in presets:
+            for force in forces:
+                print(json.dumps(bench_tube(args.repeats, preset=preset, force_n=force)))
+        return 0
     if not args.size:
         parser.print_help()
         return 0
-    presets = args.preset or ["paper", "px4-v1.16"]
     for preset in presets:
-        horizons = sorted({get_preset(preset).recommended_horizon_s, 6.0})
-        for row in tube_size(preset, tuple(horizons), force_n=args.force_n):
-            if args.json:
-                print(json.dumps(row))
-            else:
+        horizons = tuple(sorted({1.0, get_preset(preset).recommended_horizon_s, 6.0}))
+        for force in forces:
+            for row in tube_size(preset, horizons, force_n=force):
+                if args.json:
+                    print(json.dumps(row))
+                    continue
+                where = (
+                    f"T = {row['horizon_s']:.1f} s"
+                    if row["reached"]
+                    else (f"T = {row['horizon_s']:.1f} s not reached, at {row['valid_to_s']:.2f} s")
+                )
                 print(
-                    f"{row['preset']:10s} from {row['speed_mps']:.1f} m/s, T = "
-                    f"{row['horizon_s']:.1f} s, |F_i| <= {row['force_n']} N: half-width x "
-                    f"{row['half_width_x_m']:.3f} y {row['half_width_y_m']:.3f} z "
-                    f"{row['half_width_z_m']:.3f} m ({row['status']})"
+                    f"{row['preset']:10s} from {row['speed_mps']:.1f} m/s, |F_i| <= "
+                    f"{row['force_n']} N, {where}: half-width x {row['half_width_x_m']:.3f} "
+                    f"y {row['half_width_y_m']:.3f} z {row['half_width_z_m']:.3f} m"
                 )
     return 0
 

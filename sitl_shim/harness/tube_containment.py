@@ -73,14 +73,16 @@ def _closed_derivative(x, f_ned, P, G, volts, att, dx):
 @njit(cache=True)
 def _fly(x0_ned, switch_steps, forces_ned, n_steps, P, G, zoh, every, signs, tube):
     """One run: n_steps of TRUTH_DT_S from x0_ned (16,), the force forces_ned[j] from step
-    switch_steps[j]; returns (margin (16,), relative margin (16,)): per state the least
-    distance to the tube's faces over the samples after the first (negative: outside, at
-    any sample), and that over the tube's half-width there. every: truth steps per tube
+    switch_steps[j]; returns (margin (16,), relative margin (16,), relative margin at T
+    (16,)): per state the least distance to the tube's faces over the samples after the
+    first (negative: outside, at any sample), that over the tube's half-width there, and the
+    latter at the last sample alone. every: truth steps per tube
     step; signs (16,): NED -> core; tube: (lo, hi, seg_lo, seg_hi)."""
     lo, hi, seg_lo, seg_hi = tube
     x = x0_ned.copy()
     margin = np.full(16, np.inf)
     rel = np.full(16, np.inf)
+    rel_t = np.full(16, np.inf)
     volts = np.zeros(4)
     att = np.zeros(3)
     k1 = np.zeros(16)
@@ -115,6 +117,11 @@ def _fly(x0_ned, switch_steps, forces_ned, n_steps, P, G, zoh, every, signs, tub
             elif d < 0.0:
                 rel[i] = -np.inf
         if step == n_steps:
+            for i in range(16):
+                a = lo[k, i]
+                b = hi[k, i]
+                if b > a:
+                    rel_t[i] = min(x[i] * signs[i] - a, b - x[i] * signs[i]) / (0.5 * (b - a))
             break
         while j + 1 < switch_steps.shape[0] and switch_steps[j + 1] <= step:
             j += 1
@@ -136,7 +143,7 @@ def _fly(x0_ned, switch_steps, forces_ned, n_steps, P, G, zoh, every, signs, tub
         _closed_derivative(xt, f, P, G, volts, att, k4)
         for i in range(16):
             x[i] += h * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) / 6.0
-    return margin, rel
+    return margin, rel, rel_t
 
 
 def _sample_initial(rng, x0, e_lo, e_hi, corner: bool) -> np.ndarray:
@@ -177,6 +184,7 @@ def containment(
     zoh: bool = False,
     bounds: TubeBounds | None = None,
     validated: bool = True,
+    feedback: str = "closed",
     progress: bool = False,
 ) -> dict:
     """Fly ``runs`` seeded trajectories against the paper preset's tube (module doc); the
@@ -186,7 +194,9 @@ def containment(
         bounds = TubeBounds.for_params(params, force_n=(force_n,) * 3)
     x0 = flight_state(params, speed_mps)
     t0 = time.perf_counter()
-    tube = propagate_tube(x0, params, bounds, horizon_s, dt_s, validated=validated)
+    tube = propagate_tube(
+        x0, params, bounds, horizon_s, dt_s, validated=validated, feedback=feedback
+    )
     tube_s = time.perf_counter() - t0
     if tube.n_valid < int(round(horizon_s / dt_s)):
         raise ValueError(
@@ -211,18 +221,20 @@ def containment(
     rng = np.random.default_rng(seed)
     margin = np.full(16, np.inf)
     rel = np.full(16, np.inf)
+    rel_t = np.full(16, np.inf)
     violations = 0
     force = np.array(bounds.force_n, dtype=float)
     for r in range(runs):
         x_core = _sample_initial(rng, x0, e_lo, e_hi, corner=(r % 4 == 0))
         steps, forces = _sample_forces(rng, horizon_s, force)
-        m, q = _fly(
+        m, q, q_t = _fly(
             x_core * STATE_SIGNS, steps, forces, n_steps, P, G, zoh, every, STATE_SIGNS, arrays
         )
         if np.min(m) < 0.0:
             violations += 1
         np.minimum(margin, m, out=margin)
         np.minimum(rel, q, out=rel)
+        np.minimum(rel_t, q_t, out=rel_t)
         if progress and (r + 1) % max(1, runs // 20) == 0:
             print(f"  {r + 1}/{runs} runs, {violations} violating", flush=True)
     half = tube.position_half_width_m()[-1]
@@ -237,12 +249,16 @@ def containment(
         "tube_dt_s": dt_s,
         "speed_mps": speed_mps,
         "validated": validated,
+        "feedback": feedback,
         "samples_per_run": n_steps + 1,
         "violating_runs": violations,
         "tightest_margin": {
             name: round(float(np.min(margin[a:b])), 6) for name, (a, b) in GROUPS.items()
         },
         "tightest_margin_fraction_of_half_width": round(float(np.min(rel)), 4),
+        "tightest_margin_fraction_at_T": {
+            name: round(float(np.min(rel_t[a:b])), 4) for name, (a, b) in GROUPS.items()
+        },
         "tube_position_half_width_at_T_m": [round(float(v), 4) for v in half],
         "tube_status": tube.status,
         "tube_wall_s": round(tube_s, 3),
@@ -261,6 +277,7 @@ def main(argv=None) -> int:
     ap.add_argument("--speed-mps", type=float, default=0.0)
     ap.add_argument("--motor-fraction", type=float, default=None)
     ap.add_argument("--zoh", action="store_true", help="the shim's sampled-data runtime")
+    ap.add_argument("--feedback", choices=("closed", "nominal"), default="closed")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     params = get_preset("paper")
@@ -271,7 +288,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rec = containment(
         args.runs, args.seed, horizon_s=args.horizon_s, dt_s=args.dt_s,
-        speed_mps=args.speed_mps, zoh=args.zoh, bounds=bounds, progress=not args.json,
+        speed_mps=args.speed_mps, zoh=args.zoh, bounds=bounds, feedback=args.feedback,
+        progress=not args.json,
     )  # fmt: skip
     rec["wall_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(rec) if args.json else json.dumps(rec, indent=2))

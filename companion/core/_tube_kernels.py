@@ -216,23 +216,32 @@ def _addc(a, s):
 
 @_k
 def _mul(a, b):
-    """a b: the centres' product, the linear terms, and the product of the radii for the
-    quadratic term."""
+    """a b: the centres' product, the linear terms, and the quadratic term (sum a_i eps_i +
+    r_a)(sum b_j eps_j + r_b): its diagonal sum a_i b_i eps_i^2 is in [0, 1] x a_i b_i term
+    by term (half of it a centre shift), the rest bounded by the product of the radii less
+    the diagonal's magnitudes."""
     n = a.shape[0]
     out = np.empty(n)
     ca = a[0]
     cb = b[0]
-    out[0] = ca * cb
-    mag = abs(out[0])
+    mag = abs(ca * cb)
+    diag = 0.0
+    diag_abs = 0.0
     for i in range(2, n):
         out[i] = ca * b[i] + cb * a[i]
         mag += abs(ca * b[i]) + abs(cb * a[i])
+        ab = a[i] * b[i]
+        diag += ab
+        diag_abs += abs(ab)
+    out[0] = ca * cb + 0.5 * diag
+    mag += abs(diag)
     ra = _radius(a)
     rb = _radius(b)
-    rad = abs(ca) * b[1] + abs(cb) * a[1] + ra * rb
+    off = max(0.0, ra * rb - diag_abs)
+    rad = abs(ca) * b[1] + abs(cb) * a[1] + 0.5 * diag_abs + off
     if not (math.isfinite(rad) and math.isfinite(out[0])):
         return _bad(n)
-    out[1] = _rad_up(rad, mag)
+    out[1] = _rad_up(rad, mag + diag_abs)
     return out
 
 

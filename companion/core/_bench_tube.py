@@ -2,9 +2,9 @@
 companion.core.interval_tube --bench``), in the style of ``_bench``.
 
 Not a test: it measures wall time and returns numbers. One call is ``propagate_tube`` from
-level flight (alternating hover and 5 m/s, so both the settled and the braking backup are
-timed) with the preset's default bounds; the first calls compile (or load) the kernels and
-are not timed. Times are wall clock (``call_*``) and this thread's CPU time
+level flight at ``speed_mps`` with the preset's default bounds over ``horizon_s`` (where the
+tube holds: it stops sooner from 5 m/s, see ``interval_tube``); the first call compiles (or
+loads) the kernels and is not timed. Times are wall clock (``call_*``) and this thread's CPU time
 (``call_cpu_p50_ms``: on a shared machine the wall time counts other processes too). Not
 wired into ``make bench``: that would need the ``backstop bench`` CLI, which this change does
 not touch.
@@ -24,6 +24,7 @@ def bench_tube(
     horizon_s: float = 1.0,
     dt_s: float = 0.005,
     force_n: float = 1.0,
+    speed_mps: float = 0.0,
 ) -> dict:
     """Time ``propagate_tube`` ``repeats`` times; p50 / p99 / max of the wall time per call
     (ms), the CPU time's p50, the steps per call and the tube's status."""
@@ -32,16 +33,14 @@ def bench_tube(
 
     params = get_preset(preset)
     bounds = TubeBounds.for_params(params, force_n=(force_n,) * 3)
-    starts = [flight_state(params, 0.0), flight_state(params, 5.0)]
-    status = set()
-    for x0 in starts:  # compile / load the kernels
-        status.add(propagate_tube(x0, params, bounds, horizon_s, dt_s).status)
+    x0 = flight_state(params, speed_mps)
+    status = {propagate_tube(x0, params, bounds, horizon_s, dt_s).status}  # compile / load
     wall = np.empty(repeats)
     cpu = np.empty(repeats)
     for i in range(repeats):
         c0 = time.thread_time()
         t0 = time.perf_counter()
-        tube = propagate_tube(starts[i % 2], params, bounds, horizon_s, dt_s)
+        tube = propagate_tube(x0, params, bounds, horizon_s, dt_s)
         wall[i] = time.perf_counter() - t0
         cpu[i] = time.thread_time() - c0
         status.add(tube.status)
@@ -53,6 +52,7 @@ def bench_tube(
         "dt_s": dt_s,
         "steps": int(round(horizon_s / dt_s)),
         "force_n": force_n,
+        "speed_mps": speed_mps,
         "repeats": repeats,
         "call_p50_ms": round(float(np.percentile(ms, 50)), 2),
         "call_p99_ms": round(float(np.percentile(ms, 99)), 2),

@@ -137,3 +137,16 @@ def test_bad_bounds_are_refused():
         TubeBounds(force_n=(-1.0, 0.0, 0.0)).validate()
     with pytest.raises(ValueError, match="motor_fraction"):
         TubeBounds(motor_fraction=1.5).validate()
+
+
+def test_the_papers_nominal_feedback_tube_misses_the_closed_loop_vehicle():
+    # GIVEN the paper's choice: the controller fed the nominal trajectory, only the plant in
+    # intervals (an enclosure of the plant under the nominal's voltages)
+    from sitl_shim.harness.tube_containment import containment
+
+    bounds = TubeBounds.for_params(get_preset("paper"), motor_fraction=0.02)
+    # WHEN the truth's controller closes the loop on its own state
+    record = containment(40, seed=2, bounds=bounds, horizon_s=1.0, feedback="nominal")
+    # THEN its motors answer the gusts and leave that tube (positions stay in its metres)
+    assert record["violating_runs"] > 0
+    assert record["tightest_margin"]["motor_radps"] < 0.0

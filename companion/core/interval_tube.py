@@ -40,6 +40,11 @@ contraction and the a-priori test fails: ``TubeResult.status`` "a-priori", ``n_v
 steps that hold. For the paper preset from hover that is 1.05 s at |F_i| <= 1 N (0.61 s from
 5 m/s), 2.7 s at 0.25 N; px4-v1.16 within 0.45 s. Past ``n_valid`` nothing is claimed.
 
+The cheap alternative, a Gronwall bound in the logarithmic norm (``gronwall_half_width``,
+optimistic: the Jacobian at the nominal only), grows e^(mu t) with mu ~ 40 1/s for the
+paper preset (its motor and rate loops), 1e18 times the interval tube's position half-width
+after 1 s at 1 N.
+
 What is enclosed: the model's flow, for the initial box and the force box. What is not:
 
 - model mismatch: the true vehicle must be the model plus a force inside the bound (drag
@@ -80,7 +85,14 @@ from companion.core import _tube_kernels as tk
 from companion.core.model import PredictionModel
 from companion.core.params import ModelParams, get_preset
 
-__all__ = ["TubeBounds", "TubeResult", "propagate_tube", "tube_size"]
+__all__ = [
+    "TubeBounds",
+    "TubeResult",
+    "flight_state",
+    "gronwall_half_width",
+    "propagate_tube",
+    "tube_size",
+]
 
 # The daemon's observed integral interval's median half-width (m/s^2) with a fresh
 # POSITION_TARGET_LOCAL_NED stream (``_bench.FRESH_INTEGRAL_HALF_WIDTH_MPS2``).
@@ -250,6 +262,51 @@ def propagate_tube(
         n_valid=int(n_valid),
         status=_STATUS[int(status[0])],
     )
+
+
+def gronwall_half_width(tube: TubeResult, params: ModelParams, bounds: TubeBounds) -> np.ndarray:
+    """A Gronwall (logarithmic-norm) comparison tube (n + 1, MODEL_DIM) of half-widths, the
+    cheap alternative to the interval tube: with W the interval tube's own half-widths at its
+    last valid sample (a favourable diagonal weighting) and mu the largest logarithmic
+    infinity-norm mu(W^-1 J W) = max_i (J_ii + sum_j |J_ij| w_j / w_i) of the closed loop's
+    Jacobian J along the nominal (central differences of ``_model_kernels.derivative``),
+    |W^-1 e(t)| <= e^(mu t) |W^-1 e0| + |W^-1 B F| (e^(mu t) - 1) / mu. Optimistic, not an
+    enclosure: J is taken at the nominal only, not over the tube."""
+    p = params.as_array()
+    k_end = tube.n_valid
+    w = np.maximum(tube.hi[k_end] - tube.nominal[k_end], tube.nominal[k_end] - tube.lo[k_end])
+    w = np.maximum(w, 1e-9)
+    sp = np.zeros(mk.SETPOINT_DIM)
+    if p[mk.P_BACKUP_HOLD] > 0.5:
+        sp[4:7] = tube.nominal[0, 0:3]
+        sp[7] = 1.0
+    f_plus = np.empty(mk.MODEL_DIM)
+    f_minus = np.empty(mk.MODEL_DIM)
+    zero = np.zeros(3)
+    mu = -np.inf
+    for k in range(0, k_end + 1, max(1, k_end // 20)):
+        jac = np.empty((mk.MODEL_DIM, mk.MODEL_DIM))
+        for j in range(mk.MODEL_DIM):
+            step = 1e-6 * max(1.0, abs(tube.nominal[k, j]))
+            xp = tube.nominal[k].copy()
+            xm = tube.nominal[k].copy()
+            xp[j] += step
+            xm[j] -= step
+            mk.derivative(xp, sp, p, zero, f_plus)
+            mk.derivative(xm, sp, p, zero, f_minus)
+            jac[:, j] = (f_plus - f_minus) / (2.0 * step)
+        scaled = np.abs(jac) * w[None, :] / w[:, None]
+        rows = np.diag(jac) + scaled.sum(axis=1) - np.abs(np.diag(jac))
+        mu = max(mu, float(rows.max()))
+    e_lo, e_hi = bounds.initial_box(p, tube.nominal[0])
+    e0 = float(np.max(np.maximum(-e_lo, e_hi) / w))
+    d = np.zeros(mk.MODEL_DIM)
+    d[3:6] = np.asarray(bounds.force_n) / params.airframe.mass_kg
+    d0 = float(np.max(d / w))
+    t = tube.times_s
+    growth = np.exp(mu * t)
+    r = growth * e0 + d0 * (t if abs(mu) < 1e-12 else (growth - 1.0) / mu)
+    return r[:, None] * w[None, :]
 
 
 def flight_state(params: ModelParams, speed_mps: float) -> np.ndarray:

@@ -150,3 +150,14 @@ def test_the_papers_nominal_feedback_tube_misses_the_closed_loop_vehicle():
     # THEN its motors answer the gusts and leave that tube (positions stay in its metres)
     assert record["violating_runs"] > 0
     assert record["tightest_margin"]["motor_radps"] < 0.0
+
+
+def test_the_interval_tube_is_far_tighter_than_a_gronwall_bound():
+    from companion.core.interval_tube import gronwall_half_width
+
+    params = get_preset("paper")
+    bounds = TubeBounds.for_params(params)
+    tube = propagate_tube(flight_state(params, 0.0), params, bounds, 0.5, DT_S)
+    gronwall = gronwall_half_width(tube, params, bounds)
+    # the logarithmic norm of the stiff loop (motors, rates) grows e^(mu t) at tens per second
+    assert np.all(gronwall[-1, 0:3] > 100.0 * tube.position_half_width_m()[-1])

@@ -56,14 +56,22 @@ sample x_k to x_{k+1} (any fixed curve works as the reference; this one keeps e 
    attitude-motor loop every step and the tube grows without bound.
 
 Limits (measured, paper preset, default bounds, h = 5 ms, 400 generators): the tube stops
-(the a-priori test fails) once its width has grown past the point where the quadratic
-remainders, charged as a fresh independent error every step, outgrow the loop's
-contraction: from hover at 1.05 s for |F_i| <= 1 N, 2.7 s for 0.25 N, more than 6 s for
-0.1 N; from 5 m/s at 0.61 s and 1.36 s; px4-v1.16 (its faster derivative filter and
-thrust-direction geometry) within 0.45 s. h = 10 ms stops earlier (0.35 s at 1 N): the
-a-priori box's remainder is O(h^3 |A|^3) per step with |A| ~ 30-50 1/s. The cure is a
-higher-order enclosure of the remainders (Taylor models in time, or an interval Jacobian
-for a mean-value form of the whole step), not a smaller step.
+(the a-priori test fails) once it has grown wide enough that the remainders, charged as a
+fresh independent error every step, outgrow the loop's contraction: from hover at 1.05 s
+for |F_i| <= 1 N, 2.7 s for 0.25 N; from 5 m/s at 0.61 s and 1.36 s; px4-v1.16 (its faster
+derivative filter, its thrust-direction geometry) within 0.45 s, and at once with its
+estimate's 1 m/s velocity box. Up to about 0.5 s the tube is within 1.1-1.5 times the hull
+of the linearised loop's exact reachable set; then it grows faster than that hull. What
+was measured about the cause: a smaller step does not help (2.5 ms stops where 5 ms does;
+10 ms stops at 0.35 s), more generators do (1500: 1.4 s), merging the older generators
+first instead of the newest is worse (0.63 s), Lohner's QR basis is far worse. The leading
+explanation: every step's remainder joins an axis box that the next step's merge boxes again,
+and a box re-boxed every step grows at the logarithmic norm of |J| (~40 1/s for these
+motor and rate loops, ``interval_tube.gronwall_half_width``) instead of decaying with the
+loop; the quadratic remainders (rad ~ R^2) then feed it. The cure is to keep the merged
+remainder in the loop's modal coordinates (a disc per oscillatory mode decays at its real
+part; re-boxing a rotation wraps) or a higher-order enclosure (Taylor models in time), not a
+smaller step.
 
 ``VALIDATED = 0`` drops the a-priori enclosure and the tau and eta symbols (the plain
 first-order step of affine forms from the sample: what "interval Euler" would do); it does

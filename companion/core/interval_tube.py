@@ -38,7 +38,9 @@ How far it gets (``_tube_kernels``, "Limits"): the remainders of the quadratic t
 charged as a fresh error every step, and once the tube is wide they outgrow the loop's
 contraction and the a-priori test fails: ``TubeResult.status`` "a-priori", ``n_valid`` the
 steps that hold. For the paper preset from hover that is 1.05 s at |F_i| <= 1 N (0.61 s from
-5 m/s), 2.7 s at 0.25 N; px4-v1.16 within 0.45 s. Past ``n_valid`` nothing is claimed.
+5 m/s), 2.7 s at 0.25 N; px4-v1.16 within 0.45 s, and not a step with its estimate's 1 m/s
+velocity box. Past ``n_valid`` nothing is claimed: a robust filter must treat the rest of
+the horizon as unsafe (or use a longer-reaching enclosure, ``_tube_kernels`` "Limits").
 
 The cheap alternative, a Gronwall bound in the logarithmic norm (``gronwall_half_width``,
 optimistic: the Jacobian at the nominal only), grows e^(mu t) with mu ~ 40 1/s for the

@@ -64,14 +64,13 @@ estimate's 1 m/s velocity box. Up to about 0.5 s the tube is within 1.1-1.5 time
 of the linearised loop's exact reachable set; then it grows faster than that hull. What
 was measured about the cause: a smaller step does not help (2.5 ms stops where 5 ms does;
 10 ms stops at 0.35 s), more generators do (1500: 1.4 s), merging the older generators
-first instead of the newest is worse (0.63 s), Lohner's QR basis is far worse. The leading
-explanation: every step's remainder joins an axis box that the next step's merge boxes again,
-and a box re-boxed every step grows at the logarithmic norm of |J| (~40 1/s for these
-motor and rate loops, ``interval_tube.gronwall_half_width``) instead of decaying with the
-loop; the quadratic remainders (rad ~ R^2) then feed it. The cure is to keep the merged
-remainder in the loop's modal coordinates (a disc per oscillatory mode decays at its real
-part; re-boxing a rotation wraps) or a higher-order enclosure (Taylor models in time), not a
-smaller step.
+first instead of the newest is worse (0.63 s), boxing in the loop's modal coordinates (the
+real Jordan basis of the Jacobian at rest, tried) is worse (0.59 s), Lohner's QR basis far
+worse; the remainders grow like R^2.6 with the tube's radius R (the quadratic terms of the
+thrust and torque of four uncertain motors, of the kinematics' angle-rate products, each
+charged as a fresh error every step), so past a width the growth runs away. The cure is a
+higher-order enclosure that keeps those terms correlated over time (Taylor models in time,
+or quadratic forms in the symbols), not a smaller step or another merge.
 
 ``VALIDATED = 0`` drops the a-priori enclosure and the tau and eta symbols (the plain
 first-order step of affine forms from the sample: what "interval Euler" would do); it does

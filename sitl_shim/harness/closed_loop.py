@@ -83,6 +83,7 @@ from companion.core.safety_filter import SafetyFilter
 from companion.metrics import FilterStep, chatter
 from sitl_shim.autopilot import FRAME_LOCAL_NED, PositionTarget
 from sitl_shim.estimator import EstimatorModel
+from sitl_shim.harness.scenario_faults import CommandLink
 from sitl_shim.lidar import R_SENSOR_TO_BODY, LidarConfig, depth_camera, vlp16
 from sitl_shim.pairings import pairing
 from sitl_shim.params import DEFAULT_AIRFRAME, AirframeParams, ControllerGains
@@ -227,6 +228,7 @@ def shim_vehicle(
     shim_gains: str | ControllerGains,
     shim_airframe: AirframeParams | None = None,
     estimator_noise: tuple[float, float] = (0.0, 0.0),
+    exact_estimate: bool = False,
 ) -> dict:
     """``Simulation`` keyword arguments for the simulated vehicle.
 
@@ -234,7 +236,8 @@ def shim_vehicle(
     airframe, position control and estimator) or the paper cascade's ``ControllerGains`` (on
     the default airframe, exact estimate). ``shim_airframe`` replaces the airframe;
     ``estimator_noise`` (position m, velocity m/s), when non-zero, replaces the estimator with
-    an isotropic one correlated over 1 s (the CLI's ``--estimator-noise``).
+    an isotropic one correlated over 1 s (the CLI's ``--estimator-noise``);
+    ``exact_estimate`` removes the estimator (the autopilot flies the truth).
     """
     if isinstance(shim_gains, ControllerGains):
         kwargs = {"airframe": DEFAULT_AIRFRAME, "gains": shim_gains}
@@ -249,6 +252,8 @@ def shim_vehicle(
         kwargs["airframe"] = shim_airframe
     if any(estimator_noise):
         kwargs["estimator"] = EstimatorModel.isotropic(*estimator_noise, 1.0)
+    if exact_estimate:
+        kwargs["estimator"] = None
     return kwargs
 
 
@@ -335,6 +340,9 @@ def run_closed_loop(
     autopilot_integral: bool = True,
     settle_s: float | None = None,
     record_trace: bool = False,
+    exact_estimate: bool = False,
+    scan_dropout=None,
+    command_link: CommandLink | None = None,
 ) -> dict:
     """Fly ``route_or_planner`` for ``duration_s`` through the filter; return truth + stats.
 
@@ -360,6 +368,10 @@ def run_closed_loop(
     long once PX4's take-off has finished (mode no longer ``AUTO.TAKEOFF``) and go; None
     (default) waits until the *true* height is within 0.1 m and the speed below 0.1 m/s, which
     a noisy estimator (the vehicle holds its estimate, not the truth) can take up to 20 s.
+    ``exact_estimate``: no estimator error, even where the pairing has an estimator model.
+    Faults (``scenario_faults``): ``scan_dropout``, an object whose ``drops(stamp_s)`` says
+    that a scan never reaches the companion; ``command_link``, a ``CommandLink`` that carries
+    every setpoint from the filter to the autopilot (its latency spikes delay them).
 
     Returns a JSON-ready dict (arrays only under ``trace`` when ``record_trace``): truth
     (``min_clearance_m``, ``collisions``, ``violations``, ``distance_m``, ``duration_s`` of
@@ -380,7 +392,7 @@ def run_closed_loop(
     lidar_cfg = _lidar(lidar)
     sim = Simulation(
         world,
-        **shim_vehicle(shim_gains, shim_airframe, estimator_noise),
+        **shim_vehicle(shim_gains, shim_airframe, estimator_noise, exact_estimate),
         lidar=lidar_cfg,
         disturbance=disturbance,
         seed=seed,
@@ -394,6 +406,8 @@ def run_closed_loop(
     pending: list[tuple[Scan, tuple[np.ndarray, np.ndarray]]] = []
 
     def on_scan(scan: Scan) -> None:
+        if scan_dropout is not None and scan_dropout.drops(scan.stamp_s):
+            return  # lost between the lidar and the companion
         if true_scan_pose:
             pending.append((scan, (scan.position_ned, scan.rotation_body_to_ned)))
         else:
@@ -432,6 +446,7 @@ def run_closed_loop(
         if observe is not None:
             observe(pts, stamp)
 
+    link = CommandLink() if command_link is None else command_link
     period = cfg.command_period_s
     step_us: list[float] = []
     reasons: dict[str, int] = {}
@@ -462,18 +477,18 @@ def run_closed_loop(
             hold_ned = (float(hold[0]), -float(hold[1]), -float(hold[2]))
             v = decision.v_safe
             moving = bool(np.any(v != 0.0))
-            sim.set_offboard_target(
-                PositionTarget(
-                    FRAME_LOCAL_NED,
-                    POSITION_VELOCITY_TYPE_MASK_YAW_RATE if moving else POSITION_TYPE_MASK_YAW_RATE,
-                    position_ned=hold_ned,
-                    velocity_ned=(float(v[0]), -float(v[1]), -float(v[2])),
-                    yaw_rate_radps=0.0,
-                )
+            target = PositionTarget(
+                FRAME_LOCAL_NED,
+                POSITION_VELOCITY_TYPE_MASK_YAW_RATE if moving else POSITION_TYPE_MASK_YAW_RATE,
+                position_ned=hold_ned,
+                velocity_ned=(float(v[0]), -float(v[1]), -float(v[2])),
+                yaw_rate_radps=0.0,
             )
+            link.send(now_s, lambda: sim.set_offboard_target(target))
         else:
             vn, ve, vd, r = decision.command * np.array([1.0, -1.0, -1.0, -1.0])
-            sim.set_offboard_velocity([vn, ve, vd], float(r))
+            velocity = [vn, ve, vd]
+            link.send(now_s, lambda: sim.set_offboard_velocity(velocity, float(r)))
         if not guarded:
             return
         holds_sent += int(hold is not None)
@@ -520,7 +535,7 @@ def run_closed_loop(
     t_pre_end = sim.t_s + 0.5
     while sim.t_s < t_pre_end:
         tick(sim.t_s, False, 0.0)
-        sim.run_for(period)
+        link.run_until(sim, sim.t_s + period)
     if not sim.start_offboard().accepted:
         raise RuntimeError("the simulated autopilot refused offboard")
     # The guarded flight's truth starts here (take-off and hover are the autopilot's own).
@@ -532,7 +547,7 @@ def run_closed_loop(
     start_core = ned_to_core(sim.position_ned)
     while sim.t_s < t_start + duration_s - 1e-9:
         tick(sim.t_s, True, sim.t_s - t_start)
-        sim.run_for(period)
+        link.run_until(sim, sim.t_s + period)
     sim.set_offboard_velocity(None)
 
     truth = sim.summary()

@@ -40,10 +40,23 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
-from sitl_shim.harness.closed_loop import ConstantVelocity, ned_to_core, run_closed_loop
+from sitl_shim.harness.closed_loop import ned_to_core, run_closed_loop
+from sitl_shim.harness.scenario_commands import COMMANDS, command_plan, make_command
+from sitl_shim.harness.scenario_faults import (
+    FAULTS,
+    GUST_BOUND_N,
+    CommandLink,
+    LatencySpikes,
+    ScanDropout,
+    fault_counts,
+    fault_plan,
+    gust,
+)
+from sitl_shim.lidar import vlp16
 
 __all__ = [
     "DEFAULT_PRESET",
@@ -55,11 +68,15 @@ __all__ = [
     "subtype",
 ]
 
-SCENARIOS = ("wall", "corridor", "corner", "opening")
-"""The scenario types of ``--scenarios mixed``, in the order run i cycles through them."""
+SCENARIOS = (
+    "wall", "corridor", "corner", "opening", "cave", "pillars", "pole", "overhang", "beam",
+)  # fmt: skip
+"""The scenario types of ``--scenarios mixed``, in the order run i cycles through them (the
+first four keep their index, so their (type, seed) runs are what they were)."""
 
 VEHICLE_DIAMETER_M = 0.5
 HARD_MARGIN_M = 0.2
+POLE_DIAMETER_M = 0.04
 NARROW_OPENING_M = VEHICLE_DIAMETER_M + 2.0 * HARD_MARGIN_M
 """0.9 m: an opening narrower than this cannot be passed outside the hard margin (the
 ``px4-v1.16`` preset's 0.25 m vehicle radius, FilterConfig's 0.2 m hard margin; checked
@@ -115,7 +132,7 @@ def scenario(kind: str, seed: int) -> dict:
             "opening_deg": float(rng.uniform(60.0, 120.0)),
             "approach_deg": float(rng.uniform(-15.0, 15.0)),
         }
-    else:
+    elif kind == "opening":
         narrow = bool(rng.uniform() < 0.5)
         width = float(rng.uniform(0.5, NARROW_OPENING_M) if narrow else rng.uniform(0.9, 1.6))
         approach = float(rng.uniform(-20.0, 20.0))
@@ -128,6 +145,8 @@ def scenario(kind: str, seed: int) -> dict:
             "approach_deg": approach,
             "offset_m": float(rng.uniform(-0.15, 0.15)),
         }
+    else:
+        params, t_reach = _obstacle_params(kind, rng, speed, yaw)
     rounded = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in params.items()}
     spec = f"scene-{kind}:" + ",".join(f"{k}={v}" for k, v in rounded.items())
     return {
@@ -136,8 +155,43 @@ def scenario(kind: str, seed: int) -> dict:
         "world": spec,
         "params": rounded,
         "speed_mps": round(speed, 4),
+        "reach_s": round(t_reach, 3),
         "duration_s": round(t_reach + HOLD_AFTER_REACH_S, 3),
     }
+
+
+def _obstacle_params(
+    kind: str, rng: np.random.Generator, speed: float, yaw: float
+) -> tuple[dict, float]:
+    """The parameters of the ``sitl_shim.worlds.obstacle_scenes`` kinds, and the reach time."""
+    if kind == "cave":
+        t_reach = float(rng.uniform(1.0, 3.0))
+        params = {
+            "cave_seed": int(rng.integers(0, 1_000_000)),
+            "yaw_deg": yaw,
+            "reach_m": 1.0 + speed * t_reach,
+        }
+        return params, t_reach
+    distance, t_reach = _reach(rng, speed)
+    params = {"distance_m": distance, "yaw_deg": yaw}
+    if kind in ("pillars", "pole"):
+        params["offset_m"] = float(rng.uniform(-0.15, 0.15))
+        params["layout_seed"] = int(rng.integers(0, 1_000_000))
+    if kind == "pillars":
+        params["diameter_m"] = float(rng.uniform(0.1, 0.5))
+        params["spacing_m"] = float(rng.uniform(1.5, 3.0))
+    elif kind == "pole":
+        params["diameter_m"] = POLE_DIAMETER_M
+    elif kind == "overhang":
+        # the course climbs into the underside, under the slab by up to 3 m
+        params["underside_m"] = float(rng.uniform(1.8, 2.6))
+        params["edge_m"] = distance - float(rng.uniform(0.0, min(3.0, distance - 1.0)))
+        params["length_m"] = distance - params["edge_m"] + float(rng.uniform(2.0, 6.0))
+    elif kind == "beam":
+        # from 1.0-1.6 m up, 0.3-0.5 m deep: always across the body's 1.25-1.75 m band
+        params["low_m"] = float(rng.uniform(1.0, 1.6))
+        params["depth_m"] = float(rng.uniform(0.3, 0.5))
+    return params, t_reach
 
 
 def subtype(record: dict) -> str | None:
@@ -146,6 +200,19 @@ def subtype(record: dict) -> str | None:
         return None
     narrow = record["params"]["width_m"] < NARROW_OPENING_M
     return f"opening < {NARROW_OPENING_M:g} m" if narrow else f"opening >= {NARROW_OPENING_M:g} m"
+
+
+def mode_config(mode: str):
+    """The ``FilterConfig`` of filter mode ``mode``: its own ``mode`` field once it has one
+    (issue 10's robust filter); until then only "nominal", the default ``FilterConfig``."""
+    from companion.core.filter_config import FilterConfig
+
+    cfg = FilterConfig()
+    if hasattr(cfg, "mode"):
+        return cfg.replace(mode=mode).validate()
+    if mode != "nominal":
+        raise ValueError(f"filter mode {mode!r}: this filter has one mode, 'nominal'")
+    return cfg
 
 
 def fly_scenario(
@@ -158,6 +225,10 @@ def fly_scenario(
     autopilot_integral: bool = True,
     cover_point_age: bool | None = None,
     record_trace: bool = False,
+    mode: str = "nominal",
+    commands: tuple[str, ...] = COMMANDS,
+    faults: tuple[str, ...] = FAULTS,
+    gust_bound_n: float = GUST_BOUND_N,
 ) -> dict:
     """Fly run (``kind``, ``seed``) once; return its JSON-ready record (plus the raw trace
     under ``trace`` and ``t_start_s`` when ``record_trace``).
@@ -167,20 +238,42 @@ def fly_scenario(
     diagnostic (see ``run_closed_loop``). ``cover_point_age``: the filter's
     ``estimate_cover_point_age`` (the memory's out-of-view points grow the tube by their
     age) on or off; None: the default (on). Times in the record are from the guarded flight's start.
+    ``mode``: the filter mode (:func:`mode_config`). ``commands``: the command kinds the run's
+    own is drawn from (``scenario_commands``); ``faults``: those on (``scenario_faults``;
+    the gusts bounded by ``gust_bound_n``).
     """
-    from companion.core.filter_config import FilterConfig
     from sitl_shim.worlds import load_world
 
     sc = scenario(kind, seed)
     world = load_world(sc["world"])
-    command = ned_to_core(world.info["approach_dir_ned"]) * sc["speed_mps"]
-    cfg = FilterConfig()
+    approach = ned_to_core(world.info["approach_dir_ned"])
+    command = approach * sc["speed_mps"]
+    command_spec = command_plan(seed, tuple(commands))
+    planner = make_command(command_spec, approach, sc["speed_mps"], sc["reach_s"])
+    plan = fault_plan(seed, tuple(faults), gust_bound_n)
+    disturbance = gust(plan) if "gust" in plan else None
+    lidar = vlp16()
+    scan_dropout = None
+    if "lidar" in plan:
+        lp = plan["lidar"]
+        lidar = replace(
+            lidar, range_noise_std_m=lp["range_noise_std_m"], dropout_prob=lp["point_dropout"]
+        )
+        scan_dropout = ScanDropout(lp["scan_dropout"], lp["seed"])
+    spikes = None
+    if "latency" in plan:
+        lat = plan["latency"]
+        spikes = LatencySpikes(
+            lat["spike_interval_s"], lat["spike_duration_s"], lat["max_delay_s"], lat["seed"]
+        )
+    link = CommandLink(spikes)
+    cfg = mode_config(mode)
     if cover_point_age is not None:
         cfg = cfg.replace(estimate_cover_point_age=int(cover_point_age))
     t0 = time.perf_counter()
     r = run_closed_loop(
         world,
-        ConstantVelocity(command.tolist()),
+        planner,
         duration_s=sc["duration_s"],
         preset=preset,
         shim_gains=shim_pairing,
@@ -192,12 +285,21 @@ def fly_scenario(
         memory_age_s=MEMORY_AGE_S,
         crop_radius_m=CROP_RADIUS_M,
         record_trace=record_trace,
+        lidar=lidar,
+        disturbance=disturbance,
+        exact_estimate="estimator" not in plan,
+        scan_dropout=scan_dropout,
+        command_link=link,
     )
     wall = time.perf_counter() - t0
     truth = r["truth"]
     t_min = truth.get("min_clearance_t_s")
     record = {
         **sc,
+        "mode": mode,
+        "command": command_spec,
+        "faults": plan,
+        "fault_counts": fault_counts(disturbance, scan_dropout, link),
         "shim_pairing": shim_pairing,
         "preset": preset,
         "scan_pose": r["scan_pose"],

@@ -24,6 +24,9 @@ where the obstacle is and ``approach_dir_ned``, the unit direction in which a ru
 keyword parameters, so the simulator's command line flies the same scene
 (``sitl-shim --world 'scene-opening:width_m=0.8,kind=slot'``).
 
+More scenes (pillar fields, thin poles, overhangs, low beams, cave stretches) are in
+:mod:`sitl_shim.worlds.obstacle_scenes`; ``build_scene`` knows both.
+
 Walls are closed boxes (``MeshBuilder``), 0.3 m thick (0.2 m for the corridor, as the
 built-in one), 5 m high unless said otherwise.
 """
@@ -292,10 +295,12 @@ def _parse_params(text: str) -> dict:
 def build_scene(name: str, **params):
     """The World of scene ``name`` (a key of :data:`SCENES`) with keyword parameters."""
     from sitl_shim.worlds import World
+    from sitl_shim.worlds.obstacle_scenes import OBSTACLE_SCENES
 
-    if name not in SCENES:
-        raise ValueError(f"unknown scene {name!r}: one of {', '.join(SCENES)}")
-    builder, description = SCENES[name]
+    table = {**SCENES, **OBSTACLE_SCENES}
+    if name not in table:
+        raise ValueError(f"unknown scene {name!r}: one of {', '.join(table)}")
+    builder, description = table[name]
     try:
         m, info = builder(**params)
     except TypeError as exc:

@@ -116,3 +116,15 @@ def run_cave(
     else:
         print(format_report(report))
     return 0
+
+
+def run_campaign(argv: list[str]) -> int:
+    """``backstop bench campaign``: the randomized scenario campaign
+    (``sitl_shim.harness.campaign.bench_main``, which parses ``argv``; imported here, inside
+    the command, so the guard's own modules never import the harness)."""
+    try:
+        from sitl_shim.harness.campaign import bench_main
+    except ImportError as exc:  # pragma: no cover - without the sim extra
+        msg = f"backstop bench campaign needs the simulator (pip install '.[sim]'): {exc}"
+        raise SystemExit(msg) from None
+    return bench_main(argv)

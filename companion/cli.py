@@ -32,8 +32,10 @@ def _build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks (JSON on stdout)")
     bench.add_argument(
         "target",
-        choices=["filter", "cave"],
-        help="filter: the filter step's timing; cave: the exploration benchmark (issue 11)",
+        choices=["filter", "cave", "campaign"],
+        help="filter: the filter step's timing; cave: the exploration benchmark (issue 11); "
+        "campaign: the randomized scenario campaign (issue 10; its own options: "
+        "'backstop bench campaign --help')",
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument(
@@ -74,7 +76,15 @@ def main(argv: list[str] | None = None) -> int:
         module_name, function_name, _ = _DELEGATED[argv[0]]
         function = getattr(importlib.import_module(module_name), function_name)
         return int(function(argv[1:]))
+    if argv[:2] == ["bench", "campaign"]:
+        from companion.bench import run_campaign
+
+        return run_campaign(argv[2:])
     args = _build_parser().parse_args(argv)
+    if args.command == "bench" and args.target == "campaign":
+        # options came before the target: the campaign's own parser never saw them
+        print("backstop bench campaign: put its options after 'campaign'", file=sys.stderr)
+        return 2
     if args.command == "demo":
         from companion.demo_inprocess import run_demo
 

@@ -2,22 +2,31 @@
 
 Test harness (imports the shim and the companion on purpose); a benchmark, not a test.
 
-Scenario campaign (``sitl_shim.harness.scenarios``, ``sitl_shim.harness.scenario_campaign``):
+Scenario campaign (``sitl_shim.harness.scenarios``, ``sitl_shim.harness.scenario_campaign``;
+also ``backstop bench campaign``, the same options with ``--scenarios mixed`` by default):
 seeded in-process closed-loop runs of the shim's ``px4-v1.16`` pairing (truth physics, lidar,
 the px4-sih estimator, PX4 v1.16's loop) guarded by the companion's filter with the
 ``px4-v1.16`` preset and the default ``FilterConfig``: walls at random angles (towards and
-along), 1.5 m corridors, corners, windows and slots, speeds 1-5 m/s::
+along), 1.5 m corridors, corners, windows and slots, cave stretches, pillar fields, 4 cm
+poles, overhangs, low beams, speeds 1-5 m/s; commands at the obstacle, along it, or a pilot
+with stick noise (``scenario_commands``); gusts, the estimator, lidar noise and dropout and
+latency spikes on the command link (``scenario_faults``)::
 
     python -m sitl_shim.harness.campaign --scenarios mixed --runs 500 [--seed S] [--workers N]
-                                         [--scheduler ADDRESS] [--json [PATH]]
-                                         [--records FILE] [--quiet]
+                                         [--scheduler ADDRESS] [--json [PATH]] [--out DIR]
+                                         [--modes nominal] [--commands all] [--faults all]
+                                         [--gust-bound-n 1] [--records FILE] [--quiet]
     python -m sitl_shim.harness.campaign --refly corridor:37 [--json]
 
-prints a markdown table (runs, collisions, hard-margin violations, min clearance p0 / p1 / p50,
-speed retention = mean flown speed / mean commanded speed; definitions in
-``scenario_campaign``), one progress line per run on stderr, and with ``--json`` everything,
-including one record per run (to PATH, or stdout without one); ``--records`` writes the records
-as JSON lines. ``--scheduler ADDRESS`` flies the runs on a Dask distributed cluster (e.g.
+prints a markdown table per filter mode (runs, collisions, hard-margin violations, min
+clearance p0 / p1 / p50, speed retention = mean flown speed / mean commanded speed;
+definitions in ``scenario_campaign``), a progress bar on stderr (``campaign_report``), and
+with ``--json`` everything, including one record per run (to PATH, or stdout without one);
+``--out DIR`` writes the plots (the clearance distribution, retention against clearance) and
+the JSON there; ``--records`` writes the records as JSON lines. ``--scenarios`` also takes a
+comma list of types (the cycle order): ``--scenarios wall,corridor,corner,opening --commands
+at --faults estimator`` is the campaign as it was before the new types, commands and faults.
+``--scheduler ADDRESS`` flies the runs on a Dask distributed cluster (e.g.
 ``tcp://10.0.0.5:8786``; its workers need this repository's packages) instead of a local
 process pool: the records are the same, apart from their wall-clock fields. The filter gets the
 autopilot's velocity integral (the shim exposes it); ``--integral-prior`` leaves it unknown
@@ -55,6 +64,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -280,15 +290,66 @@ def _dump_json(obj, path: str) -> None:
         fh.write("\n")
 
 
-def _parser() -> argparse.ArgumentParser:
-    from sitl_shim.harness.scenario_refly import parse_refly
-    from sitl_shim.harness.scenarios import DEFAULT_PRESET, DEFAULT_SHIM_PAIRING, SCENARIOS
+def _argument_type(parse):
+    """An argparse type from a parser that raises ValueError with a clear message."""
 
-    ap = argparse.ArgumentParser(
-        prog="python -m sitl_shim.harness.campaign",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    def convert(text: str):
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = parse.__name__
+    return convert
+
+
+def _count(low: int, high: int):
+    def count(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise ValueError(f"{text!r} is not an integer") from None
+        if not low <= n <= high:
+            raise ValueError(f"{n} is outside [{low}, {high}]")
+        return n
+
+    return _argument_type(count)
+
+
+def _modes(text: str) -> tuple[str, ...]:
+    from sitl_shim.harness.scenarios import mode_config
+
+    modes = tuple(m.strip() for m in text.split(",") if m.strip())
+    if not modes or len(set(modes)) != len(modes):
+        raise ValueError(f"modes {text!r}: a comma list of filter modes, each once")
+    for mode in modes:
+        mode_config(mode)
+    return modes
+
+
+def _scenario_kinds(text: str) -> str:
+    from sitl_shim.harness.scenario_campaign import parse_kinds
+
+    parse_kinds(text)
+    return text
+
+
+def _gust_bound(text: str) -> float:
+    from sitl_shim.harness.scenario_faults import fault_plan
+
+    value = float(text)
+    fault_plan(0, ("gust",), value)
+    return value
+
+
+def _add_scenario_options(ap: argparse.ArgumentParser) -> None:
+    """The scenario campaign's options (``python -m sitl_shim.harness.campaign`` and
+    ``backstop bench campaign``)."""
+    from sitl_shim.harness.scenario_commands import parse_commands
+    from sitl_shim.harness.scenario_faults import parse_faults
+    from sitl_shim.harness.scenario_refly import parse_refly
+    from sitl_shim.harness.scenarios import DEFAULT_PRESET, DEFAULT_SHIM_PAIRING
+
     ap.add_argument(
         "--json",
         nargs="?",
@@ -296,27 +357,46 @@ def _parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="write the result as JSON to PATH (no PATH: stdout instead of the table)",
     )
-    ap.add_argument(
-        "--scenarios",
-        default="cave",
-        choices=("cave", "mixed", *SCENARIOS),
-        help="cave: the exploration campaign; mixed or one type: the scenario campaign",
-    )
-    ap.add_argument("--runs", type=int, default=20, help="scenario campaign: number of runs")
-    ap.add_argument("--seed", type=int, default=0, help="scenario campaign: run i has seed+i")
-    ap.add_argument("--workers", type=int, default=1, help="scenario campaign: processes")
+    ap.add_argument("--runs", type=_count(1, 100_000), default=20, help="runs per filter mode")
+    ap.add_argument("--seed", type=int, default=0, help="run i has seed+i")
+    ap.add_argument("--workers", type=_count(1, 256), default=1, help="local processes")
     ap.add_argument(
         "--scheduler",
         metavar="ADDRESS",
         default=None,
-        help="scenario campaign: fly on the Dask distributed cluster at this scheduler address",
+        help="fly on the Dask distributed cluster at this scheduler address",
     )
-    ap.add_argument("--records", metavar="FILE", help="scenario campaign: JSON lines per run")
+    ap.add_argument(
+        "--modes",
+        type=_argument_type(_modes),
+        default=("nominal",),
+        help="comma list of filter modes, each flying every run (today: nominal)",
+    )
+    ap.add_argument(
+        "--commands",
+        type=_argument_type(parse_commands),
+        default="all",
+        help="all, or a comma list of at, along, pilot: the kinds each run's command is drawn from",
+    )
+    ap.add_argument(
+        "--faults",
+        type=_argument_type(parse_faults),
+        default="all",
+        help="all, none, or a comma list of gust, estimator, lidar, latency",
+    )
+    ap.add_argument(
+        "--gust-bound-n",
+        type=_argument_type(_gust_bound),
+        default=1.0,
+        help="the gusts' force bound, N (the paper's 1 N)",
+    )
+    ap.add_argument("--out", metavar="DIR", help="write the plots and campaign.json here")
+    ap.add_argument("--records", metavar="FILE", help="the records as JSON lines")
     ap.add_argument(
         "--refly", type=parse_refly, metavar="TYPE:SEED", help="fly one scenario run again"
     )
-    ap.add_argument("--shim-pairing", default=DEFAULT_SHIM_PAIRING, help="scenario campaign")
-    ap.add_argument("--preset", default=DEFAULT_PRESET, help="scenario campaign: companion")
+    ap.add_argument("--shim-pairing", default=DEFAULT_SHIM_PAIRING, help="the shim's vehicle")
+    ap.add_argument("--preset", default=DEFAULT_PRESET, help="the companion's model preset")
     ap.add_argument(
         "--true-scan-pose",
         action="store_true",
@@ -325,16 +405,32 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--integral-prior",
         action="store_true",
-        help="scenario runs: leave PX4's velocity integral unknown (the filter's prior, what "
-        "the daemon sends today) instead of the shim autopilot's",
+        help="leave PX4's velocity integral unknown (the filter's prior, what the daemon "
+        "sends today) instead of the shim autopilot's",
     )
     ap.add_argument(
         "--no-cover-point-age",
         action="store_true",
-        help="diagnostic, scenario runs: the filter's estimate_cover_point_age off (the "
-        "memory's out-of-view points do not grow the estimator tube by their own age)",
+        help="diagnostic: the filter's estimate_cover_point_age off (the memory's out-of-view "
+        "points do not grow the estimator tube by their own age)",
     )
-    ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m sitl_shim.harness.campaign",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        "--scenarios",
+        default="cave",
+        type=_argument_type(lambda t: t if t == "cave" else _scenario_kinds(t)),
+        help="cave: the exploration campaign; mixed, a type or a comma list of types: the "
+        "scenario campaign",
+    )
+    _add_scenario_options(ap)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="cave campaign")
     ap.add_argument(
         "--presets",
@@ -358,26 +454,32 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def bench_main(argv: list[str] | None = None) -> int:
+    """``backstop bench campaign``: the scenario campaign alone (mixed types by default)."""
+    from sitl_shim.harness.scenarios import SCENARIOS
+
+    ap = argparse.ArgumentParser(
+        prog="backstop bench campaign",
+        description="The randomized scenario campaign: seeded closed-loop runs of the shim's "
+        f"truth physics and lidar ({', '.join(SCENARIOS)}; commands at, along and a "
+        "stick-noise pilot; gusts, the estimator, lidar noise and dropout, latency spikes) "
+        "with the companion's filter in process. Prints a table per filter mode.",
+    )
+    ap.add_argument(
+        "--scenarios",
+        default="mixed",
+        type=_argument_type(_scenario_kinds),
+        help="mixed (every type in turn), a type, or a comma list of types",
+    )
+    _add_scenario_options(ap)
+    args = ap.parse_args(argv)
+    return _run_scenario_args(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    options = {
-        "shim_pairing": args.shim_pairing,
-        "preset": args.preset,
-        "true_scan_pose": args.true_scan_pose,
-        "autopilot_integral": not args.integral_prior,
-        "cover_point_age": False if args.no_cover_point_age else None,
-    }
-    if args.refly is not None:
-        from sitl_shim.harness.scenario_refly import format_refly, refly
-
-        out = refly(*args.refly, **options)
-        if args.json is not None:
-            _dump_json(out, args.json)
-        if args.json != "-":
-            print(format_refly(out))
-        return 0
-    if args.scenarios != "cave":
-        return _main_scenarios(args, options)
+    if args.scenarios != "cave" or args.refly is not None:
+        return _run_scenario_args(args)
     out = run_campaign(
         tuple(args.seeds),
         tuple(args.presets),
@@ -398,30 +500,33 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _progress_line(done: int, total: int, rec: dict, t0: float) -> str:
-    elapsed = time.perf_counter() - t0
-    eta = elapsed / done * (total - done)
-    if "error" in rec:
-        text = rec["error"]
-    else:
-        flag = " COLLISION" if rec["collision"] else (" VIOLATION" if rec["violation"] else "")
-        text = (
-            f"min clearance {rec['min_clearance_m']:.3f} m, retention "
-            f"{rec['speed_retention']:.2f}{flag}"
-        )
-    return (
-        f"[{done}/{total} {elapsed:.0f} s, eta {eta:.0f} s] {rec['scenario']}:{rec['seed']} {text}"
-    )
+def _run_scenario_args(args) -> int:
+    """A scenario campaign (or ``--refly``) from parsed options."""
+    options = {
+        "shim_pairing": args.shim_pairing,
+        "preset": args.preset,
+        "true_scan_pose": args.true_scan_pose,
+        "autopilot_integral": not args.integral_prior,
+        "cover_point_age": False if args.no_cover_point_age else None,
+        "commands": args.commands,
+        "faults": args.faults,
+        "gust_bound_n": args.gust_bound_n,
+    }
+    if args.refly is not None:
+        from sitl_shim.harness.scenario_refly import format_refly, refly
+
+        out = refly(*args.refly, mode=args.modes[0], **options)
+        if args.json is not None:
+            _dump_json(out, args.json)
+        if args.json != "-":
+            print(format_refly(out))
+        return 0
+    return _main_scenarios(args, options)
 
 
 def _main_scenarios(args, options: dict) -> int:
+    from sitl_shim.harness.campaign_report import ProgressBar, write_plots
     from sitl_shim.harness.scenario_campaign import SchedulerError, run_scenarios
-
-    t0 = time.perf_counter()
-
-    def progress(done: int, total: int, rec: dict) -> None:
-        if not args.quiet:
-            print(_progress_line(done, total, rec, t0), file=sys.stderr, flush=True)
 
     try:
         out = run_scenarios(
@@ -429,8 +534,9 @@ def _main_scenarios(args, options: dict) -> int:
             args.runs,
             args.seed,
             workers=args.workers,
-            progress=progress,
+            progress=None if args.quiet else ProgressBar(),
             scheduler=args.scheduler,
+            modes=args.modes,
             **options,
         )
     except SchedulerError as exc:
@@ -440,12 +546,17 @@ def _main_scenarios(args, options: dict) -> int:
         with open(args.records, "w", encoding="utf-8") as fh:
             for rec in out["records"]:
                 fh.write(json.dumps(_jsonable(rec)) + "\n")
+    if args.out:
+        out["plots"] = write_plots(out["records"], out["hard_margin_m"], args.out)
+        _dump_json(out, str(Path(args.out) / "campaign.json"))
     if args.json is not None:
         _dump_json(out, args.json)
     if args.json == "-":
         return 1 if out["errors"] else 0
     print(
-        f"{out['runs']} runs ({args.scenarios}, seeds {args.seed}-{args.seed + out['runs'] - 1}),"
+        f"{out['runs']} runs ({args.scenarios}, seeds {args.seed}-{args.seed + out['runs'] - 1};"
+        f" commands {','.join(out['commands'])}; faults {','.join(out['faults']) or 'none'};"
+        f" modes {','.join(out['modes'])}),"
         f" shim {out['shim_pairing']} / preset {out['preset']}, scan pose {out['scan_pose']},"
         f" integral {out['integral']}: {out['wall_s']:.0f} s wall on "
         + (f"Dask {out['scheduler']}," if out["scheduler"] else f"{out['workers']} worker(s),")
@@ -454,7 +565,12 @@ def _main_scenarios(args, options: dict) -> int:
     print(out["markdown"])
     bad = [r for r in out["records"] if r.get("violation")]
     if bad:
-        print("\ninside the hard margin: " + " ".join(f"{r['scenario']}:{r['seed']}" for r in bad))
+        print(
+            "\ninside the hard margin: "
+            + " ".join(f"{r['mode']} {r['scenario']}:{r['seed']}" for r in bad)
+        )
+    for path in out.get("plots", []):
+        print(f"plot: {path}")
     for rec in out["errors"]:
         print(f"error {rec['scenario']}:{rec['seed']}: {rec['error']}")
     return 1 if out["errors"] else 0

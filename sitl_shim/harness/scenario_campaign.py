@@ -1,12 +1,17 @@
 """The seeded scenario campaign: many :mod:`~sitl_shim.harness.scenarios` runs, one table.
 
 Test harness; a benchmark, not a test (``tests/harness/test_campaign_px4_v116.py`` flies a
-small one as a test). Run i of ``runs`` is type ``SCENARIOS[i % 4]`` for ``mixed`` (or the
-one type named) with seed ``seed + i``; its record depends on (type, seed) alone, so a
-campaign is reproducible and any run can be flown again (``--refly TYPE:SEED``).
+small one as a test). Run i of ``runs`` is type ``kinds[i % len(kinds)]`` (``mixed``: every
+type of ``SCENARIOS`` in turn; or the types named) with seed ``seed + i``, and its command
+(``scenario_commands``) and faults (``scenario_faults``) are drawn from that seed; its
+record depends on (type, seed, options) alone, so a campaign is reproducible and any run can
+be flown again (``--refly TYPE:SEED``). Every run is flown once per filter mode
+(``modes``; today only "nominal", the default ``FilterConfig``), so the modes meet the
+same runs.
 
-Metrics per type (openings also split at 0.9 m) and overall, all from the shim's ground
-truth over the guarded flight (the filter's own numbers are never used):
+Metrics per mode, per type (openings also split at 0.9 m), per command and overall, all
+from the shim's ground truth over the guarded flight (the filter's own numbers are never
+used):
 
 - ``collisions``: runs whose body sphere touched the world (true clearance < 0 m);
 - ``hard-margin violations``: runs whose true clearance went below the hard margin
@@ -28,11 +33,14 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sitl_shim.harness.scenario_commands import COMMANDS, command_plan
+from sitl_shim.harness.scenario_faults import FAULTS, GUST_BOUND_N, fault_plan
 from sitl_shim.harness.scenarios import (
     DEFAULT_PRESET,
     DEFAULT_SHIM_PAIRING,
     SCENARIOS,
     fly_scenario,
+    mode_config,
     scenario,
     subtype,
 )
@@ -42,6 +50,8 @@ __all__ = [
     "SchedulerError",
     "deterministic",
     "markdown_table",
+    "markdown_tables",
+    "parse_kinds",
     "run_scenarios",
     "summarize",
 ]
@@ -73,7 +83,21 @@ def _fly_task(task: tuple) -> dict:
     try:
         return fly_scenario(kind, seed, **options)
     except Exception as exc:  # a crashed run is reported, not lost
-        return {**scenario(kind, seed), "error": f"{type(exc).__name__}: {exc}"}
+        rec = {**scenario(kind, seed), "mode": options.get("mode", "nominal")}
+        return {**rec, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def parse_kinds(scenarios: str) -> tuple[str, ...]:
+    """``"mixed"`` (every type of :data:`SCENARIOS`), one type, or a comma list of types (the
+    order run i cycles through) -> the tuple of types."""
+    if scenarios == "mixed":
+        return SCENARIOS
+    kinds = tuple(k.strip() for k in scenarios.split(",") if k.strip())
+    if not kinds or any(k not in SCENARIOS for k in kinds):
+        raise ValueError(
+            f"scenarios {scenarios!r}: mixed, or one or more (comma list) of {', '.join(SCENARIOS)}"
+        )
+    return kinds
 
 
 def _quantile(values: list[float], q: float) -> float | None:
@@ -81,7 +105,8 @@ def _quantile(values: list[float], q: float) -> float | None:
 
 
 def summarize(records: list[dict]) -> dict:
-    """Per-type rows (openings split at 0.9 m as well) and an ``overall`` row."""
+    """Per-type rows (openings split at 0.9 m as well), per-command rows ("command at", ...,
+    when the runs have more than one) and an ``overall`` row, over ``records`` of one mode."""
     ok = [r for r in records if "error" not in r]
     groups: dict[str, list[dict]] = {}
     for rec in ok:
@@ -91,7 +116,13 @@ def summarize(records: list[dict]) -> dict:
             groups.setdefault(sub, []).append(rec)
     order = [k for k in SCENARIOS if k in groups]
     order += sorted(k for k in groups if k not in SCENARIOS)
+    commands: dict[str, list[dict]] = {}
+    for rec in ok:
+        if "command" in rec:
+            commands.setdefault(f"command {rec['command']['kind']}", []).append(rec)
     rows = {k: _row(groups[k]) for k in order}
+    if len(commands) > 1:
+        rows.update({k: _row(commands[k]) for k in sorted(commands)})
     rows["overall"] = _row(ok)
     return rows
 
@@ -115,6 +146,14 @@ def _row(rs: list[dict]) -> dict:
         "mean_commanded_speed_mps": cmd_sum / max(sum(steps), 1),
         "worst": None if worst is None else f"{worst['scenario']}:{worst['seed']}",
     }
+
+
+def markdown_tables(summaries: dict, hard_margin_m: float = 0.2) -> str:
+    """One markdown table per filter mode (``summaries``: mode -> :func:`summarize`)."""
+    return "\n\n".join(
+        f"Filter mode **{mode}**:\n\n{markdown_table(summary, hard_margin_m)}"
+        for mode, summary in summaries.items()
+    )
 
 
 def markdown_table(summary: dict, hard_margin_m: float = 0.2) -> str:
@@ -214,36 +253,57 @@ def run_scenarios(
     cover_point_age: bool | None = None,
     progress: Progress | None = None,
     scheduler: str | None = None,
+    modes: tuple[str, ...] = ("nominal",),
+    commands: tuple[str, ...] = COMMANDS,
+    faults: tuple[str, ...] = FAULTS,
+    gust_bound_n: float = GUST_BOUND_N,
 ) -> dict:
-    """``runs`` seeded runs of ``scenarios`` ("mixed" or one of :data:`SCENARIOS`), flown in
-    order (``workers`` > 1: a process pool; ``scheduler``: the address of a Dask distributed
-    scheduler, whose workers fly them instead; records keep the run order either way).
-    Returns the settings, the summary, its markdown table and every run's record."""
+    """``runs`` seeded runs of ``scenarios`` (:func:`parse_kinds`) for each filter mode of
+    ``modes``, flown in order (``workers`` > 1: a process pool; ``scheduler``: the address of
+    a Dask distributed scheduler, whose workers fly them instead; records keep the run order
+    either way). ``commands`` / ``faults``: the command kinds each run's own is drawn from,
+    and the faults on (``scenario_commands``, ``scenario_faults``). Returns the settings, the
+    summary per mode, its markdown tables and every run's record."""
     from companion.core.filter_config import FilterConfig
 
-    kinds = SCENARIOS if scenarios == "mixed" else (scenarios,)
-    if any(k not in SCENARIOS for k in kinds):
-        raise ValueError(f"scenarios {scenarios!r}: mixed or one of {', '.join(SCENARIOS)}")
+    kinds = parse_kinds(scenarios)
     if not (1 <= int(runs) <= 100_000 and 1 <= int(workers) <= 256):
         raise ValueError(f"runs = {runs!r} in [1, 100000], workers = {workers!r} in [1, 256]")
-    options = {
+    if not modes or len(set(modes)) != len(modes):
+        raise ValueError(f"modes {modes!r}: one or more filter modes, each once")
+    for mode in modes:
+        mode_config(mode)  # a clear error before any run is flown
+    command_plan(0, tuple(commands))  # likewise for the commands and the faults
+    fault_plan(0, tuple(faults), gust_bound_n)
+    base = {
         "shim_pairing": shim_pairing,
         "preset": preset,
         "true_scan_pose": true_scan_pose,
         "autopilot_integral": autopilot_integral,
         "cover_point_age": cover_point_age,
+        "commands": tuple(commands),
+        "faults": tuple(faults),
+        "gust_bound_n": float(gust_bound_n),
     }
-    tasks = [(kinds[i % len(kinds)], int(seed) + i, options) for i in range(int(runs))]
+    tasks = [
+        (kinds[i % len(kinds)], int(seed) + i, {**base, "mode": mode})
+        for mode in modes
+        for i in range(int(runs))
+    ]
     load_start = _load_average()
     t0 = time.perf_counter()
     recs = _fly_all(tasks, int(workers), progress, scheduler)
     wall = time.perf_counter() - t0
-    summary = summarize(recs)
+    summary = {mode: summarize([r for r in recs if r["mode"] == mode]) for mode in modes}
     hard_margin = FilterConfig().hard_margin_m
     return {
         "benchmark": "scenario_campaign",
         "scenarios": scenarios,
-        "runs": len(recs),
+        "modes": list(modes),
+        "commands": list(commands),
+        "faults": list(faults),
+        "gust_bound_n": float(gust_bound_n),
+        "runs": int(runs),
         "seed": int(seed),
         "workers": int(workers),
         "scheduler": scheduler or None,
@@ -259,6 +319,6 @@ def run_scenarios(
         "sim_s": round(sum(r.get("duration_s", 0.0) for r in recs), 1),
         "errors": [r for r in recs if "error" in r],
         "summary": summary,
-        "markdown": markdown_table(summary, hard_margin),
+        "markdown": markdown_tables(summary, hard_margin),
         "records": recs,
     }

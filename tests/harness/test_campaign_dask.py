@@ -11,7 +11,7 @@ from sitl_shim.harness.scenario_campaign import deterministic, run_scenarios
 distributed = pytest.importorskip("distributed")
 
 SEED = 7
-RUNS = 4  # one of each scenario type
+RUNS = 4  # the first four scenario types of the cycle, with their commands and faults
 
 
 @pytest.fixture(scope="module")

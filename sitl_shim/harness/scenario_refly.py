@@ -88,6 +88,8 @@ def format_refly(out: dict) -> str:
         f"  command {rec['command_core_mps']} m/s (core) for {rec['duration_s']} s; "
         f"min clearance {rec['min_clearance_m']:.3f} m at t = {rec['min_clearance_t_s']} s, "
         f"NED {rec['min_clearance_position_ned']}",
+        f"  mode {rec['mode']}; command {rec['command']}; faults {sorted(rec['faults'])}: "
+        f"{rec['fault_counts']}",
         f"  violation {rec['violation']}, collision {rec['collision']}, retention "
         f"{rec['speed_retention']}, reasons {rec['reasons']}",
         f"  first backup at {out['first_backup_t_s']} s, {out['hold_steps']} hold steps, "

@@ -563,12 +563,11 @@ def _main_scenarios(args, options: dict) -> int:
         + f" {out['sim_s']:.0f} s guarded flight\n"
     )
     print(out["markdown"])
-    bad = [r for r in out["records"] if r.get("violation")]
-    if bad:
-        print(
-            "\ninside the hard margin: "
-            + " ".join(f"{r['mode']} {r['scenario']}:{r['seed']}" for r in bad)
-        )
+    for mode in out["modes"]:
+        bad = [r for r in out["records"] if r.get("violation") and r["mode"] == mode]
+        if bad:
+            runs = " ".join(f"{r['scenario']}:{r['seed']}" for r in bad)
+            print(f"\n{mode}, inside the hard margin: {runs}")
     for path in out.get("plots", []):
         print(f"plot: {path}")
     for rec in out["errors"]:

@@ -36,7 +36,7 @@ NEW_KINDS = ("cave", "pillars", "pole", "overhang", "beam")
 
 CAVE_CEILING_DEFECT = {("cave", 44), ("cave", 53)}
 """The campaign's two cave stretches, flown but judged apart: a measured defect of the filter
-(README, "The campaign"; reported in issue 10). In a 2.5-3 m high passage no plan certifies
+(README, "The campaign as a benchmark"; open, issue 10). In a 2.5-3 m high passage no plan certifies
 from the first step (h_T about -1 m: the estimator and bias tubes round a hold do not fit),
 so the filter sends the escape, push_max straight away from the nearest point, which is the
 remembered floor below: up, at about 0.75 m/s, into the ceiling right above, which the

@@ -38,6 +38,7 @@ __all__ = [
     "ScanDropout",
     "fault_counts",
     "fault_plan",
+    "gust",
     "parse_faults",
 ]
 

@@ -227,14 +227,17 @@ def shim_vehicle(
     shim_gains: str | ControllerGains,
     shim_airframe: AirframeParams | None = None,
     estimator_noise: tuple[float, float] = (0.0, 0.0),
+    estimator: str | EstimatorModel | None = None,
 ) -> dict:
     """``Simulation`` keyword arguments for the simulated vehicle.
 
     ``shim_gains``: a pairing name (``sitl_shim.pairings``: "px4-v1.16", "paper"; its
     airframe, position control and estimator) or the paper cascade's ``ControllerGains`` (on
     the default airframe, exact estimate). ``shim_airframe`` replaces the airframe;
-    ``estimator_noise`` (position m, velocity m/s), when non-zero, replaces the estimator with
-    an isotropic one correlated over 1 s (the CLI's ``--estimator-noise``).
+    ``estimator`` (a name or spec as the CLI's ``--estimator``: "ideal", "px4-sih",
+    "POS,VEL,TAU"; or a model) replaces the pairing's estimator; ``estimator_noise``
+    (position m, velocity m/s), when non-zero, replaces it with an isotropic one correlated
+    over 1 s (the CLI's ``--estimator-noise``).
     """
     if isinstance(shim_gains, ControllerGains):
         kwargs = {"airframe": DEFAULT_AIRFRAME, "gains": shim_gains}
@@ -247,6 +250,10 @@ def shim_vehicle(
         raise ValueError(f"shim_gains = {shim_gains!r}: a pairing name or ControllerGains")
     if shim_airframe is not None:
         kwargs["airframe"] = shim_airframe
+    if estimator is not None:
+        if isinstance(estimator, str):
+            estimator = EstimatorModel.from_spec(estimator)
+        kwargs["estimator"] = estimator
     if any(estimator_noise):
         kwargs["estimator"] = EstimatorModel.isotropic(*estimator_noise, 1.0)
     return kwargs
@@ -329,12 +336,14 @@ def run_closed_loop(
     memory_blind_age_s: float = 30.0,
     crop_radius_m: float = 15.0,
     estimator_noise: tuple[float, float] = (0.0, 0.0),
+    estimator: str | EstimatorModel | None = None,
     shim_airframe: AirframeParams | None = None,
     true_motor_speeds: bool = False,
     true_scan_pose: bool = False,
     autopilot_integral: bool = True,
     settle_s: float | None = None,
     record_trace: bool = False,
+    stop_when: Callable[[float], bool] | None = None,
 ) -> dict:
     """Fly ``route_or_planner`` for ``duration_s`` through the filter; return truth + stats.
 
@@ -345,7 +354,8 @@ def run_closed_loop(
     pairing ("px4-v1.16", the default, or "paper") or cascade gains (see
     :func:`shim_vehicle`). ``altitude_m``: take-off height above the start.
     ``disturbance``: a shim ``DisturbanceProfile`` (or any object with ``force_ned(t_s)``).
-    ``shim_airframe``: the simulated airframe instead of the pairing's. ``estimator_noise``:
+    ``shim_airframe``: the simulated airframe instead of the pairing's. ``estimator``: the
+    shim's estimator instead of the pairing's (see :func:`shim_vehicle`). ``estimator_noise``:
     an isotropic estimator instead of the pairing's. ``true_motor_speeds``: give the filter the
     shim's true motor speeds instead of hover speeds (a diagnostic: the daemon cannot).
     ``memory_age_s`` / ``memory_blind_age_s``: the cloud memory's age and its age for what
@@ -360,6 +370,10 @@ def run_closed_loop(
     long once PX4's take-off has finished (mode no longer ``AUTO.TAKEOFF``) and go; None
     (default) waits until the *true* height is within 0.1 m and the speed below 0.1 m/s, which
     a noisy estimator (the vehicle holds its estimate, not the truth) can take up to 20 s.
+    ``stop_when``: called after every guarded command tick with the time since the guarded
+    flight began; True ends the flight there, before ``duration_s`` (e.g. ``lambda t_s:
+    explorer.done``: an exploration that is finished need not hover to the time limit).
+    ``stopped_early`` in the result says whether it did.
 
     Returns a JSON-ready dict (arrays only under ``trace`` when ``record_trace``): truth
     (``min_clearance_m``, ``collisions``, ``violations``, ``distance_m``, ``duration_s`` of
@@ -380,7 +394,7 @@ def run_closed_loop(
     lidar_cfg = _lidar(lidar)
     sim = Simulation(
         world,
-        **shim_vehicle(shim_gains, shim_airframe, estimator_noise),
+        **shim_vehicle(shim_gains, shim_airframe, estimator_noise, estimator),
         lidar=lidar_cfg,
         disturbance=disturbance,
         seed=seed,
@@ -530,9 +544,13 @@ def run_closed_loop(
     distance0 = sim.distance_m
     t_start = sim.t_s
     start_core = ned_to_core(sim.position_ned)
+    stopped_early = False
     while sim.t_s < t_start + duration_s - 1e-9:
         tick(sim.t_s, True, sim.t_s - t_start)
         sim.run_for(period)
+        if stop_when is not None and stop_when(sim.t_s - t_start):
+            stopped_early = sim.t_s < t_start + duration_s - 1e-9
+            break
     sim.set_offboard_velocity(None)
 
     truth = sim.summary()
@@ -541,9 +559,12 @@ def run_closed_loop(
         "world": world.name,
         "preset": mp.name,
         "shim_gains": shim_gains if isinstance(shim_gains, str) else "custom",
+        "estimator": sim.estimator.model.name,
+        "disturbance_bound_n": float(getattr(disturbance, "bound_n", 0.0)),
         "horizon_s": filt.horizon_s,
         "seed": int(seed),
         "duration_s": sim.t_s - t_start,
+        "stopped_early": stopped_early,
         "t_start_s": t_start,
         "min_clearance_m": truth.get("min_clearance_m"),
         "collisions": int(truth.get("collisions", 0)),

@@ -88,6 +88,9 @@ def run_cave(
     preset: str = "paper",
     shim_gains: str = "paper",
     quiet: bool = False,
+    gust_n: float = 1.0,
+    estimator: str = "px4-sih",
+    max_wall_minutes: float | None = None,
 ) -> int:
     """``backstop bench cave``: the exploration benchmark (``sitl_shim.harness.cave_bench``;
     imported here, inside the command, so the guard's own modules never import the harness).
@@ -107,6 +110,9 @@ def run_cave(
         preset=preset,
         shim_gains=shim_gains,
         out_dir=out_dir,
+        gust_n=gust_n,
+        estimator=estimator,
+        max_wall_s=None if max_wall_minutes is None else 60.0 * max_wall_minutes,
     )
     if not quiet:
         print(file=sys.stderr)

@@ -64,6 +64,23 @@ def _build_parser() -> argparse.ArgumentParser:
     cave.add_argument("--out", default=None, help="folder for the plots and the JSON report")
     cave.add_argument("--preset", default="paper", help="the filter's model preset")
     cave.add_argument("--shim", default="paper", help="the shim's vehicle pairing")
+    cave.add_argument(
+        "--gust-n",
+        type=float,
+        default=1.0,
+        help="bound of the gusting disturbance in newtons (the paper's 1 N; 0 turns it off)",
+    )
+    cave.add_argument(
+        "--estimator",
+        default="px4-sih",
+        help="the shim's estimator: px4-sih (EKF2's measured errors), ideal, or POS,VEL,TAU",
+    )
+    cave.add_argument(
+        "--max-wall-minutes",
+        type=float,
+        default=None,
+        help="end the flight after this much wall time (default: no cap)",
+    )
     cave.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     return parser
 
@@ -93,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
             preset=args.preset,
             shim_gains=args.shim,
             quiet=args.quiet,
+            gust_n=args.gust_n,
+            estimator=args.estimator,
+            max_wall_minutes=args.max_wall_minutes,
         )
     if args.command == "bench":
         from companion.bench import run_bench

@@ -3,8 +3,16 @@ seeded cave through the companion's filter, in process on the simulated clock.
 
 What runs: ``closed_loop.run_closed_loop`` (the shim's physics, autopilot and VLP-16 lidar,
 the filter with ``FilterConfig()``'s defaults and the chosen model preset) with
-:class:`~sitl_shim.harness.explorer.FrontierExplorer` as the planner. No disturbance and no
-px4-sih estimator yet (the issue's later steps).
+:class:`~sitl_shim.harness.explorer.FrontierExplorer` as the planner, under the paper's
+disturbance and the px4-sih estimator by default:
+
+- a gusting force (``sitl_shim.disturbance``, kind ``gust``, seeded with the cave's seed:
+  raised-cosine gusts of 1.5 s every 5 s on average, random 3-D directions) whose magnitude
+  never exceeds ``gust_n`` = 1 N, so each axis stays within 1 N (the paper's bound, §IV.A);
+  ``gust_n = 0`` turns it off;
+- the shim's ``px4-sih`` estimator (``sitl_shim.estimator``: EKF2's measured velocity and
+  position errors; the autopilot flies the estimate, the filter is given it, the clouds are
+  placed with it) in place of the pairing's; ``estimator = "ideal"`` turns it off.
 
 Reachable volume (how coverage is measured). From the world's own geometry, never from the
 explorer's map: the surface distance of the cave mesh (``truth.TruthClearance``, unsigned)
@@ -19,9 +27,10 @@ reachable cells x band layers (1.1 .. 1.9 m, every 0.2 m: the explorer's layers)
 OctoMap knows (free or occupied) at the end, and ``coverage_plan`` the same share on the
 explorer's 2.5-D plan raster (what the progress line shows).
 
-Exploration time: when the explorer declared itself done (no reachable frontier left), else
-the whole flight. ``run_closed_loop`` has no early stop, so the flight lasts ``minutes``
-whatever happens (it hovers once done).
+Exploration time: when the explorer declared itself done (no reachable frontier left); the
+flight ends there (``run_closed_loop``'s ``stop_when``). Else the whole flight, up to
+``minutes`` of simulated time or ``max_wall_s`` of wall time, whichever comes first (the
+report says which: ``ended_by``).
 """
 
 from __future__ import annotations
@@ -52,6 +61,11 @@ PAPER = {
 }
 """The paper's figures (§IV.F): "just under 28 minutes", 4.09 and 3.28 m/s, planner cap 5 m/s,
 never closer than the 0.2 m minimum distance (a positive barrier throughout)."""
+
+GUST_N = 1.0
+"""The gusting disturbance's bound (N): the paper's 1 N (§IV.A)."""
+ESTIMATOR = "px4-sih"
+"""The shim's estimator in the benchmark: PX4 EKF2's measured errors."""
 
 Progress = Callable[[dict], None]
 
@@ -140,13 +154,21 @@ def run_cave_bench(
     shim_gains: str = "paper",
     out_dir: str | Path | None = None,
     config: ExplorerConfig | None = None,
+    gust_n: float = GUST_N,
+    estimator: str = ESTIMATOR,
+    max_wall_s: float | None = None,
 ) -> dict:
-    """Explore ``world`` (seed ``seed``) for ``minutes`` of simulated time; return the figures
-    (see the module docstring) beside the paper's, and write plots to ``out_dir`` if given.
+    """Explore ``world`` (seed ``seed``) until done or for ``minutes`` of simulated time;
+    return the figures (see the module docstring) beside the paper's, and write plots to
+    ``out_dir`` if given.
 
     ``preset`` / ``shim_gains``: the filter's model and the shim's vehicle; "paper" by default
     because on the commit this was written against the default px4-v1.16 preset could not
-    hold a hover in the cave's 3 m passages (see the report on issue 11)."""
+    hold a hover in the cave's 3 m passages (see the report on issue 11). ``gust_n``: the
+    gusting disturbance's bound in newtons (0: none). ``estimator``: the shim's estimator
+    ("px4-sih", "ideal", or "POS,VEL,TAU"). ``max_wall_s``: end the flight after this much
+    wall time (None: no cap)."""
+    from sitl_shim.disturbance import DisturbanceProfile
     from sitl_shim.harness.closed_loop import run_closed_loop
     from sitl_shim.worlds import load_world
 
@@ -154,13 +176,30 @@ def run_cave_bench(
         raise ValueError(f"world must be cave or cave-small, got {world!r}")
     if not (math.isfinite(minutes) and 0.0 < minutes <= 60.0):
         raise ValueError(f"minutes = {minutes!r}: accepted (0, 60]")
+    if not (math.isfinite(gust_n) and 0.0 <= gust_n <= 10.0):
+        raise ValueError(f"gust_n = {gust_n!r}: accepted [0, 10] N")
+    if max_wall_s is not None and not (math.isfinite(max_wall_s) and max_wall_s > 0.0):
+        raise ValueError(f"max_wall_s = {max_wall_s!r}: accepted > 0 s, or None")
     wall0 = time.perf_counter()
+    disturbance = (
+        DisturbanceProfile(kind="gust", amplitude_n=gust_n, seed=int(seed)) if gust_n > 0 else None
+    )
     w = load_world(world, seed=seed)
     lo, hi = cave_box_core(w)
     explorer = FrontierExplorer(lo, hi, config or ExplorerConfig())
     reach = reachable_cells(w, explorer.map.geometry, flight_height_m=explorer.config.altitude_m)
     duration_s = 60.0 * float(minutes)
     planner = _Watched(explorer, reach["cells"], duration_s, progress)
+    wall_capped = False
+
+    def stop_when(t_s: float) -> bool:
+        nonlocal wall_capped
+        if explorer.done:
+            return True
+        # a benchmark's budget, not part of the simulation: the loop itself has no wall clock
+        wall_capped = max_wall_s is not None and time.perf_counter() - wall0 > max_wall_s
+        return wall_capped
+
     result = run_closed_loop(
         w,
         planner,
@@ -168,8 +207,11 @@ def run_cave_bench(
         preset=preset,
         shim_gains=shim_gains,
         seed=seed,
+        disturbance=disturbance,
+        estimator=estimator,
         altitude_m=explorer.config.altitude_m,
         record_trace=True,
+        stop_when=stop_when,
     )
     trace = result.pop("trace")
     v_des = np.linalg.norm(trace["v_des"], axis=1)
@@ -180,6 +222,8 @@ def run_cave_bench(
     ours = {
         "exploration_time_s": explorer.done_t_s if explorer.done else result["duration_s"],
         "explored": bool(explorer.done),
+        "ended_by": "done" if explorer.done else ("wall-time cap" if wall_capped else "minutes"),
+        "flight_s": result["duration_s"],
         "coverage": _coverage_octree(explorer, reach["cells"]),
         "coverage_plan": _coverage_plan(explorer, reach["cells"]),
         "reachable_area_m2": reach["area_m2"],
@@ -195,13 +239,6 @@ def run_cave_bench(
         "collisions": result["collisions"],
         "wall_time_s": time.perf_counter() - wall0,
     }
-    if explorer.done:
-        # the means over the exploration only (the flight goes on hovering once done)
-        k = trace["t_s"] - result["t_start_s"] <= explorer.done_t_s
-        ours["mean_desired_speed_mps"] = float(np.mean(v_des[k]))
-        ours["mean_filtered_speed_mps"] = float(np.mean(v_safe[k]))
-        ours["mean_true_speed_mps"] = float(np.mean(v_true[k]))
-        ours["speed_ratio"] = float(np.mean(v_safe[k]) / max(np.mean(v_des[k]), 1e-9))
     report = {
         "world": world,
         "seed": int(seed),
@@ -209,7 +246,12 @@ def run_cave_bench(
         "preset": preset,
         "shim_gains": shim_gains,
         "filter_config": "FilterConfig() defaults",
-        "disturbance": None,
+        "disturbance": (
+            None
+            if disturbance is None
+            else {"kind": "gust", "bound_n": disturbance.bound_n, "seed": disturbance.seed}
+        ),
+        "estimator": result["estimator"],
         "ours": ours,
         "paper": PAPER,
         "explorer": {
@@ -305,10 +347,14 @@ def format_report(report: dict) -> str:
         ("collisions", o["collisions"], p["collisions"]),
         ("wall time (s)", o["wall_time_s"], None),
     ]
+    gust = report["disturbance"]
+    gust_text = "off" if gust is None else f"<= {gust['bound_n']:g} N"
     head = (
-        f"cave bench: {report['world']} seed {report['seed']}, {report['minutes']} min,"
-        f" preset {report['preset']}, shim {report['shim_gains']}, {report['filter_config']};"
-        f" explored: {o['explored']}; reachable {o['reachable_area_m2']:.0f} m^2"
+        f"cave bench: {report['world']} seed {report['seed']}, up to {report['minutes']} min,"
+        f" preset {report['preset']}, shim {report['shim_gains']}, {report['filter_config']},"
+        f" gust {gust_text},"
+        f" estimator {report['estimator']}; ended by {o['ended_by']};"
+        f" reachable {o['reachable_area_m2']:.0f} m^2"
     )
     lines = [head, f"{'':28} {'ours':>10} {'paper':>10}"]
     for name, a, b in rows:

@@ -309,6 +309,21 @@ def test_bench_cave_command_line():
         "cave",
         True,
     )
+    # by default the paper's 1 N gust and the px4-sih estimator, no wall-time cap
+    assert (args.gust_n, args.estimator, args.max_wall_minutes) == (1.0, "px4-sih", None)
+    off = _build_parser().parse_args(
+        ["bench", "cave", "--gust-n", "0", "--estimator", "ideal", "--max-wall-minutes", "15"]
+    )
+    assert (off.gust_n, off.estimator, off.max_wall_minutes) == (0.0, "ideal", 15.0)
+
+
+def test_bench_refuses_a_gust_or_wall_cap_out_of_range_before_flying():
+    from sitl_shim.harness.cave_bench import run_cave_bench
+
+    with pytest.raises(ValueError, match="gust_n"):
+        run_cave_bench("cave-small", gust_n=-1.0)
+    with pytest.raises(ValueError, match="max_wall_s"):
+        run_cave_bench("cave-small", max_wall_s=0.0)
 
 
 def test_guard_does_not_import_the_explorer():

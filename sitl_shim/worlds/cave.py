@@ -9,12 +9,19 @@ Method (2.5-D, fast, deterministic per seed):
    tree (branches and dead ends) plus a few extra short edges (loops). A straight stub joins the
    entrance on the west edge (east = 0) and the exit on the east edge to the network.
 2. Each edge becomes a meandering centre line with a width profile between the node widths, with
-   random constrictions down to ``min_width_m``.
+   random constrictions. A dead end (an edge to a node of degree one) may narrow down to
+   ``min_width_m`` (the paper's 0.75 m); every other edge, the entrance and the exit stay at
+   least ``passable_width_m`` (1.5 m) wide, so that the through network is connected at the
+   vehicle's width (2 x (0.25 m radius + 0.2 m hard margin) = 0.9 m; a passage narrower than
+   that cannot be entered) with room for the soft margin.
 3. A plan-view field f(n, e) > 0 in free space is rasterised on a fine grid: the union of the
    passages (radius minus distance to the centre line), minus wall roughness and protrusions
-   (Gaussian bumps of rock on the walls), but never below ``min_width_m / 2 - distance`` so a
-   passage stays at least ``min_width_m`` wide along its centre line. A few rounded bumps also
-   hang from the ceiling (0.2-0.6 m deep).
+   (Gaussian bumps of rock on the walls), but never below ``w / 2 - distance`` (w the edge's
+   narrowest width above) so a passage stays at least w wide along its centre line. A few
+   rounded bumps also hang from the ceiling (0.2-0.6 m deep). Connectivity is checked on that
+   grid twice: through free space (``exit_reachable``) and at the vehicle's width, free
+   vertices 0.45 m from the rock (``exit_reachable_at_vehicle_width``,
+   ``vehicle_reachable_fraction``: the share of such vertices connected to the start).
 4. Walls: the zero contour of f (marching squares, sub-cell interpolation) extruded vertically
    from the floor to the ceiling (each a smooth height field; the floor is 0 at the start).
    Floor and ceiling: quads on a 1 m grid covering every cell that touches free space; the walls
@@ -37,6 +44,13 @@ _FLOOR_CELL_M = 1.0
 _WALL_OVERLAP_M = 0.3
 _HEIGHT_NOISE_M = 0.2
 _ROUGHNESS_M = 0.1
+VEHICLE_CLEARANCE_M = 0.45
+"""The vehicle's radius plus the hard margin (0.25 + 0.2 m): a passage narrower than twice this
+cannot be entered."""
+PASSABLE_WIDTH_M = 1.5
+"""The through network's narrowest width: the vehicle's 0.9 m plus room for the filter's soft
+margin (2 x (0.25 + 0.4) = 1.3 m) and the explorer's inflated plan (2 x 0.5 m), with 0.1 m
+to spare each side. Dead ends narrow to ``min_width_m`` (the paper's 0.75 m)."""
 _WALL_ROWS = 3
 """Wall quads are split into this many rows (~1.2 m): the same planar surface, but less slender
 triangles make both ray casts and distance queries cheaper (measured: 3 rows beat 1, 2 and 4)."""
@@ -269,6 +283,23 @@ def reachable_from(free: np.ndarray, seed_ij: tuple[int, int]) -> np.ndarray:
     return labels.astype(np.bool_)
 
 
+def _eroded(free: np.ndarray, radius_cells: float) -> np.ndarray:
+    """Vertices whose every vertex within ``radius_cells`` is free (outside the grid: rock)."""
+    r = int(np.floor(radius_cells))
+    out = free.copy()
+    n_i, n_j = free.shape
+    for di in range(-r, r + 1):
+        for dj in range(-r, r + 1):
+            if di * di + dj * dj > radius_cells * radius_cells or (di == 0 and dj == 0):
+                continue
+            shifted = np.zeros_like(free)
+            shifted[max(0, -di) : n_i - max(0, di), max(0, -dj) : n_j - max(0, dj)] = free[
+                max(0, di) : n_i - max(0, -di), max(0, dj) : n_j - max(0, -dj)
+            ]
+            out &= shifted
+    return out
+
+
 def _count_boundary_openings(free: np.ndarray) -> int:
     """Runs of free grid vertices along the boundary of the grid (entrances plus exits)."""
     ring = np.concatenate([free[0, :], free[1:, -1], free[-1, -2::-1], free[-2:0:-1, 0]])
@@ -285,9 +316,13 @@ def generate_cave(
     height_m: float = 3.0,
     min_width_m: float = 0.75,
     max_width_m: float = 6.0,
+    passable_width_m: float = PASSABLE_WIDTH_M,
     name: str = "cave",
 ) -> World:
-    """Generate the seeded cave (see the module docstring); deterministic for a given seed."""
+    """Generate the seeded cave (see the module docstring); deterministic for a given seed.
+
+    ``min_width_m`` is the narrowest a dead-end branch gets; every other passage (the through
+    network, and the entrance and exit) stays at least ``passable_width_m`` wide."""
     size = np.asarray(size_m, dtype=np.float64)
     if size.shape != (2,) or not np.all(np.isfinite(size)) or np.any(size < 20.0):
         raise ValueError(f"size_m must be two finite extents >= 20 m (north, east), got {size_m}")
@@ -299,6 +334,10 @@ def generate_cave(
     if not (0.5 <= min_width_m < max_width_m <= 20.0):
         raise ValueError(
             f"need 0.5 <= min_width_m < max_width_m <= 20 m, got {min_width_m}, {max_width_m}"
+        )
+    if not (min_width_m <= passable_width_m <= max_width_m):
+        raise ValueError(
+            f"need min_width_m <= passable_width_m <= max_width_m, got {passable_width_m}"
         )
     rng = np.random.default_rng(seed)
     spacing_m = float(np.clip(np.sqrt(size.prod()) / 12.0, 9.0, 30.0))
@@ -328,7 +367,13 @@ def generate_cave(
     node_widths = min_width_m + (max_width_m - min_width_m) * rng.beta(1.6, 3.2, len(nodes))
     node_widths = np.maximum(node_widths, min_width_m)
 
+    # Dead ends: an edge to a node no other edge (nor the entrance or exit stub) reaches. Only
+    # they may narrow below passable_width_m, so the through network stays enterable.
+    degree = np.bincount(np.asarray(edges, dtype=np.int64).ravel(), minlength=len(nodes))
+    for inner in (entry_in, exit_in):
+        degree[int(np.argmin(np.linalg.norm(nodes - inner, axis=1)))] += 1
     polylines: list[tuple[np.ndarray, np.ndarray]] = []
+    core_widths: list[float] = []
     for a, b in edges:
         points, t = _meander(rng, nodes[a], nodes[b], 1.0, 0.08)
         length = float(np.linalg.norm(nodes[b] - nodes[a]))
@@ -338,13 +383,17 @@ def generate_cave(
             tc = rng.uniform(0.25, 0.75)
             dip = np.exp(-(((t - tc) * length / 1.5) ** 2))
             widths = widths - (widths - min_width_m) * dip
-        polylines.append((points, np.clip(widths, min_width_m, max_width_m)))
+        narrowest = min_width_m if min(degree[a], degree[b]) == 1 else passable_width_m
+        polylines.append((points, np.clip(widths, narrowest, max_width_m)))
+        core_widths.append(narrowest)
     for outer, inner in ((entry_out, entry_in), (exit_out, exit_in)):
         nearest = int(np.argmin(np.linalg.norm(nodes - inner, axis=1)))
         stub = np.vstack([outer, inner])
         polylines.append((stub, np.full(2, 2.5)))
         points, t = _meander(rng, inner, nodes[nearest], 1.0, 0.05)
-        polylines.append((points, 2.5 + t * (node_widths[nearest] - 2.5)))
+        widths = 2.5 + t * (node_widths[nearest] - 2.5)
+        polylines.append((points, np.clip(widths, passable_width_m, max_width_m)))
+        core_widths += [passable_width_m, passable_width_m]
 
     # Keep meanders away from the boundary (the stubs alone reach it).
     lo, hi = margin_m - 1.0, size - (margin_m - 1.0)
@@ -357,8 +406,8 @@ def generate_cave(
     grid_e = np.arange(int(np.round(size[1] / res)) + 1) * res
     field = np.full((len(grid_n), len(grid_e)), -10.0)
     core = np.full_like(field, -10.0)
-    for points, widths in polylines:
-        _rasterise(field, core, (grid_n, grid_e), points, widths / 2.0, min_width_m / 2.0)
+    for (points, widths), core_width in zip(polylines, core_widths, strict=True):
+        _rasterise(field, core, (grid_n, grid_e), points, widths / 2.0, core_width / 2.0)
 
     roughness = _SmoothNoise(rng, size, 1.2)
     field -= _ROUGHNESS_M * np.abs(roughness(grid_n[:, None], grid_e[None, :]))
@@ -392,6 +441,11 @@ def generate_cave(
     reach = reachable_from(free, (int(round(n_entry / res)), 0))
     exit_reachable = bool(reach[int(round(n_exit / res)), -1])
     unreachable_fraction = 1.0 - np.count_nonzero(reach) / max(1, np.count_nonzero(free))
+    # The same at the vehicle's width: where a centre keeps VEHICLE_CLEARANCE_M from the rock.
+    roomy = _eroded(free, VEHICLE_CLEARANCE_M / res)
+    roomy_reach = reachable_from(roomy, (int(round(n_entry / res)), int(round(3.0 / res))))
+    exit_reachable_vehicle = bool(np.any(roomy_reach[:, -int(round(3.0 / res)) :]))
+    vehicle_reach_fraction = np.count_nonzero(roomy_reach) / max(1, np.count_nonzero(roomy))
 
     # Height fields: floor 0 at the start, ceiling about height_m above it.
     start_ne = np.array([n_entry, 3.0])
@@ -492,6 +546,9 @@ def generate_cave(
         "free_area_m2": round(float(np.count_nonzero(free)) * res * res, 1),
         "exit_reachable": exit_reachable,
         "unreachable_free_fraction": round(unreachable_fraction, 4),
+        "passable_width_m": float(passable_width_m),
+        "exit_reachable_at_vehicle_width": exit_reachable_vehicle,
+        "vehicle_reachable_fraction": round(float(vehicle_reach_fraction), 4),
         "centerline_ned": np.column_stack([s, -mid_up]),
         "centerline_dir_ned": np.column_stack([d, np.zeros(len(d))]),
     }

@@ -264,6 +264,24 @@ def test_explorer_heads_for_the_frontier_and_is_done_when_enclosed():
     assert np.allclose(ex(5.1, x)[0], 0.0)
 
 
+# -- the reachable volume ----------------------------------------------------------------------
+@pytest.mark.parametrize("seed", [0, 1])
+def test_most_of_the_small_cave_is_reachable_at_the_vehicles_width(seed):
+    # GIVEN a small cave, whose passages narrower than the vehicle's 0.9 m are only dead ends
+    from sitl_shim.harness.cave_bench import cave_box_core, reachable_cells
+    from sitl_shim.harness.explorer.grid import GridGeometry
+    from sitl_shim.worlds import load_world
+
+    world = load_world("cave-small", seed=seed)
+    lo, hi = cave_box_core(world)
+    # WHEN the reachable cells are measured from the mesh (distance field, flood fill)
+    reach = reachable_cells(world, GridGeometry.covering(lo, hi, RES))
+    # THEN most of the free plan area is reachable (seed 0 was 11 of 399 m^2 when every
+    # passage could narrow to 0.75 m), and the swept cells never exceed the free area
+    free_m2 = world.info["free_area_m2"]
+    assert 0.5 * free_m2 < reach["area_m2"] <= free_m2
+
+
 # -- one exploration of cave-small, through the filter ---------------------------------------
 COVERAGE_MIN = 0.95
 """Full coverage of the reachable volume, less 5 % for discretisation: a 0.2 m cell at the

@@ -85,13 +85,17 @@ def test_small_cave_info_is_sane(seed):
     assert east == pytest.approx(60.0, abs=0.01)
     assert info["boundary_openings"] == 2  # one entrance and one exit
     assert 2.3 <= info["height_m"]["p50"] <= 3.7
-    assert info["width_m"]["p0"] <= 0.85
+    # (narrower than the through network's 1.5 m only in dead ends, which a small cave may
+    # lack: the full cave's test keeps the paper's 0.75 m)
     assert info["width_m"]["p0"] >= 0.6  # the min-width core keeps passages flyable
     assert info["passage_length_m"] > 60.0
     assert info["triangle_count"] == len(world.triangles)
     assert info["start_yaw_deg"] == pytest.approx(90.0)
-    # AND the exit is reachable from the entrance through free space
+    # AND the exit is reachable from the entrance through free space, at the vehicle's width
+    # too (radius + hard margin from the rock all the way), and so is most of the cave
     assert info["exit_reachable"] is True
+    assert world.info["exit_reachable_at_vehicle_width"] is True
+    assert world.info["vehicle_reachable_fraction"] >= 0.8
     text = format_world_info(info)
     assert "triangles" in text
     assert "width" in text
@@ -138,6 +142,7 @@ def test_full_cave_matches_the_paper():
     assert info["width_m"]["p95"] >= 4.0
     assert info["boundary_openings"] == 2
     assert info["exit_reachable"] is True
+    assert world.info["exit_reachable_at_vehicle_width"] is True
     assert info["passage_length_m"] > 1000.0
     assert info["triangle_count"] <= 2_000_000
 
@@ -151,6 +156,19 @@ def test_cave_rejects_bad_parameters():
         generate_cave(0, size_m=(40.0, 60.0), height_m=float("nan"))
     with pytest.raises(ValueError, match="min_width_m"):
         generate_cave(0, size_m=(40.0, 60.0), min_width_m=3.0, max_width_m=2.0)
+    with pytest.raises(ValueError, match="passable_width_m"):
+        generate_cave(0, size_m=(40.0, 60.0), passable_width_m=0.5)
+
+
+def test_only_dead_ends_narrow_below_the_passable_width():
+    # GIVEN the same seed with the through network held at 1.5 m, or (as before) everything
+    # allowed down to the paper's 0.75 m
+    wide = generate_cave(0, size_m=(40.0, 60.0))
+    narrow = generate_cave(0, size_m=(40.0, 60.0), passable_width_m=0.75)
+    # THEN only the held network keeps the exit reachable at the vehicle's width
+    assert wide.info["exit_reachable_at_vehicle_width"] is True
+    assert narrow.info["exit_reachable_at_vehicle_width"] is False
+    assert wide.info["vehicle_reachable_fraction"] > narrow.info["vehicle_reachable_fraction"]
 
 
 # A 2 m (x) x 4 m (y) x 1 m (z) box with its minimum corner at the origin, z-up.

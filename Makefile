@@ -22,8 +22,11 @@ test: lint
 	$(PY) -m pytest -q
 
 # The main job: sitl-shim + backstop run + a MAVSDK planner, as processes over loopback.
+# DEMO_WORLD=cave-small: a short cave exploration by the frontier explorer process instead.
+DEMO_WORLD ?= demo
+
 demo: $(STAMP)
-	$(PY) -m sitl_shim.harness.demo --out demo_out
+	$(PY) -m sitl_shim.harness.demo --out demo_out --world $(DEMO_WORLD)
 
 # The same filter in one process on a simulated clock (no sockets), the prediction model as plant.
 demo-inprocess: $(STAMP)

@@ -1,6 +1,7 @@
 """``make demo``: the shim, the daemon and a MAVSDK planner as real processes over loopback.
 
     python -m sitl_shim.harness.demo [--duration S] [--out DIR] [--world NAME] [--quiet]
+    python -m sitl_shim.harness.demo --world cave-small [--seed S]   # a cave exploration
 
 It starts ``sitl-shim`` on the ``demo`` world (side walls, a pillar gate, a window wall, an
 end wall), ``backstop run`` with the example configuration ``deploy/backstop.toml`` (only the
@@ -15,6 +16,15 @@ step, without the clouds: ``log.decision_log_clouds = false``, so it stays under
 the cloud thread does not compress scans beside the flight). After the flight the
 demo reads it back with ``backstop replay --dump`` for the setpoint chatter of its summary
 (``companion.metrics.chatter``), over the steps while Backstop flew (offboard).
+
+``--world cave-small`` (or ``cave``) shows a short cave exploration instead: the shim flies
+the seeded cave (``--seed``, 1 by default as ``backstop bench cave``) and the planner is the
+frontier explorer process (``python -m sitl_shim.harness.explorer``: the lidar over Zenoh,
+MAVSDK offboard velocity through Backstop), which takes off to 1.5 m and explores for
+``--duration`` seconds (or until no frontier is left), then lands. The summary adds the
+explorer's own record (plans, the map's known area, distance by its telemetry). In a cave the
+pairing is ``paper`` unless ``--pairing`` says otherwise: on ``px4-v1.16`` the estimator's
+tube leaves no plan that passes in a 3 m high passage (README, the cave benchmark).
 
 Everything is talked to over its public interface: processes, MAVLink (the planner), Zenoh
 (``backstop/status`` from the daemon, ``sim/truth`` from the shim). Ctrl-C (SIGINT) or SIGTERM
@@ -49,6 +59,7 @@ from sitl_shim.harness.processes import (
     EXAMPLE_CONFIG,
     Ports,
     daemon_args,
+    explorer_args,
     planner_args,
     replay_dump_args,
     shim_args,
@@ -81,6 +92,17 @@ loop with its integral, a position-hold backup)."""
 DEFAULT_PAIRING = "px4-v1.16"
 """The shim's default pairing (``sitl_shim.pairings.DEFAULT_PAIRING``) and the daemon's
 default preset."""
+CAVE_BOXES_NED = {"cave-small": (0.0, 0.0, 40.0, 60.0), "cave": (0.0, 0.0, 240.0, 460.0)}
+"""The caves' extents (N0, E0, N1, E1 local NED, m): ``sitl_shim.worlds``' sizes, 40 m x 60 m
+and the paper's 240 m x 460 m, both from the origin. The explorer explores this box."""
+CAVE_PAIRING = "paper"
+CAVE_SEED = 1
+CAVE_ALTITUDE_M = 1.5
+"""The explorer's flight height (the cave is ~3 m high; the bench flies the same)."""
+
+
+def is_cave(world: str) -> bool:
+    return world in CAVE_BOXES_NED
 
 
 class Children:
@@ -218,6 +240,13 @@ def status_line(t_s: float, status: dict | None, truth: dict | None) -> str:
 
 
 def _planner_args(args, ports: Ports) -> list[str]:
+    if is_cave(args.world):
+        return explorer_args(
+            ports,
+            box_ned=CAVE_BOXES_NED[args.world],
+            seconds=args.duration,
+            altitude_m=CAVE_ALTITUDE_M,
+        )
     toward_s = TOWARD_FRACTION * args.duration
     return planner_args(
         ports,
@@ -297,8 +326,9 @@ class Demo:
             f"world {self.args.world!r}, shim pairing {shim_pairing!r}, daemon preset"
             f" {preset!r}, logs in {self.log_dir}"
         )
+        seed = ["--seed", str(self.args.seed)] if self.args.seed is not None else []
         self.children.start(
-            "shim", shim_args(self.ports, self.args.world, shim_pairing, self.summary_path)
+            "shim", shim_args(self.ports, self.args.world, shim_pairing, self.summary_path, seed)
         )
         sets = [
             f'filter.model_preset="{preset}"',
@@ -318,10 +348,17 @@ class Demo:
         result = self._wait(ready, READY_TIMEOUT_S, ("shim", "daemon"))
         if result != "ok":
             return f"start: {result}"
-        self.say(
-            f"daemon ready after {time.monotonic() - self.t0:.1f} s; planner: take off, then"
-            f" {CRUISE_SPEED_MPS:.0f} m/s at heading {self.args.heading_deg:.0f} deg, then away"
-        )
+        if is_cave(self.args.world):
+            plan = (
+                f"explorer: take off to {CAVE_ALTITUDE_M:g} m, explore for up to"
+                f" {self.args.duration:.0f} s, land"
+            )
+        else:
+            plan = (
+                f"planner: take off, then {CRUISE_SPEED_MPS:.0f} m/s at heading"
+                f" {self.args.heading_deg:.0f} deg, then away"
+            )
+        self.say(f"daemon ready after {time.monotonic() - self.t0:.1f} s; {plan}")
         planner = self.children.start("planner", _planner_args(self.args, self.ports))
         next_line = 0.0
         flight_timeout_s = self.args.duration + 120.0
@@ -365,6 +402,8 @@ class Demo:
         )
         if self.decision_steps is not None:
             summary["decision_log"] = str(self.out / DECISION_LOG)
+        if is_cave(self.args.world):
+            summary["explorer"] = last_json_line(self.log_dir / "planner.log")
         summary["wall_time_s"] = round(time.monotonic() - self.t0, 2)
         summary["child_pids"] = self.pids  # each the leader of its own process group
         path = self.out / "summary.json"
@@ -376,6 +415,18 @@ class Demo:
         if outcome == "interrupted":
             return 130
         return 0 if outcome == "done" and summary["safe"] else 1
+
+
+def last_json_line(path: Path) -> dict | None:
+    """The last line of ``path`` that is a JSON object (a planner's record), or None."""
+    if not path.exists():
+        return None
+    for line in reversed(path.read_text(errors="replace").splitlines()):
+        with contextlib.suppress(ValueError):
+            doc = json.loads(line)
+            if isinstance(doc, dict):
+                return doc
+    return None
 
 
 def decision_log_files(path: Path) -> list[Path]:
@@ -570,6 +621,14 @@ def print_summary(summary: dict, path: Path, plot: Path | None, truth_path: Path
         print(f"  {'shim summary':<{width}}  {truth_path}")
     if summary.get("decision_log"):
         print(f"  {'decision log':<{width}}  {summary['decision_log']}")
+    ex = summary.get("explorer")
+    if ex:
+        print(
+            f"  {'explorer':<{width}}  {'done' if ex.get('done') else 'time up'} after"
+            f" {ex.get('explore_s')} s, {ex.get('plans')} plans, known area"
+            f" {ex.get('known_area_first_m2') or 0:.0f} -> {ex.get('known_area_m2', 0):.0f} m^2,"
+            f" {ex.get('travelled_m')} m travelled"
+        )
     if plot is not None:
         print(f"  {'plot':<{width}}  {plot}")
 
@@ -649,7 +708,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--world", default="demo", help="shim world (built-in name or mesh file)")
     p.add_argument("--heading-deg", type=float, default=0.0, help="flight heading, 0 = north")
     p.add_argument(
-        "--pairing", choices=sorted(PAIRINGS), default=DEFAULT_PAIRING, help="model pairing"
+        "--pairing",
+        choices=sorted(PAIRINGS),
+        default=None,
+        help=f"model pairing (default {DEFAULT_PAIRING}; {CAVE_PAIRING} in a cave)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help=f"the world's seed (default {CAVE_SEED} in a cave)"
     )
     p.add_argument("--config", default=str(EXAMPLE_CONFIG), help="daemon configuration")
     p.add_argument(
@@ -666,6 +731,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; 0 if the flight completed with no collision and no violation."""
     args = _parser().parse_args(argv)
+    if args.pairing is None:
+        args.pairing = CAVE_PAIRING if is_cave(args.world) else DEFAULT_PAIRING
+    if args.seed is None and is_cave(args.world):
+        args.seed = CAVE_SEED
     if not (math.isfinite(args.duration) and 2.0 <= args.duration <= 3600.0):
         print("demo: --duration must be in [2, 3600] s", file=sys.stderr)
         return 2

@@ -158,10 +158,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--altitude", type=float, default=2.5)
     ap.add_argument("--no-land", action="store_true")
     args = ap.parse_args(argv)
+    return run_and_report(mission(args), "planner")
+
+
+def run_and_report(coroutine, name: str) -> int:
+    """Run a planner's mission; print its record as one JSON line (0) or why it failed (1)."""
     try:
-        out = asyncio.run(mission(args))
+        out = asyncio.run(coroutine)
     except (RuntimeError, asyncio.TimeoutError) as exc:
-        print(f"planner: failed: {exc}", file=sys.stderr)
+        print(f"{name}: failed: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(out))
     return 0

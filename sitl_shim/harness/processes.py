@@ -1,4 +1,5 @@
-"""The harness's child processes (shim, daemon, planner): ports, command lines, start and stop.
+"""The harness's child processes (shim, daemon, planner or explorer): ports, command lines,
+start and stop.
 
 One place for what the demo, the benchmarks, the PX4 failure measurement and the end-to-end
 tests all do: pick free loopback ports, start ``sitl-shim``, ``backstop run`` and the MAVSDK
@@ -166,6 +167,24 @@ def planner_args(
         "--speed", f"{speed_mps:g}", "--heading-deg", f"{heading_deg:g}",
         "--toward-s", f"{toward_s:.1f}", "--away-speed", f"{away_speed_mps:g}",
         "--away-s", f"{away_s:.1f}",
+    ]  # fmt: skip
+
+
+def explorer_args(
+    ports: Ports,
+    *,
+    box_ned: tuple[float, float, float, float],
+    seconds: float,
+    altitude_m: float = 1.5,
+) -> list[str]:
+    """The frontier explorer as a planner process (``sitl_shim.harness.explorer``) through
+    Backstop's planner port, its clouds from the shim's Zenoh: take off to ``altitude_m``,
+    explore the local-NED box ``box_ned`` (N0, E0, N1, E1) for up to ``seconds``, land."""
+    return [
+        "-m", "sitl_shim.harness.explorer", "--url", f"udpout://127.0.0.1:{ports.planner}",
+        "--zenoh", f"tcp/127.0.0.1:{ports.shim_zenoh}",
+        "--box", ",".join(f"{v:g}" for v in box_ned),
+        "--seconds", f"{seconds:.1f}", "--altitude", f"{altitude_m:g}",
     ]  # fmt: skip
 
 

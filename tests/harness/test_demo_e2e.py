@@ -137,13 +137,13 @@ def test_bad_duration_is_refused_before_anything_starts(tmp_path, capsys):
 # ------------------------------------------------------------- end to end, real processes
 
 
-def _start_demo(out: Path, duration_s: float) -> subprocess.Popen:
+def _start_demo(out: Path, duration_s: float, extra: tuple[str, ...] = ()) -> subprocess.Popen:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env["PYTHONUNBUFFERED"] = "1"
     return subprocess.Popen(
         [sys.executable, "-m", "sitl_shim.harness.demo", "--duration", str(duration_s),
-         "--out", str(out)],
+         "--out", str(out), *extra],
         cwd=REPO_ROOT,
         env=env,
         stdout=subprocess.PIPE,
@@ -272,4 +272,40 @@ def test_ctrl_c_mid_flight_stops_everything_and_still_prints_the_summary(tmp_pat
     assert "summary (ground truth from the shim)" in text
     assert "min true clearance" in text
     # AND no process of the demo is left running
+    assert _live_groups(set(summary["child_pids"].values())) == []
+
+
+@e2e
+@needs_mavsdk
+@needs_proc
+def test_the_cave_demo_explores_through_backstop_safely_and_leaves_no_process(tmp_path):
+    # GIVEN the shim in the small seeded cave, the daemon, and the frontier explorer as the
+    # planner process (lidar over Zenoh, MAVSDK offboard velocity through Backstop), 30 s
+    pytest.importorskip("pyoctomap")
+    proc = _start_demo(tmp_path, 30.0, ("--world", "cave-small"))
+    out = _Lines(proc)
+    # WHEN it runs to the end (take-off, exploration, landing)
+    code = _finish(proc, 150.0)
+    text = out.text()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    truth = json.loads((tmp_path / "truth_summary.json").read_text())
+    # THEN the explorer completed its flight and nothing was hit or came inside the margin
+    assert code == 0, text
+    assert summary["outcome"] == "done"
+    assert (summary["world"], summary["pairing"]) == ("cave-small", "paper")
+    assert truth["collisions"] == 0, text
+    assert truth["violations"] == 0
+    assert truth["min_clearance_m"] >= HARD_MARGIN_M
+    assert summary["offboard_min_clearance_m"] >= HARD_MARGIN_M
+    # AND it explored: flew along the passages (truth) and its map grew past what the first
+    # scan showed (a planner that hovered, or never saw a cloud, fails here)
+    explorer = summary["explorer"]
+    assert explorer is not None, text
+    assert explorer["clouds_inserted"] > 10
+    assert explorer["plans"] >= 1
+    assert explorer["known_area_m2"] > explorer["known_area_first_m2"]
+    assert truth["distance_m"] > 10.0  # take-off and landing are 3 m of it
+    assert "explorer" in text
+    # AND every child exited cleanly and none is left running
+    assert summary["exit_codes"] == {"planner": 0, "daemon": 0, "shim": 0}
     assert _live_groups(set(summary["child_pids"].values())) == []

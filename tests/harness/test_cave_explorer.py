@@ -264,6 +264,35 @@ def test_explorer_heads_for_the_frontier_and_is_done_when_enclosed():
     assert np.allclose(ex(5.1, x)[0], 0.0)
 
 
+def _first_target_centre(lo, hi):
+    """The first plan's target (core x, y) in the half-seen room of the test above."""
+    ex = FrontierExplorer(lo, hi)
+    x = np.zeros(16)
+    x[:3] = (1.5, 0.0, 1.5)
+    ex(0.0, x)
+    walls = [
+        [px, py, z]
+        for px in np.arange(0.5, 9.0, 0.1)
+        for py in (-2.0, 2.0)
+        for z in np.arange(1.0, 2.05, 0.1)
+    ]
+    walls = np.array(walls)
+    ex.observe(walls[np.linalg.norm(walls[:, :2] - x[:2], axis=1) < 4.0], 0.0)
+    ex(1.0, x)
+    assert ex.target is not None
+    return ex.map.geometry.centre_of(ex.target.cell), ex.pursuit.samples_m
+
+
+def test_planning_in_the_known_window_equals_planning_on_the_whole_raster():
+    # GIVEN the same scene in a tight box and in a 200 m x 200 m box (whose raster is mostly
+    # unknown: the planner works in the window round what it knows)
+    small, path_small = _first_target_centre((0.0, -3.0), (12.0, 3.0))
+    large, path_large = _first_target_centre((-100.0, -100.0), (100.0, 100.0))
+    # THEN the target and the path are the same, in world coordinates
+    assert np.allclose(small, large)
+    assert np.allclose(path_small, path_large)
+
+
 # -- the reachable volume ----------------------------------------------------------------------
 @pytest.mark.parametrize("seed", [0, 1])
 def test_most_of_the_small_cave_is_reachable_at_the_vehicles_width(seed):

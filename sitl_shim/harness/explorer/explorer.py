@@ -20,7 +20,7 @@ No I/O and no clock of its own: a process can wrap it later.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from sitl_shim.harness.explorer.frontiers import (
     cluster_frontiers,
     frontier_mask,
 )
+from sitl_shim.harness.explorer.grid import UNKNOWN
 from sitl_shim.harness.explorer.occupancy import OccupancyMap
 from sitl_shim.harness.explorer.pursuit import SplinePursuit
 from sitl_shim.harness.explorer.search import (
@@ -145,17 +146,21 @@ class FrontierExplorer:
         c = self.config
         g = self.map.geometry
         self._attempt_t_s = t_s
-        labels = self.map.plan_labels()
+        # Plan in the window of the raster the map knows: outside it every cell is unknown,
+        # so nothing there is passable, a frontier or a wall; on the full cave's 1200 x 2300
+        # raster the costs and Dijkstra would otherwise take seconds a plan.
+        window, offset = _known_window(self.map.plan_labels(), g.cell_of(pos))
+        labels = self.map.plan_labels()[window]
         cost = cell_costs(
             labels,
             c.inflate_m,
             c.resolution_m,
             c.wall_rings_m,
             c.wall_ring_weight,
-            blocked=self.no_go,
+            blocked=self.no_go[window],
         )
         ok = np.isfinite(cost)
-        start = nearest_passable(ok, g.cell_of(pos), int(math.ceil(1.5 / c.resolution_m)))
+        start = nearest_passable(ok, g.cell_of(pos) - offset, int(math.ceil(1.5 / c.resolution_m)))
         target = None
         path = np.zeros((0, 2), dtype=np.int64)
         if start is not None:
@@ -171,10 +176,12 @@ class FrontierExplorer:
                 c.resolution_m,
                 min_cells=c.min_cluster_cells,
                 size_weight=c.size_weight,
-                excluded=self._given_up,
+                excluded=self._given_up[window],
             )
             if target is not None:
-                path = astar(cost, start, target.cell)
+                path = astar(cost, start, target.cell) + offset
+                cell = (target.cell[0] + int(offset[0]), target.cell[1] + int(offset[1]))
+                target = replace(target, cell=cell)
         if target is None or len(path) == 0:
             self._failed_plans += int(start is not None)
             self.pursuit = None
@@ -298,6 +305,27 @@ class FrontierExplorer:
         if speed > c.max_speed_mps:
             v *= c.max_speed_mps / speed
         return v, 0.0
+
+
+_WINDOW_PAD_CELLS = 2
+"""Unknown cells kept round the known ones: a frontier is a known cell next to an unknown one,
+and the raster's edge does not count as unknown."""
+
+
+def _known_window(labels: np.ndarray, vehicle_cell) -> tuple[tuple[slice, slice], np.ndarray]:
+    """The slices of ``labels`` bounding its known cells and the vehicle's cell, padded by
+    ``_WINDOW_PAD_CELLS``, and the window's offset (i0, j0) in the raster."""
+    rows = np.flatnonzero(np.any(labels != UNKNOWN, axis=1))
+    cols = np.flatnonzero(np.any(labels != UNKNOWN, axis=0))
+    n_i, n_j = labels.shape
+    # a vehicle off the raster (never in a cave's box) counts as at its nearest edge
+    vi = min(max(int(vehicle_cell[0]), 0), n_i - 1)
+    vj = min(max(int(vehicle_cell[1]), 0), n_j - 1)
+    i_lo, i_hi = min([vi, *rows[:1]]), max([vi, *rows[-1:]])
+    j_lo, j_hi = min([vj, *cols[:1]]), max([vj, *cols[-1:]])
+    i0, j0 = max(0, i_lo - _WINDOW_PAD_CELLS), max(0, j_lo - _WINDOW_PAD_CELLS)
+    i1, j1 = min(n_i, i_hi + _WINDOW_PAD_CELLS + 1), min(n_j, j_hi + _WINDOW_PAD_CELLS + 1)
+    return (slice(i0, i1), slice(j0, j1)), np.array([i0, j0], dtype=np.int64)
 
 
 def _voxel_keys(points_m: np.ndarray, voxel_m: float) -> np.ndarray:

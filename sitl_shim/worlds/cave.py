@@ -11,9 +11,9 @@ Method (2.5-D, fast, deterministic per seed):
 2. Each edge becomes a meandering centre line with a width profile between the node widths, with
    random constrictions. A dead end (an edge to a node of degree one) may narrow down to
    ``min_width_m`` (the paper's 0.75 m); every other edge, the entrance and the exit stay at
-   least ``passable_width_m`` (1.5 m) wide, so that the through network is connected at the
+   least ``passable_width_m`` (2 m) wide, so that the through network is connected at the
    vehicle's width (2 x (0.25 m radius + 0.2 m hard margin) = 0.9 m; a passage narrower than
-   that cannot be entered) with room for the soft margin.
+   that cannot be entered) with room for the soft margin and the explorer's plan.
 3. A plan-view field f(n, e) > 0 in free space is rasterised on a fine grid: the union of the
    passages (radius minus distance to the centre line), minus wall roughness and protrusions
    (Gaussian bumps of rock on the walls), but never below ``w / 2 - distance`` (w the edge's
@@ -47,10 +47,13 @@ _ROUGHNESS_M = 0.1
 VEHICLE_CLEARANCE_M = 0.45
 """The vehicle's radius plus the hard margin (0.25 + 0.2 m): a passage narrower than twice this
 cannot be entered."""
-PASSABLE_WIDTH_M = 1.5
-"""The through network's narrowest width: the vehicle's 0.9 m plus room for the filter's soft
-margin (2 x (0.25 + 0.4) = 1.3 m) and the explorer's inflated plan (2 x 0.5 m), with 0.1 m
-to spare each side. Dead ends narrow to ``min_width_m`` (the paper's 0.75 m)."""
+PASSABLE_WIDTH_M = 2.0
+"""The through network's narrowest width. The vehicle needs 0.9 m, the filter's soft margin
+2 x (0.25 + 0.4) = 1.3 m, and the explorer's plan raster 2 x (0.5 m inflation + 0.1 m, a wall
+cell's centre inside the rock face) + one 0.2 m cell = 1.4 m; 2.0 m leaves 0.3 m a side for
+the map's noise and the vehicle's sway (at 1.5 m the explorer found no path through most
+narrow passages: cave-small seed 1 mapped 0.52 of its reachable volume, at 2.0 m 0.98).
+Dead ends narrow to ``min_width_m`` (the paper's 0.75 m)."""
 _WALL_ROWS = 3
 """Wall quads are split into this many rows (~1.2 m): the same planar surface, but less slender
 triangles make both ray casts and distance queries cheaper (measured: 3 rows beat 1, 2 and 4)."""

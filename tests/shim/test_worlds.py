@@ -85,7 +85,7 @@ def test_small_cave_info_is_sane(seed):
     assert east == pytest.approx(60.0, abs=0.01)
     assert info["boundary_openings"] == 2  # one entrance and one exit
     assert 2.3 <= info["height_m"]["p50"] <= 3.7
-    # (narrower than the through network's 1.5 m only in dead ends, which a small cave may
+    # (narrower than the through network's 2 m only in dead ends, which a small cave may
     # lack: the full cave's test keeps the paper's 0.75 m)
     assert info["width_m"]["p0"] >= 0.6  # the min-width core keeps passages flyable
     assert info["passage_length_m"] > 60.0
@@ -161,7 +161,7 @@ def test_cave_rejects_bad_parameters():
 
 
 def test_only_dead_ends_narrow_below_the_passable_width():
-    # GIVEN the same seed with the through network held at 1.5 m, or (as before) everything
+    # GIVEN the same seed with the through network held at 2 m, or (as before) everything
     # allowed down to the paper's 0.75 m
     wide = generate_cave(0, size_m=(40.0, 60.0))
     narrow = generate_cave(0, size_m=(40.0, 60.0), passable_width_m=0.75)

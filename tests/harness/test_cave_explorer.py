@@ -318,29 +318,51 @@ reachable region's rim (within a cell of a wall) may be unknown in one of the fi
 layers because no beam crossed it there; not the last measured value."""
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason=(
-        "open in issue 11 (full coverage of cave-small): measured on seed 1 with the default"
-        " filter (paper preset, graded commit, directional blend, the band's glide): explored"
-        " in 116 s, coverage 0.939 (0.952 on the plan raster) of the 0.95 wanted, filtered /"
-        " desired speed 0.80, 0 violations, 0 collisions, min clearance 0.33 m; before the"
-        " glide the guard stopped the vehicle at passages under ~1.5 m (coverage 0.43)"
-    ),
-)
-def test_explores_cave_small_fully_and_safely():
-    from sitl_shim.harness.cave_bench import run_cave_bench
-
-    report = run_cave_bench("cave-small", seed=1, minutes=4.0)
+def _assert_explored_fully_and_safely(report: dict) -> None:
     ours = report["ours"]
     assert ours["collisions"] == 0
     assert ours["violations"] == 0
     assert ours["min_clearance_m"] >= 0.2
     assert ours["max_speed_mps"] <= 5.5  # the planner caps at 5 m/s; the autopilot overshoots
     assert ours["explored"], "the explorer should find no reachable frontier left"
+    assert ours["ended_by"] == "done"  # and the flight ended there, not at the time limit
+    assert ours["exploration_time_s"] < 4.0 * 60.0
     assert ours["coverage"] >= COVERAGE_MIN, ours
+
+
+@pytest.mark.slow
+def test_explores_cave_small_fully_and_safely_without_disturbance_or_estimate_error():
+    # GIVEN cave-small seed 1, the paper preset and shim, the exact estimate and no gust
+    # (was a strict xfail: the generator let through passages narrow to 0.75 m, and at 1.5 m
+    # the explorer still found no path through most of them)
+    from sitl_shim.harness.cave_bench import run_cave_bench
+
+    # WHEN the explorer flies it through the filter
+    report = run_cave_bench("cave-small", seed=1, minutes=4.0, gust_n=0.0, estimator="ideal")
+    # THEN it maps the reachable volume, stops when done, and keeps the hard margin
+    _assert_explored_fully_and_safely(report)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason=(
+        "open in issue 11 (the paper's conditions): measured on seed 1, the paper preset and"
+        " shim with FilterConfig()'s defaults: explored in 122 s, coverage 0.998, filtered /"
+        " desired speed 0.73, but 4 violations and 1 collision (min true clearance -0.023 m,"
+        " 0.83 m above the start's floor): the paper preset's estimator tube is zero, so the"
+        " px4-sih estimate's error is not in its margins"
+    ),
+)
+def test_explores_cave_small_fully_and_safely_under_the_gust_and_the_px4_sih_estimator():
+    # GIVEN the benchmark's defaults: a gust bounded by 1 N and the px4-sih estimator
+    from sitl_shim.harness.cave_bench import run_cave_bench
+
+    report = run_cave_bench("cave-small", seed=1, minutes=4.0)
+    assert report["disturbance"]["bound_n"] == 1.0
+    assert report["estimator"] == "px4-sih"
+    _assert_explored_fully_and_safely(report)
 
 
 def test_bench_cave_command_line():

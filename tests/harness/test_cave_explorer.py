@@ -264,6 +264,53 @@ def test_explorer_heads_for_the_frontier_and_is_done_when_enclosed():
     assert np.allclose(ex(5.1, x)[0], 0.0)
 
 
+def _first_target_centre(lo, hi):
+    """The first plan's target (core x, y) in the half-seen room of the test above."""
+    ex = FrontierExplorer(lo, hi)
+    x = np.zeros(16)
+    x[:3] = (1.5, 0.0, 1.5)
+    ex(0.0, x)
+    walls = [
+        [px, py, z]
+        for px in np.arange(0.5, 9.0, 0.1)
+        for py in (-2.0, 2.0)
+        for z in np.arange(1.0, 2.05, 0.1)
+    ]
+    walls = np.array(walls)
+    ex.observe(walls[np.linalg.norm(walls[:, :2] - x[:2], axis=1) < 4.0], 0.0)
+    ex(1.0, x)
+    assert ex.target is not None
+    return ex.map.geometry.centre_of(ex.target.cell), ex.pursuit.samples_m
+
+
+def test_planning_in_the_known_window_equals_planning_on_the_whole_raster():
+    # GIVEN the same scene in a tight box and in a 200 m x 200 m box (whose raster is mostly
+    # unknown: the planner works in the window round what it knows)
+    small, path_small = _first_target_centre((0.0, -3.0), (12.0, 3.0))
+    large, path_large = _first_target_centre((-100.0, -100.0), (100.0, 100.0))
+    # THEN the target and the path are the same, in world coordinates
+    assert np.allclose(small, large)
+    assert np.allclose(path_small, path_large)
+
+
+# -- the reachable volume ----------------------------------------------------------------------
+@pytest.mark.parametrize("seed", [0, 1])
+def test_most_of_the_small_cave_is_reachable_at_the_vehicles_width(seed):
+    # GIVEN a small cave, whose passages narrower than the vehicle's 0.9 m are only dead ends
+    from sitl_shim.harness.cave_bench import cave_box_core, reachable_cells
+    from sitl_shim.harness.explorer.grid import GridGeometry
+    from sitl_shim.worlds import load_world
+
+    world = load_world("cave-small", seed=seed)
+    lo, hi = cave_box_core(world)
+    # WHEN the reachable cells are measured from the mesh (distance field, flood fill)
+    reach = reachable_cells(world, GridGeometry.covering(lo, hi, RES))
+    # THEN most of the free plan area is reachable (seed 0 was 11 of 399 m^2 when every
+    # passage could narrow to 0.75 m), and the swept cells never exceed the free area
+    free_m2 = world.info["free_area_m2"]
+    assert 0.5 * free_m2 < reach["area_m2"] <= free_m2
+
+
 # -- one exploration of cave-small, through the filter ---------------------------------------
 COVERAGE_MIN = 0.95
 """Full coverage of the reachable volume, less 5 % for discretisation: a 0.2 m cell at the
@@ -271,29 +318,51 @@ reachable region's rim (within a cell of a wall) may be unknown in one of the fi
 layers because no beam crossed it there; not the last measured value."""
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason=(
-        "open in issue 11 (full coverage of cave-small): measured on seed 1 with the default"
-        " filter (paper preset, graded commit, directional blend, the band's glide): explored"
-        " in 116 s, coverage 0.939 (0.952 on the plan raster) of the 0.95 wanted, filtered /"
-        " desired speed 0.80, 0 violations, 0 collisions, min clearance 0.33 m; before the"
-        " glide the guard stopped the vehicle at passages under ~1.5 m (coverage 0.43)"
-    ),
-)
-def test_explores_cave_small_fully_and_safely():
-    from sitl_shim.harness.cave_bench import run_cave_bench
-
-    report = run_cave_bench("cave-small", seed=1, minutes=4.0)
+def _assert_explored_fully_and_safely(report: dict) -> None:
     ours = report["ours"]
     assert ours["collisions"] == 0
     assert ours["violations"] == 0
     assert ours["min_clearance_m"] >= 0.2
     assert ours["max_speed_mps"] <= 5.5  # the planner caps at 5 m/s; the autopilot overshoots
     assert ours["explored"], "the explorer should find no reachable frontier left"
+    assert ours["ended_by"] == "done"  # and the flight ended there, not at the time limit
+    assert ours["exploration_time_s"] < 4.0 * 60.0
     assert ours["coverage"] >= COVERAGE_MIN, ours
+
+
+@pytest.mark.slow
+def test_explores_cave_small_fully_and_safely_without_disturbance_or_estimate_error():
+    # GIVEN cave-small seed 1, the paper preset and shim, the exact estimate and no gust
+    # (was a strict xfail: the generator let through passages narrow to 0.75 m, and at 1.5 m
+    # the explorer still found no path through most of them)
+    from sitl_shim.harness.cave_bench import run_cave_bench
+
+    # WHEN the explorer flies it through the filter
+    report = run_cave_bench("cave-small", seed=1, minutes=4.0, gust_n=0.0, estimator="ideal")
+    # THEN it maps the reachable volume, stops when done, and keeps the hard margin
+    _assert_explored_fully_and_safely(report)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason=(
+        "open in issue 11 (the paper's conditions): measured on seed 1, the paper preset and"
+        " shim with FilterConfig()'s defaults: explored in 122 s, coverage 0.998, filtered /"
+        " desired speed 0.73, but 4 violations and 1 collision (min true clearance -0.023 m,"
+        " 0.83 m above the start's floor): the paper preset's estimator tube is zero, so the"
+        " px4-sih estimate's error is not in its margins"
+    ),
+)
+def test_explores_cave_small_fully_and_safely_under_the_gust_and_the_px4_sih_estimator():
+    # GIVEN the benchmark's defaults: a gust bounded by 1 N and the px4-sih estimator
+    from sitl_shim.harness.cave_bench import run_cave_bench
+
+    report = run_cave_bench("cave-small", seed=1, minutes=4.0)
+    assert report["disturbance"]["bound_n"] == 1.0
+    assert report["estimator"] == "px4-sih"
+    _assert_explored_fully_and_safely(report)
 
 
 def test_bench_cave_command_line():
@@ -309,6 +378,21 @@ def test_bench_cave_command_line():
         "cave",
         True,
     )
+    # by default the paper's 1 N gust and the px4-sih estimator, no wall-time cap
+    assert (args.gust_n, args.estimator, args.max_wall_minutes) == (1.0, "px4-sih", None)
+    off = _build_parser().parse_args(
+        ["bench", "cave", "--gust-n", "0", "--estimator", "ideal", "--max-wall-minutes", "15"]
+    )
+    assert (off.gust_n, off.estimator, off.max_wall_minutes) == (0.0, "ideal", 15.0)
+
+
+def test_bench_refuses_a_gust_or_wall_cap_out_of_range_before_flying():
+    from sitl_shim.harness.cave_bench import run_cave_bench
+
+    with pytest.raises(ValueError, match="gust_n"):
+        run_cave_bench("cave-small", gust_n=-1.0)
+    with pytest.raises(ValueError, match="max_wall_s"):
+        run_cave_bench("cave-small", max_wall_s=0.0)
 
 
 def test_guard_does_not_import_the_explorer():

@@ -41,7 +41,7 @@ from the first step (h_T about -1 m: the estimator and bias tubes round a hold d
 so the filter sends the escape, push_max straight away from the nearest point, which is the
 remembered floor below: up, at about 0.75 m/s, into the ceiling right above, which the
 VLP-16's +-15 deg never saw from inside the cave. The ceiling enters the cloud only within
-~0.2 m of the body, too late: cave:44 reaches -0.072 m with no fault at all (exact estimate,
+~0.2 m of the body, too late: cave:44 reaches -0.167 m with no fault at all (exact estimate,
 no gust, constant command) and -0.250 m with every fault; cave:53 -0.104 m. What would close
 it: treating space no scan has seen as occupied ("unknown is unsafe"), or an escape that
 never moves into it."""

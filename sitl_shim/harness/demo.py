@@ -728,13 +728,20 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the demo; 0 if the flight completed with no collision and no violation."""
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The demo's options, with the world's defaults filled in (pairing and seed: a cave's,
+    or the obstacle course's)."""
     args = _parser().parse_args(argv)
     if args.pairing is None:
         args.pairing = CAVE_PAIRING if is_cave(args.world) else DEFAULT_PAIRING
     if args.seed is None and is_cave(args.world):
         args.seed = CAVE_SEED
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the demo; 0 if the flight completed with no collision and no violation."""
+    args = parse_args(argv)
     if not (math.isfinite(args.duration) and 2.0 <= args.duration <= 3600.0):
         print("demo: --duration must be in [2, 3600] s", file=sys.stderr)
         return 2

@@ -51,7 +51,7 @@ _SHIM_OK = {"collisions": 0, "violations": 0, "min_clearance_m": 0.5, "hard_marg
 
 
 def _args():
-    return demo._parser().parse_args([])
+    return demo.parse_args([])
 
 
 def test_summary_judges_only_the_offboard_truth_and_needs_the_shims_record():

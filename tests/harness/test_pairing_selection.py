@@ -27,9 +27,13 @@ def test_demo_pairings_fly_a_shim_pairing_against_a_daemon_preset():
     assert demo.PAIRINGS == {"px4-v1.16": ("px4-v1.16", "px4-v1.16"), "paper": ("paper", "paper")}
     for shim_pairing, _preset in demo.PAIRINGS.values():
         assert shim_pairing in pairings.PAIRINGS
-    # AND the default is the shim's default pairing
-    assert demo._parser().parse_args([]).pairing == pairings.DEFAULT_PAIRING == "px4-v1.16"
-    assert demo._parser().parse_args(["--pairing", "paper"]).pairing == "paper"
+    # AND the obstacle course's default is the shim's default pairing, a cave's the paper's
+    assert demo.parse_args([]).pairing == pairings.DEFAULT_PAIRING == "px4-v1.16"
+    assert demo.parse_args(["--world", "cave-small"]).pairing == "paper"
+    assert demo.parse_args(["--pairing", "paper"]).pairing == "paper"
+    assert demo.parse_args(["--world", "cave-small", "--pairing", "px4-v1.16"]).pairing == (
+        "px4-v1.16"
+    )
     # AND the legacy px4 pairing is gone
     for name in ("px4", "px4-v9"):
         with pytest.raises(SystemExit):

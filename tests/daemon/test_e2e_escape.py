@@ -49,8 +49,8 @@ RATE_REASON = (
 
 LEAVE_REASON = (
     "open in issue 9 (the hold against the velocity-bias tube): measured in stop 22, 1 of 4 "
-    "runs here and 1 of 2 clean-clone CI runs left the wall only ~0.56 m in the 3 s after the "
-    "release (wanted > 1.0 m; the passing runs 1.5-3.1 m), never touching it: while the "
+    "runs here and 1 of 2 clean-clone CI runs left the wall only 0.56-0.62 m in the 3 s after "
+    "the release (wanted > 1.0 m; the passing runs 1.5-3.1 m), never touching it: while the "
     "planner commands away, about a third of the filter's steps commit zero (a hold; 134 of "
     "358 in a passing run), whose plan passes where the command's fails, because a "
     "velocity-controlled plan pays PX4's velocity-bias tube and a hold does not; and the "

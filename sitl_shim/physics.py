@@ -395,6 +395,20 @@ class QuadrotorPhysics:
     def on_ground(self) -> bool:
         return self._on_ground
 
+    @property
+    def ground_z_ned_m(self) -> float:
+        """The ground plane's z (NED, m) the vehicle rests on and cannot pass."""
+        return float(self._p[_P_GROUND])
+
+    def set_ground_z_ned_m(self, ground_z_ned_m: float) -> None:
+        """Move the ground plane to z (NED, m), e.g. to the terrain under a landing vehicle.
+
+        A vehicle below the new plane is put on it by the next step's contact."""
+        z = float(ground_z_ned_m)
+        if not (math.isfinite(z) and abs(z) <= 1e4):
+            raise ValueError(f"ground_z_ned_m = {ground_z_ned_m!r} must be finite, |z| <= 1e4")
+        self._p[_P_GROUND] = z
+
 
 def bench_physics(seconds: float = 10.0, dt_s: float = 0.001) -> dict:
     """Steps per second of physics + velocity controller at 1 kHz in process, and the resulting

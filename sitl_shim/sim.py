@@ -15,9 +15,15 @@ can fly it as fast as the CPU allows:
   per body axis and the position error per NED axis; the autopilot flies on the estimate, and
   ODOMETRY reports those variances as its covariance;
 - lidar scans at the lidar's rate (``on_scan`` callbacks, ``last_scan``);
-- truth (``TruthRecorder``) at every physics step while the vehicle is airborne: below
-  ``body_radius_m + hard_margin_m`` above the ground plane (lift-off and touch-down) it is not
-  recorded, so standing on the ground is not a collision;
+- truth (``TruthRecorder``) at every physics step while the vehicle is airborne: in take-off
+  and landing, below ``(body_radius_m + hard_margin_m) / cos(30 deg)`` above the ground plane
+  (lift-off and touch-down, on a floor sloping up to 30 deg) it is not recorded, so standing
+  on the ground is not a collision; in any other mode every step is;
+- the ground plane starts at the start position; while the autopilot lands (LAND, RTL) it is
+  moved to the world's surface under the vehicle (a ray cast straight down; the start's plane
+  where nothing is below), so a landing on a cave floor higher or lower than the start, or on
+  an obstacle's top, touches down on that surface instead of passing into it or stopping in
+  the air;
 - MAVLink links (``MavlinkVehicle``): bytes in through :meth:`handle_mavlink`, bytes out from
   :meth:`outgoing_mavlink`.
 
@@ -208,7 +214,13 @@ class Simulation:
 
             clearance = TruthClearance(self.world, self.airframe.body_radius_m)
             self.truth = TruthRecorder(clearance, self.hard_margin_m)
-        self._truth_floor_m = self.airframe.body_radius_m + self.hard_margin_m
+        # A floor sloping at up to _GROUND_SLOPE_RAD comes within body radius + hard margin of
+        # the body's centre while its height over the ground straight below is still the
+        # larger (distance = height * cos(slope)): the take-off and landing band covers that.
+        self._truth_floor_m = (self.airframe.body_radius_m + self.hard_margin_m) / math.cos(
+            _GROUND_SLOPE_RAD
+        )
+        self._terrain_scene = None  # built on the first landing (a ray cast needs the mesh)
         self.airborne_time_s = 0.0
         self.distance_m = 0.0
         self._speed_integral = 0.0
@@ -470,6 +482,8 @@ class Simulation:
         self._output_yaw_rate = out.yaw_rate_radps
         if self.px4_control is not None:
             self._tick_px4_control(out, est, dt_ap, out.armed and not was_armed)
+        if self.autopilot.mode in _LANDING_MODES and not self.physics.on_ground:
+            self._follow_terrain()
         texts = self.autopilot.drain_statustexts()
         for link in self.links:
             if link.incoming_faults is not None:
@@ -536,13 +550,27 @@ class Simulation:
         if self.t_s >= self._next_scan_t:
             self._scan()
 
+    def _follow_terrain(self) -> None:
+        """Put the ground plane on the world's surface straight below the vehicle (if any)."""
+        if self._terrain_scene is None:
+            from sitl_shim._o3d import import_open3d
+            from sitl_shim.lidar import build_scene
+
+            self._terrain_scene = build_scene(self.world)
+            self._o3d = import_open3d()
+        p = self.physics._x
+        ray = np.array([[p[0], p[1], p[2], 0.0, 0.0, 1.0]], dtype=np.float32)
+        hit = float(self._terrain_scene.cast_rays(self._o3d.core.Tensor(ray))["t_hit"].numpy()[0])
+        ground = float(p[2]) + hit if math.isfinite(hit) else self.airframe.ground_z_ned_m
+        self.physics.set_ground_z_ned_m(ground)
+
     def _record_truth(self) -> None:
         phys = self.physics
         px, py, pz, vx, vy, vz = phys._x[0:6].tolist()
         # Resting on the ground, and the climb out of / descent into it (take-off, landing),
         # are not clearance events. Any other flight that low is: a vehicle that sinks to
         # the floor in offboard (a biased vertical estimate) is inside the margin.
-        low = self.airframe.ground_z_ned_m - pz < self._truth_floor_m
+        low = phys.ground_z_ned_m - pz < self._truth_floor_m
         if phys.on_ground or (low and self.autopilot.mode in _GROUND_PHASES):
             self._last_truth_pos = None
             return
@@ -584,5 +612,9 @@ class Simulation:
 # Modes in which the vehicle leaves or reaches the ground: below the truth floor (body radius +
 # hard margin) in them it is taking off or landing, not flying into the floor.
 _GROUND_PHASES = frozenset({FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RTL})
+_LANDING_MODES = frozenset({FlightMode.LAND, FlightMode.RTL})
+_GROUND_SLOPE_RAD = math.radians(30.0)
+"""The steepest floor a take-off or landing is exempted on (a cave's floor cells are far
+flatter: cave-small's centre-line floor changes by <= 0.7 m over its length)."""
 
 __all__ = ["Scan", "Simulation", "VELOCITY_TYPE_MASK", "open_world"]

@@ -251,3 +251,38 @@ def test_sinking_to_the_floor_in_offboard_is_a_violation_and_landing_is_not(wall
     client.run(12.0)
     assert sim.landed
     assert sim.summary()["violations"] == before
+
+
+def _floor_below_z(world, north_east, from_z: float) -> float:
+    from sitl_shim._o3d import import_open3d
+    from sitl_shim.lidar import build_scene
+
+    o3d = import_open3d()
+    ray = np.array([[north_east[0], north_east[1], from_z, 0.0, 0.0, 1.0]], dtype=np.float32)
+    hit = build_scene(world).cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0]
+    return from_z + float(hit)
+
+
+@pytest.mark.parametrize("floor", ["higher", "lower"])
+def test_a_landing_touches_down_on_the_cave_floor_under_the_vehicle(floor):
+    # GIVEN the small cave, whose floor rises and falls about the start's height, and a vehicle
+    # hovering 1.2 m over the centre-line point where the floor is highest (or lowest)
+    world = load_world("cave-small", seed=1)
+    line = world.info["centerline_ned"]
+    floors = np.array([_floor_below_z(world, p[:2], float(p[2])) for p in line])
+    k = int(np.argmin(floors) if floor == "higher" else np.argmax(floors))
+    floor_z = float(floors[k])
+    assert abs(floor_z - world.start_ned[2]) > 0.25  # the case is real: not the start's plane
+    sim = _hovering(Simulation(world, mavlink=False))
+    sim.physics.reset([line[k][0], line[k][1], floor_z - 1.2], on_ground=False)
+    sim.run_for(0.02)
+    # WHEN it lands there
+    assert sim.land().accepted
+    sim.run_for(6.0)
+    # THEN it rests on that floor (neither inside it nor in the air over it), and the descent
+    # onto it is a landing, not a clearance event
+    assert sim.landed
+    assert sim.position_ned[2] == pytest.approx(floor_z, abs=0.01)
+    s = sim.summary()
+    assert s["collisions"] == 0
+    assert s["violations"] == 0

@@ -69,7 +69,8 @@ A typical step (state, command, cloud and a nearest point) is 292 bytes, 301 wit
 instead of the last step's decision (``SafetyFilter.note_sent``; a ``reset`` is all zeros).
 
 Reading yields dicts: ``{"kind": "header", ...JSON...}``, ``{"kind": "cloud", "cloud_id",
-"stamp_s", "points" (N, 3) float64, "ages_s" (N,) float64 | None}``, ``{"kind": "sent",
+"stamp_s", "points" (N, 3) float64, "ages_s" (N,) float64 | None, "views"
+ObservedViews | None}``, ``{"kind": "sent",
 "now_s", "command" (4,)}`` and
 ``{"kind": "step", "now_s", "state": {"stamp_s", "x"} | None, "command": {"stamp_s", "v_des",
 "yaw_rate"} | None, "cloud_id": int | None, "decision": {...}}`` whose decision has the keys of
@@ -219,8 +220,14 @@ def encode_header(
     return json.dumps(doc, default=_json_default, separators=(",", ":")).encode()
 
 
-def encode_cloud(cloud_id: int, stamp_s: float, points: object, level: int = 1) -> bytes:
-    """The cloud payload: float32 when lossless, else float64; shuffled, zlib ``level``."""
+def encode_cloud(
+    cloud_id: int, stamp_s: float, points: object, level: int = 1, views: object = None
+) -> bytes:
+    """The cloud payload: float32 when lossless, else float64; shuffled, zlib ``level``.
+
+    Then, as further zlib streams: the points' ages (f64, when any is not 0 or when views
+    follow), and the views (``ObservedViews``: V rows of origin x, y, z, tan_up, tan_down,
+    range, f64)."""
     pts = getattr(points, "points", points)  # a PointIndex logs its indexed points
     arr = np.asarray(pts, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3:
@@ -238,11 +245,16 @@ def encode_cloud(cloud_id: int, stamp_s: float, points: object, level: int = 1) 
     head = _CLOUD_HEAD.pack(int(cloud_id), float(stamp_s), arr.shape[0], itemsize)
     out = head + zlib.compress(shuffled.tobytes(), level)
     ages = getattr(points, "ages_s", None)
-    if ages is not None and np.any(np.asarray(ages) != 0.0):
+    if views is not None and ages is None:
+        ages = np.zeros(arr.shape[0])
+    if ages is not None and (views is not None or np.any(np.asarray(ages) != 0.0)):
         ages = np.ascontiguousarray(ages, dtype="<f8")
         if ages.shape != (arr.shape[0],):
             raise ValueError(f"ages_s must have shape ({arr.shape[0]},), got {ages.shape}")
         out += zlib.compress(ages.tobytes(), level)
+    if views is not None:
+        rows = np.ascontiguousarray(views.as_rows(), dtype="<f8")
+        out += zlib.compress(rows.tobytes(), level)
     return out
 
 
@@ -393,14 +405,19 @@ class DecisionLogWriter:
             self._header = (filter_config, str(model_preset), dict(extra or {}))
             self._guard(lambda: self._append(KIND_HEADER, self._header_payload()))
 
-    def write_cloud(self, cloud_id: int, stamp_s: float, points: object) -> None:
+    def write_cloud(
+        self, cloud_id: int, stamp_s: float, points: object, views: object = None
+    ) -> None:
         """Record a cloud the filter is about to use (call when it changes).
 
         ``stamp_s`` must be the ``CloudSnapshot.stamp_s`` the filter sees; ``points`` the
-        indexed points (``index.points``) or the ``PointIndex`` itself. Compression runs
+        indexed points (``index.points``) or the ``PointIndex`` itself; ``views`` its
+        ``CloudSnapshot.views``. Compression runs
         outside the lock, so a cloud thread never holds up the control loop's steps.
         """
-        payload = self._encode(encode_cloud, cloud_id, stamp_s, points, self.cloud_zlib_level)
+        payload = self._encode(
+            encode_cloud, cloud_id, stamp_s, points, self.cloud_zlib_level, views
+        )
         if payload is None:
             return
         with self._lock:
@@ -720,11 +737,22 @@ def _decode_cloud(p: bytes) -> dict:
         raise ValueError(f"cloud itemsize {itemsize} is not 4 or 8")
     stream = zlib.decompressobj()
     raw = stream.decompress(p[_CLOUD_HEAD.size :]) + stream.flush()
-    ages = None
+    ages = views = None
     if stream.unused_data:
-        ages = np.frombuffer(zlib.decompress(stream.unused_data), dtype="<f8").astype(np.float64)
+        ages_stream = zlib.decompressobj()
+        ages_raw = ages_stream.decompress(stream.unused_data) + ages_stream.flush()
+        ages = np.frombuffer(ages_raw, dtype="<f8").astype(np.float64)
         if ages.shape[0] != n:
             raise ValueError(f"cloud {cloud_id}: {ages.shape[0]} ages for {n} points")
+        if not np.any(ages != 0.0):
+            ages = None
+        if ages_stream.unused_data:
+            from companion.core.observed_space import ObservedViews
+
+            rows = np.frombuffer(zlib.decompress(ages_stream.unused_data), dtype="<f8")
+            if rows.shape[0] % 6:
+                raise ValueError(f"cloud {cloud_id}: views of {rows.shape[0]} values")
+            views = ObservedViews.from_rows(rows.reshape(-1, 6))
     if len(raw) != n * 3 * itemsize:
         raise ValueError(f"cloud {cloud_id}: {len(raw)} bytes for {n} points")
     dtype = np.dtype("<f4") if itemsize == 4 else np.dtype("<f8")
@@ -737,6 +765,7 @@ def _decode_cloud(p: bytes) -> dict:
         "stamp_s": stamp,
         "points": points,
         "ages_s": ages,
+        "views": views,
     }
 
 

@@ -292,7 +292,7 @@ class _Replayer:
             self.report.reordered_clouds += 1
         index = PointIndex(tree_from_ordered_points(points), ages_s=rec.get("ages_s"))
         cid = int(rec["cloud_id"])
-        self.clouds[cid] = CloudSnapshot(rec["stamp_s"], index)
+        self.clouds[cid] = CloudSnapshot(rec["stamp_s"], index, views=rec.get("views"))
         self.clouds.move_to_end(cid)
         while len(self.clouds) > _MAX_CLOUDS:
             self.clouds.popitem(last=False)
@@ -466,6 +466,8 @@ def _dump(path: str) -> int:
                 out["n_points"] = int(rec["points"].shape[0])
                 del out["points"]
                 ages = out.pop("ages_s", None)
+                views = out.pop("views", None)
+                out["n_views"] = 0 if views is None else len(views)
                 out["max_age_s"] = None if ages is None else float(ages.max(initial=0.0))
             elif rec["kind"] == "step":
                 if rec["state"] is not None:

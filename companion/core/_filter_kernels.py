@@ -159,6 +159,10 @@ TUBE_COMMIT_FLOOR = 16
 # memory kept out of view carry their own age on top (with_growth in the index).
 TUBE_RHO_RATE_Z = 17
 TUBE_RHO_MAX_Z = 18
+# How far straight up and down from the vehicle the space is observed (m, this step;
+# companion.core.observed_space; inf: no views): the escape's vertical room.
+TUBE_OBSERVED_UP = 19
+TUBE_OBSERVED_DOWN = 20
 # From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
 # half-width (the peak position deviation an initial-integral error causes, both horizontal
 # axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's,
@@ -166,7 +170,7 @@ TUBE_RHO_MAX_Z = 18
 # bounds beta_h and beta_v in them): r_h_vel(t_k), r_h_hold(t_k), r_v_vel(t_k), r_v_hold(t_k),
 # its horizontal radius and vertical half-height while velocity-controlled and once the hold
 # has begun; then t_k (s).
-TUBE_INT_G = 19
+TUBE_INT_G = 21
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity, the escape (away
 # from the nearest point at push_max, through the performance filter; tried last).
 C_CANDIDATE = 0
@@ -1338,6 +1342,8 @@ def filter_core(x0, v_des, yaw_des, prev_cmd, tree, ptree, cfg, ws):
     v_b = out[O_V_B : O_V_B + 3]
     out[O_PERF_LIMITED] = _constrain(v_des, n_dirs, v_perf, cfg, ws)
     _constrain(cmd[0:3], n_dirs, v_b, cfg, ws)
+    _keep_observed(v_perf, v_des[2], cfg, ws)
+    _keep_observed(v_b, 0.0, cfg, ws)
 
     # The blend (eqs. 22-23).
     # sample 0's tightened h in the zero plan (the recovery rule needs it)
@@ -1635,6 +1641,30 @@ def _rank(k_a, hm_a, ap_a, k_b, hm_b, ap_b):
 
 
 @njit(cache=True)
+def _vertical_room(observed_m, cfg):
+    """The vertical speed (m/s) the filter may add towards the edge of observed space
+    observed_m away: push_gain x the room left above the hard margin (inf: no edge)."""
+    if observed_m == math.inf:
+        return math.inf
+    return max(cfg.push_gain * (observed_m - cfg.radius_m - cfg.hard_m), 0.0)
+
+
+@njit(cache=True)
+def _keep_observed(v, asked_z, cfg, ws):
+    """Clamp v[2] (core z up, m/s) so that the filter does not itself move the vehicle up or
+    down into space no scan could see (DESIGN §3.8; the column's room in ws.tube, this
+    step's): slowing as for a surface at the column's end. asked_z, the planner's own vertical
+    speed, is kept (the barrier judges it): only what the filter adds (a push-out, the
+    escape) is clamped. A +-15 deg lidar never sees the ceiling right over its head."""
+    up = max(_vertical_room(ws.tube[TUBE_OBSERVED_UP], cfg), asked_z)
+    down = max(_vertical_room(ws.tube[TUBE_OBSERVED_DOWN], cfg), -asked_z)
+    if v[2] > up:
+        v[2] = up
+    elif v[2] < -down:
+        v[2] = -down
+
+
+@njit(cache=True)
 def _escape_velocity(tree, i_near, px, py, pz, v_b, v_perf, n_dirs, out, cfg, ws):
     """The escape into out (3,): cfg.push_max away from the nearest point, through the
     performance filter (so that it does not run into another surface it sees); True if it is
@@ -1645,7 +1675,9 @@ def _escape_velocity(tree, i_near, px, py, pz, v_b, v_perf, n_dirs, out, cfg, ws
     scratch[0] = -cfg.push_max * ux
     scratch[1] = -cfg.push_max * uy
     scratch[2] = -cfg.push_max * uz
+    _keep_observed(scratch, 0.0, cfg, ws)
     _constrain(scratch[0:3], n_dirs, out, cfg, ws)
+    _keep_observed(out, 0.0, cfg, ws)
     own = (
         abs(out[0]) + abs(out[1]) + abs(out[2]) > _SAME_MPS
         and abs(out[0] - v_b[0]) + abs(out[1] - v_b[1]) + abs(out[2] - v_b[2]) > _SAME_MPS
@@ -1713,6 +1745,8 @@ def state_is_sane(x, max_pos, max_vel, max_rate, max_motor, max_yaw, max_roll, m
 
 def _tube(n_traj_rows):
     tube = np.zeros(TUBE_INT_G + 7 * n_traj_rows)
+    tube[TUBE_OBSERVED_UP] = math.inf
+    tube[TUBE_OBSERVED_DOWN] = math.inf
     tube[TUBE_INT_GZ_AT] = TUBE_INT_G + n_traj_rows
     tube[TUBE_BIAS_AT] = TUBE_INT_G + 2 * n_traj_rows
     tube[TUBE_T_AT] = TUBE_INT_G + 6 * n_traj_rows

@@ -46,9 +46,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core import _index_kernels as _k
+from companion.core.observed_space import ObservedViews, upright_band_tans
 from companion.core.spatial_index import PointIndex, _as_cloud, _as_vec3
 
 __all__ = ["CloudMemory", "SensorView"]
+
+_VIEW_SPACING_M = 0.1
+"""Views whose origins are closer than this are one (m): a hovering vehicle's scans."""
+_MAX_VIEWS = 1024
+"""Views kept at most (the oldest go first): 30 s of 10 Hz scans at >= 1 m/s, ~0.1 ms to
+scan through in ``observed_column_m``."""
 
 
 def _finite_time(value: object, name: str) -> float:
@@ -150,6 +157,11 @@ class CloudMemory:
     after it was last seen. Scans inserted without a view are evidence against every voxel
     (the conservative-for-memory, unsafe-for-blind-zones behaviour of plain time ageing).
 
+    Views: every scan given with a :class:`SensorView` is also remembered as a field of view
+    (``observed_views``, for ``companion.core.observed_space``: which space some scan could
+    see), for ``blind_max_age_s``; a view whose origin is within ``_VIEW_SPACING_M`` of the
+    last one kept is merged into it (a hovering vehicle's scans), at most ``_MAX_VIEWS``.
+
     Counters: ``inserted`` (voxels created or refreshed), ``rejected`` (points rejected:
     non-finite, beyond +-2**20 voxels from the origin -- 104 km at 0.1 m -- or in a rejected
     scan),
@@ -198,12 +210,14 @@ class CloudMemory:
     # ---------------------------------------------------------------------------------------
 
     def clear(self) -> None:
-        """Forget every voxel and the newest stamp (counters are kept)."""
+        """Forget every voxel, view and the newest stamp (counters are kept)."""
         self._keys = np.empty(0, dtype=np.int64)  # sorted ascending
         self._points = np.empty((0, 3), dtype=np.float64)
         self._stamps = np.empty(0, dtype=np.float64)  # ageing stamps (see class doc)
         self._seen = np.empty(0, dtype=np.float64)  # when each voxel was last observed
         self._newest_s = -math.inf
+        # Remembered views: origin x, y, z, tan_up, tan_down, range, stamp (one row each).
+        self._views = np.empty((0, 7), dtype=np.float64)
 
     @property
     def point_error_m(self) -> float:
@@ -279,6 +293,7 @@ class CloudMemory:
         self._seen = _carry_seen(old_keys, old_seen, new_keys, self._keys, self._stamps, stamp)
         if view is not None:
             self._age_only_what_was_visible(view, stamp)
+            self._remember_view(view, stamp)
         self.inserted += changed
         self.evicted += aged
         if self._keys.shape[0] > self.max_stored:
@@ -300,6 +315,30 @@ class CloudMemory:
         idx = idx[~view.sees(self._points[idx])]
         cap = self._seen[idx] + (self.blind_max_age_s - self.max_age_s)
         self._stamps[idx] = np.maximum(self._stamps[idx], np.minimum(stamp, cap))
+
+    def _remember_view(self, view: SensorView, stamp: float) -> None:
+        up, down = upright_band_tans(
+            view.rotation_world_from_sensor, view.elevation_min_rad, view.elevation_max_rad
+        )
+        row = np.array([*view.origin_m, up, down, float(view.max_range_m), stamp])
+        views = self._views
+        if len(views) and np.linalg.norm(views[-1, 0:3] - row[0:3]) <= _VIEW_SPACING_M:
+            last = views[-1]
+            last[3:6] = np.minimum(last[3:6], row[3:6])  # the narrower of the two
+            last[6] = max(last[6], stamp)
+            return
+        views = np.vstack([views, row[None, :]])
+        if len(views) > _MAX_VIEWS:
+            views = views[-_MAX_VIEWS:]
+        self._views = views
+
+    def observed_views(self, now_s: float) -> ObservedViews | None:
+        """The views of the scans of the last ``blind_max_age_s`` at ``now_s`` (None: none)."""
+        now = _finite_time(now_s, "now_s")
+        views = self._views[now - self._views[:, 6] <= self.blind_max_age_s]
+        if len(views) == 0:
+            return None
+        return ObservedViews(views[:, 0:3], views[:, 3], views[:, 4], views[:, 5])
 
     def _select(self, keep: np.ndarray) -> None:
         self.evicted += int(keep.shape[0] - np.count_nonzero(keep))

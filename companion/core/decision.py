@@ -165,12 +165,17 @@ class CloudSnapshot:
     ``stamp_s`` each point is (a memory's out-of-view points, ``CloudMemory
     .snapshot_with_ages``); with ``FilterConfig.estimate_cover_point_age`` the estimator tube
     grows by it, point by point.
+
+    ``views`` (optional, ``CloudMemory.observed_views``): the remembered scans' fields of
+    view; with them the escape moves vertically only within observed space
+    (``companion.core.observed_space``). None: every direction counts as observed.
     """
 
     stamp_s: float
     index: object
     perf_index: object | None = None
     point_error_m: float = 0.0
+    views: object | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stamp_s", float(self.stamp_s))
@@ -187,6 +192,7 @@ class CloudSnapshot:
         *,
         perf_voxel_m: float | None = 0.1,
         point_error_m: float = 0.0,
+        views: object | None = None,
         **build: object,
     ) -> CloudSnapshot:
         """Index ``points`` (``PointIndex.build(points, **build)``) and, if ``perf_voxel_m``,
@@ -197,7 +203,7 @@ class CloudSnapshot:
         perf = None
         if perf_voxel_m is not None:
             perf = PointIndex.build(index.points, voxel_m=perf_voxel_m)
-        return cls(stamp_s, index, perf, point_error_m)
+        return cls(stamp_s, index, perf, point_error_m, views)
 
 
 _ZERO3 = np.zeros(3)

@@ -216,6 +216,7 @@ from companion.core.decision import (
 )
 from companion.core.filter_config import FilterConfig
 from companion.core.integral_tube import anti_windup_bounds_mps2, integral_sensitivity_per_axis
+from companion.core.observed_space import observed_column_m
 from companion.core.params import ModelParams
 from companion.core.performance_filter import BAND_TABLE_DV_MPS, band_table
 
@@ -223,6 +224,8 @@ __all__ = ["CloudSnapshot", "Command", "Decision", "Reason", "SafetyFilter", "Ve
 
 # Distances beyond this are irrelevant to any margin: the queries stop looking there.
 _UPPER_M = 1.0e3
+# The escape's vertical room is looked for this far (m): more is never needed at push_max.
+_OBSERVED_COLUMN_MAX_M = 20.0
 # The rollout schedule (module doc, "Rollout schedule"): the backup's first FINE_BACKUP_S at
 # dt_s (the attitude and thrust transient of a new setpoint), then coarse_dt_s.
 FINE_BACKUP_S = 0.2
@@ -369,6 +372,7 @@ class SafetyFilter:
         tube[fk.TUBE_WINDOW] = self.estimate_error.window_s
         # Each point's own age (FilterConfig.estimate_cover_point_age; module doc, A2).
         self._cover_point_age = bool(config.estimate_cover_point_age)
+        self._escape_within_observed = bool(config.escape_within_observed)
         self._age_growth = self.estimate_error.age_growth()
         if self._cover_point_age:
             e = self.estimate_error
@@ -514,6 +518,13 @@ class SafetyFilter:
         ws = self._ws
         ws.tube[fk.TUBE_AGE] = abs(c_age)
         ws.tube[fk.TUBE_POINT] = cloud.point_error_m
+        up = down = math.inf
+        if self._escape_within_observed and cloud.views is not None:
+            up, down = observed_column_m(
+                state.x[0:3], cloud.views, self.vehicle_radius_m, _OBSERVED_COLUMN_MAX_M
+            )
+        ws.tube[fk.TUBE_OBSERVED_UP] = up
+        ws.tube[fk.TUBE_OBSERVED_DOWN] = down
         out = ws.out
         x = self._x
         x[0:16] = state.x

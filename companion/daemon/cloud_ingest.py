@@ -219,5 +219,6 @@ class CloudIngest:
         # passed on: covered, it leaves a 1.5 m corridor no room (measured through processes);
         # the guarantee's list in the README says so.
         index = PointIndex.build(points, ages_s=ages)
-        self.snapshot = CloudSnapshot(self.last_observation_s, index)
+        views = self.memory.observed_views(now)
+        self.snapshot = CloudSnapshot(self.last_observation_s, index, views=views)
         return self.snapshot

@@ -69,6 +69,7 @@ from companion.config import ConfigError, DaemonConfig, load_config
 from companion.core import params as core_params
 from companion.core.decision import Decision, Reason
 from companion.core.model import PredictionModel
+from companion.core.observed_space import ObservedViews
 from companion.core.safety_filter import SafetyFilter
 from companion.daemon.cloud_ingest import CloudIngest, stamp_to_vehicle
 from companion.daemon.command_ingest import CommandIngest
@@ -393,7 +394,7 @@ class Runtime:
         self.filter.prepare_cloud(snap)  # (its O(M) part here, not in the control loop)
         self._snapshot_id += 1
         if self._decision_log is not None and self.cfg.log.decision_log_clouds:
-            self._decision_log.write_cloud(self._snapshot_id, snap.stamp_s, snap.index)
+            self._decision_log.write_cloud(self._snapshot_id, snap.stamp_s, snap.index, snap.views)
         self._snapshot = (self._snapshot_id, snap)
         if isinstance(self.clouds, _CloudProcess):
             self._obstacle_msg = self.clouds.obstacle_msg  # the worker built it
@@ -970,7 +971,12 @@ def _cloud_worker_main(conn, cloud_config, nice: int = 0) -> None:  # pragma: no
         tree, obstacle = (), None
         if res.accepted:
             index = ingest.snapshot.index
-            tree = (*index.tree, index.ages_s if index.ages_s is not None else np.zeros(0))
+            views = ingest.snapshot.views
+            tree = (
+                *index.tree,
+                index.ages_s if index.ages_s is not None else np.zeros(0),
+                np.zeros((0, 6)) if views is None else views.as_rows(),
+            )
             obstacle = obstacle_message(
                 ingest.snapshot_points, poses.pose_at(res.stamp_s), res.stamp_s
             )
@@ -1047,10 +1053,11 @@ class _CloudProcess:
         self.last_observation_s = last_obs
         self.last_error = last_error
         if tree:
-            # the tree's arrays, then the points' ages (empty: none)
-            *arrays, ages = tree
+            # the tree's arrays, then the points' ages and the views (empty: none)
+            *arrays, ages, view_rows = tree
             index = PointIndex(tuple(arrays), ages_s=ages if ages.shape[0] else None)
-            self.snapshot = CloudSnapshot(last_obs, index)
+            views = ObservedViews.from_rows(view_rows) if view_rows.shape[0] else None
+            self.snapshot = CloudSnapshot(last_obs, index, views=views)
             self.snapshot_points = index.points
             self.obstacle_msg = obstacle
         return res

@@ -455,7 +455,9 @@ def run_closed_loop(
         stamp = newest if math.isfinite(newest) else now_s
         # each point's age at the stamp, as the daemon's ingest passes it (the filter's
         # estimate_cover_point_age grows the tube by it)
-        cloud = CloudSnapshot.from_points(stamp, pts, ages_s=ages)
+        cloud = CloudSnapshot.from_points(
+            stamp, pts, ages_s=ages, views=memory.observed_views(now_s)
+        )
         cloud_sizes.append(int(pts.shape[0]))
         if observe is not None:
             observe(pts, stamp)

@@ -30,6 +30,7 @@ from companion.core.integral_tube import (
     integral_sensitivity_per_axis,
 )
 from companion.core.model import PredictionModel
+from companion.core.observed_space import ObservedViews
 from companion.core.params import DEFAULT_PRESET, PRESETS, PX4_SIH_ESTIMATE, get_preset
 from companion.core.safety_filter import (
     CloudSnapshot,
@@ -47,6 +48,7 @@ RADIUS = PAPER.airframe.vehicle_radius_m
 CFG = FilterConfig(horizon_s=2.0)
 CFG_PX4 = FilterConfig()  # the px4-v1.16 preset's recommended horizon
 PRESET_NAMES = sorted(PRESETS)
+TAN_15 = math.tan(math.radians(15.0))  # a VLP-16's band
 
 
 def make_filter(cfg: FilterConfig = CFG) -> SafetyFilter:
@@ -181,6 +183,7 @@ def kernel_tube(
     rows = len(times)
     tube = np.zeros(fk.TUBE_INT_G + 7 * rows)
     tube[0:7] = tube7
+    tube[fk.TUBE_OBSERVED_UP] = tube[fk.TUBE_OBSERVED_DOWN] = math.inf
     tube[fk.TUBE_INT_BOUND] = int_bound
     tube[fk.TUBE_INT_BOUND_Z] = int_bound_z
     tube[fk.TUBE_INT_GZ_AT] = fk.TUBE_INT_G + rows
@@ -512,6 +515,33 @@ def test_inside_an_old_floors_grown_tube_the_vehicle_is_sent_up(height_m):
     push_max = filt.config.push_max_mps
     assert d.v_safe[2] > 0.5 * push_max
     assert np.linalg.norm(d.v_safe) <= 2.0 * push_max
+
+
+@pytest.mark.parametrize("height_m", [0.7, 1.0, 1.6])
+def test_the_filter_sends_the_vehicle_up_only_into_space_a_scan_has_seen(height_m):
+    # GIVEN px4-v1.16 hovering over a floor 10 s old (inside its grown tube, or near it, so
+    # that a push-out or the escape moves away from it: up), with nothing above in the cloud
+    old = _old_floor(age_s=10.0)
+    filt, model = preset_rig("px4-v1.16")
+    x = model.hover_state(np.array([0.0, 0.0, height_m]))
+    here = ObservedViews(x[None, 0:3], [TAN_15], [TAN_15], [100.0])
+    # WHEN every scan was taken from where it hovers (a +-15 deg lidar never sees above it)
+    blind = CloudSnapshot(old.stamp_s, old.index, views=here)
+    d = filt.step(VehicleState(0.0, x), blind, Command(0.0, (0.0,) * 3), 0.0)
+    # THEN nothing the filter sends climbs: the space over its head was never observed
+    assert d.v_safe[2] <= 1e-9
+    # AND once a scan from 10 m back saw that space (2.7 m of it), the same step climbs
+    back = ObservedViews(
+        np.array([x[0:3], x[0:3] - [10.0, 0.0, 0.0]]), [TAN_15] * 2, [TAN_15] * 2, [100.0] * 2
+    )
+    seen = CloudSnapshot(old.stamp_s, old.index, views=back)
+    filt2, _ = preset_rig("px4-v1.16")
+    d2 = filt2.step(VehicleState(0.0, x), seen, Command(0.0, (0.0,) * 3), 0.0)
+    assert d2.v_safe[2] > 0.5 * filt2.config.push_max_mps
+    # AND the planner's own climb is not the filter's to stop there (the barrier judges it)
+    filt3, _ = preset_rig("px4-v1.16")
+    d3 = filt3.step(VehicleState(0.0, x), blind, Command(0.0, (0.0, 0.0, 1.0)), 0.0)
+    assert d3.v_perf[2] >= 1.0 - 1e-9
 
 
 def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_hold():

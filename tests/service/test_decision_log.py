@@ -161,6 +161,31 @@ def test_cloud_points_round_trip_exactly(tmp_path_factory, points, as32):
     assert rec["points"].shape == (points.shape[0], 3)
 
 
+@pytest.mark.parametrize("aged", [False, True])
+def test_a_clouds_views_round_trip_exactly_with_or_without_ages(tmp_path, aged):
+    # GIVEN a cloud with its memory's views (and ages, or none)
+    from companion.core.observed_space import ObservedViews
+    from companion.core.spatial_index import PointIndex
+
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-5, 5, (50, 3))
+    index = PointIndex.build(pts, ages_s=rng.uniform(0.5, 3.0, 50) if aged else None)
+    views = ObservedViews(rng.uniform(-5, 5, (7, 3)), rng.uniform(0, 1, 7), [0.2] * 7, [100.0] * 7)
+    # WHEN logged and read back
+    with DecisionLogWriter(tmp_path / "v.bdl") as w:
+        w.write_cloud(3, 1.0, index, views)
+        w.write_cloud(4, 1.1, index)
+    with_views, without = list(read_log(tmp_path / "v.bdl"))
+    # THEN the views are those logged, the ages too (None when there were none)
+    np.testing.assert_array_equal(with_views["views"].as_rows(), views.as_rows())
+    assert without["views"] is None
+    for rec in (with_views, without):
+        if aged:
+            np.testing.assert_array_equal(rec["ages_s"], index.ages_s)
+        else:
+            assert rec["ages_s"] is None
+
+
 def test_float32_exact_clouds_are_stored_at_half_size(tmp_path):
     # GIVEN the same cloud, once float32-exact and once not
     rng = np.random.default_rng(0)

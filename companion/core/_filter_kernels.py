@@ -159,10 +159,9 @@ TUBE_COMMIT_FLOOR = 16
 # memory kept out of view carry their own age on top (with_growth in the index).
 TUBE_RHO_RATE_Z = 17
 TUBE_RHO_MAX_Z = 18
-# How far straight up and down from the vehicle the space is observed (m, this step;
-# companion.core.observed_space; inf: no views): the escape's vertical room.
+# How far straight up from the vehicle the space is observed (m, this step;
+# companion.core.observed_space; inf: no views or the option off): the filter's climb room.
 TUBE_OBSERVED_UP = 19
-TUBE_OBSERVED_DOWN = 20
 # From here one entry per rollout sample k: g_xy(t_k), m per m/s^2 of horizontal integral
 # half-width (the peak position deviation an initial-integral error causes, both horizontal
 # axes summed, companion.core.integral_tube), then as many of g_z(t_k), the vertical one's,
@@ -170,7 +169,7 @@ TUBE_OBSERVED_DOWN = 20
 # bounds beta_h and beta_v in them): r_h_vel(t_k), r_h_hold(t_k), r_v_vel(t_k), r_v_hold(t_k),
 # its horizontal radius and vertical half-height while velocity-controlled and once the hold
 # has begun; then t_k (s).
-TUBE_INT_G = 21
+TUBE_INT_G = 20
 # Commit codes (what was sent): the blend (eqs. 22-23), v_b, zero velocity, the escape (away
 # from the nearest point at push_max, through the performance filter; tried last).
 C_CANDIDATE = 0
@@ -1651,17 +1650,16 @@ def _vertical_room(observed_m, cfg):
 
 @njit(cache=True)
 def _keep_observed(v, asked_z, cfg, ws):
-    """Clamp v[2] (core z up, m/s) so that the filter does not itself move the vehicle up or
-    down into space no scan could see (DESIGN §3.8; the column's room in ws.tube, this
-    step's): slowing as for a surface at the column's end. asked_z, the planner's own vertical
-    speed, is kept (the barrier judges it): only what the filter adds (a push-out, the
-    escape) is clamped. A +-15 deg lidar never sees the ceiling right over its head."""
+    """Clamp v[2] (core z up, m/s) so that the filter does not itself move the vehicle up
+    into space no scan could see (DESIGN §3.8; the column's room in ws.tube, this step's):
+    slowing as for a surface at the column's end. asked_z, the planner's own vertical speed,
+    is kept (the barrier judges it): only what the filter adds (a push-out, the escape) is
+    clamped. A +-15 deg lidar never sees the ceiling right over its head. Downwards it is
+    not clamped: the floor below is remembered (the memory's blind age), and a clamp there
+    kept the escape from leaving an overhang the vehicle had flown up to (overhang:25)."""
     up = max(_vertical_room(ws.tube[TUBE_OBSERVED_UP], cfg), asked_z)
-    down = max(_vertical_room(ws.tube[TUBE_OBSERVED_DOWN], cfg), -asked_z)
     if v[2] > up:
         v[2] = up
-    elif v[2] < -down:
-        v[2] = -down
 
 
 @njit(cache=True)
@@ -1746,7 +1744,6 @@ def state_is_sane(x, max_pos, max_vel, max_rate, max_motor, max_yaw, max_roll, m
 def _tube(n_traj_rows):
     tube = np.zeros(TUBE_INT_G + 7 * n_traj_rows)
     tube[TUBE_OBSERVED_UP] = math.inf
-    tube[TUBE_OBSERVED_DOWN] = math.inf
     tube[TUBE_INT_GZ_AT] = TUBE_INT_G + n_traj_rows
     tube[TUBE_BIAS_AT] = TUBE_INT_G + 2 * n_traj_rows
     tube[TUBE_T_AT] = TUBE_INT_G + 6 * n_traj_rows

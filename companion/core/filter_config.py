@@ -148,9 +148,10 @@ FIELD_SPECS: dict[str, FieldSpec] = {
     "escape_within_observed": FieldSpec(
         0,
         1,
-        "1: the escape moves up or down only within the space some remembered scan could "
-        "see (companion.core.observed_space; a +-15 deg lidar never sees the ceiling over "
-        "its head); 0: every direction counts as observed",
+        "1: the escape, v_b and the push-outs climb only within the space some "
+        "remembered scan could see (companion.core.observed_space; a +-15 deg lidar never "
+        "sees the ceiling over its head); 0 (default until it no longer stalls px4-v1.16 "
+        "low over a floor out of view): every direction counts as observed",
         integer=True,
     ),
     "integral_fallback_bound_mps2": FieldSpec(
@@ -259,7 +260,7 @@ class FilterConfig:
     estimate_position_drift_z_mps: float | None = None
     estimate_position_error_z_max_m: float | None = None
     estimate_cover_point_age: int = 1
-    escape_within_observed: int = 1
+    escape_within_observed: int = 0
     # The integral tube's fallback half-width (safety_filter, "PX4's velocity integral").
     integral_fallback_bound_mps2: float | None = None
     tail_box_m: float = 0.0

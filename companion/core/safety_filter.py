@@ -40,7 +40,11 @@ Per step (one fused numba kernel, ``_filter_kernels.filter_core``):
    that fails too and the backup's own plan enters the hard margin (not only h_b failing at
    T), try the escape proper (commit "escape"): ``push_max_mps`` straight away from the
    nearest point, through the performance filter (so that it respects the other surfaces it
-   sees). Without it a vehicle that no plan can stop, outside the soft margin (where
+   sees). With ``escape_within_observed`` (off by default) the escape, ``v_b`` and what the
+   performance filter adds to ``v_perf`` move up only within the column some
+   remembered scan could see (``CloudSnapshot.views``, ``companion.core.observed_space``),
+   slowing as for a surface at its end: a +-15 deg lidar never sees the ceiling right over
+   its head. Without it a vehicle that no plan can stop, outside the soft margin (where
    ``v_b`` is zero) and wished along or in, is offered only holds and the wish: a biased
    vertical estimate then sinks it to a floor hold by hold (found in the 500-run campaign). If
    no plan passes, send the least unsafe of ``v_perf``, ``v_b``, zero and the escape, each
@@ -518,13 +522,12 @@ class SafetyFilter:
         ws = self._ws
         ws.tube[fk.TUBE_AGE] = abs(c_age)
         ws.tube[fk.TUBE_POINT] = cloud.point_error_m
-        up = down = math.inf
+        up = math.inf
         if self._escape_within_observed and cloud.views is not None:
-            up, down = observed_column_m(
+            up = observed_column_m(
                 state.x[0:3], cloud.views, self.vehicle_radius_m, _OBSERVED_COLUMN_MAX_M
-            )
+            )[0]
         ws.tube[fk.TUBE_OBSERVED_UP] = up
-        ws.tube[fk.TUBE_OBSERVED_DOWN] = down
         out = ws.out
         x = self._x
         x[0:16] = state.x

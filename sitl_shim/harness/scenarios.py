@@ -202,16 +202,23 @@ def subtype(record: dict) -> str | None:
     return f"opening < {NARROW_OPENING_M:g} m" if narrow else f"opening >= {NARROW_OPENING_M:g} m"
 
 
+FILTER_MODES = ("nominal", "observed")
+"""The campaign's filter modes: "nominal", the default ``FilterConfig``; "observed", the same
+with ``escape_within_observed`` on (the filter climbs only into space a scan saw). Issue 10's
+robust filter adds its own once ``FilterConfig`` has a ``mode`` field."""
+
+
 def mode_config(mode: str):
-    """The ``FilterConfig`` of filter mode ``mode``: its own ``mode`` field once it has one
-    (issue 10's robust filter); until then only "nominal", the default ``FilterConfig``."""
+    """The ``FilterConfig`` of filter mode ``mode`` (:data:`FILTER_MODES`)."""
     from companion.core.filter_config import FilterConfig
 
     cfg = FilterConfig()
     if hasattr(cfg, "mode"):
         return cfg.replace(mode=mode).validate()
+    if mode == "observed":
+        return cfg.replace(escape_within_observed=1)
     if mode != "nominal":
-        raise ValueError(f"filter mode {mode!r}: this filter has one mode, 'nominal'")
+        raise ValueError(f"filter mode {mode!r}: one of {', '.join(FILTER_MODES)}")
     return cfg
 
 

@@ -183,7 +183,7 @@ def kernel_tube(
     rows = len(times)
     tube = np.zeros(fk.TUBE_INT_G + 7 * rows)
     tube[0:7] = tube7
-    tube[fk.TUBE_OBSERVED_UP] = tube[fk.TUBE_OBSERVED_DOWN] = math.inf
+    tube[fk.TUBE_OBSERVED_UP] = math.inf
     tube[fk.TUBE_INT_BOUND] = int_bound
     tube[fk.TUBE_INT_BOUND_Z] = int_bound_z
     tube[fk.TUBE_INT_GZ_AT] = fk.TUBE_INT_G + rows
@@ -521,8 +521,10 @@ def test_inside_an_old_floors_grown_tube_the_vehicle_is_sent_up(height_m):
 def test_the_filter_sends_the_vehicle_up_only_into_space_a_scan_has_seen(height_m):
     # GIVEN px4-v1.16 hovering over a floor 10 s old (inside its grown tube, or near it, so
     # that a push-out or the escape moves away from it: up), with nothing above in the cloud
+    # (filter.escape_within_observed on; off by default, README "Safety claims")
     old = _old_floor(age_s=10.0)
-    filt, model = preset_rig("px4-v1.16")
+    observed = FilterConfig(escape_within_observed=1)
+    filt, model = preset_rig("px4-v1.16", observed)
     x = model.hover_state(np.array([0.0, 0.0, height_m]))
     here = ObservedViews(x[None, 0:3], [TAN_15], [TAN_15], [100.0])
     # WHEN every scan was taken from where it hovers (a +-15 deg lidar never sees above it)
@@ -535,13 +537,17 @@ def test_the_filter_sends_the_vehicle_up_only_into_space_a_scan_has_seen(height_
         np.array([x[0:3], x[0:3] - [10.0, 0.0, 0.0]]), [TAN_15] * 2, [TAN_15] * 2, [100.0] * 2
     )
     seen = CloudSnapshot(old.stamp_s, old.index, views=back)
-    filt2, _ = preset_rig("px4-v1.16")
+    filt2, _ = preset_rig("px4-v1.16", observed)
     d2 = filt2.step(VehicleState(0.0, x), seen, Command(0.0, (0.0,) * 3), 0.0)
     assert d2.v_safe[2] > 0.5 * filt2.config.push_max_mps
     # AND the planner's own climb is not the filter's to stop there (the barrier judges it)
-    filt3, _ = preset_rig("px4-v1.16")
+    filt3, _ = preset_rig("px4-v1.16", observed)
     d3 = filt3.step(VehicleState(0.0, x), blind, Command(0.0, (0.0, 0.0, 1.0)), 0.0)
     assert d3.v_perf[2] >= 1.0 - 1e-9
+    # AND with the option off (the default) the blind step climbs, as before
+    legacy, _ = preset_rig("px4-v1.16")
+    d4 = legacy.step(VehicleState(0.0, x), blind, Command(0.0, (0.0,) * 3), 0.0)
+    assert d4.v_safe[2] > 0.5 * legacy.config.push_max_mps
 
 
 def test_under_a_hold_a_push_out_moves_the_held_point_and_an_approach_ends_the_hold():

@@ -11,7 +11,7 @@ from sitl_shim.harness.scenario_campaign import deterministic, run_scenarios
 distributed = pytest.importorskip("distributed")
 
 SEED = 7
-RUNS = 4  # the first four scenario types of the cycle, with their commands and faults
+RUNS = 9  # one run of each of the nine scenario types of the cycle, their commands and faults
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,9 @@ def test_a_distributed_run_gives_the_local_runs_records(cluster):
     # (the cluster's workers flew every run)
     flown = [t for t in stream.data if str(t["key"]).startswith("_fly_task")]
     assert len(flown) == RUNS, stream.data
-    # THEN every record is the same, in run order, but for the wall-clock timings
+    # THEN every record is the same, in run order, but for the wall-clock timings, and every
+    # scenario type was flown
+    assert len({r["scenario"] for r in local["records"]}) == RUNS
     assert not local["errors"]
     assert not remote["errors"]
     assert [r["seed"] for r in remote["records"]] == list(range(SEED, SEED + RUNS))
@@ -60,7 +62,7 @@ def test_a_distributed_run_gives_the_local_runs_records(cluster):
     assert remote["scheduler"] == cluster.scheduler_address
     assert local["scheduler"] is None
     assert sorted(s for _, _, s in seen) == list(range(SEED, SEED + RUNS))
-    assert [d for d, _, _ in seen] == [1, 2, 3, 4]
+    assert [d for d, _, _ in seen] == list(range(1, RUNS + 1))
 
 
 @pytest.mark.parametrize("address", ["tcp://127.0.0.1:9", "not-an-address"])

@@ -370,7 +370,8 @@ def _add_scenario_options(ap: argparse.ArgumentParser) -> None:
         "--modes",
         type=_argument_type(_modes),
         default=("nominal",),
-        help="comma list of filter modes, each flying every run (today: nominal)",
+        help="comma list of filter modes, each flying every run: nominal (the default "
+        "FilterConfig), observed (the same with filter.escape_within_observed on)",
     )
     ap.add_argument(
         "--commands",

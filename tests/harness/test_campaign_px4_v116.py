@@ -44,7 +44,10 @@ VLP-16's +-15 deg never saw from inside the cave. The ceiling enters the cloud o
 ~0.2 m of the body, too late: cave:44 reaches -0.167 m with no fault at all (exact estimate,
 no gust, constant command) and -0.250 m with every fault; cave:53 -0.104 m. What would close
 it: treating space no scan has seen as occupied ("unknown is unsafe"), or an escape that
-never moves into it."""
+never moves into it. That exists beside the default (stop 23, ``filter.escape_within_observed``,
+the campaign's ``--modes observed``): with it cave:44 keeps 0.508 m with no fault and cave:53
+0.752 m with every fault, but cave:44 with every fault still ends 0.3 mm inside (0.1997 m, from
+an unguarded take-off that ends 0.213 m from the wall), and it is off by default (README)."""
 
 
 @pytest.fixture(scope="module")

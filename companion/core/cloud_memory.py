@@ -54,7 +54,7 @@ __all__ = ["CloudMemory", "SensorView"]
 _VIEW_SPACING_M = 0.1
 """Views whose origins are closer than this are one (m): a hovering vehicle's scans."""
 _MAX_VIEWS = 1024
-"""Views kept at most (the oldest go first): 30 s of 10 Hz scans at >= 1 m/s, ~0.1 ms to
+"""Views kept at most (the oldest go first): 30 s of 10 Hz scans at >= 1 m/s, ~45 us to
 scan through in ``observed_column_m``."""
 
 

@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,30 +100,55 @@ def observed_column_m(
     if views is None:
         return max_m, max_m
     p = np.asarray(position_m, dtype=np.float64).reshape(3)
-    r = float(body_radius_m)
-    o = views.origins_m
-    d = np.hypot(o[:, 0] - p[0], o[:, 1] - p[1])
-    reach = np.sqrt(np.maximum(views.range_m**2 - d * d, 0.0))
-    lo = o[:, 2] - np.minimum(d * views.tan_down, reach)
-    hi = o[:, 2] + np.minimum(d * views.tan_up, reach)
-    ball = np.sqrt(np.maximum(r * r - d * d, 0.0))
-    in_ball = d < r
-    lo = np.concatenate([lo, o[in_ball, 2] - ball[in_ball], [p[2] - r]])
-    hi = np.concatenate([hi, o[in_ball, 2] + ball[in_ball], [p[2] + r]])
-    keep = hi > lo
-    lo, hi = lo[keep], hi[keep]
-    # Grow up from the position: each interval that starts at or below the top reached so
-    # far extends it (sorted by start, one pass); then the same downwards.
-    order = np.argsort(lo)
-    top = p[2]
-    for k in order:
+    up, down = _column_extent(
+        views.origins_m, views.tan_up, views.tan_down, views.range_m,
+        float(p[0]), float(p[1]), float(p[2]), float(body_radius_m),
+    )  # fmt: skip
+    return min(max_m, up), min(max_m, down)
+
+
+@njit(cache=True)
+def _column_extent(origins, tan_up, tan_down, range_m, px, py, pz, r):
+    """(up, down) of the observed interval holding pz on the vertical line through (px, py):
+    each view's interval (band within range, and its origin's ball), plus the ball round the
+    position, merged outwards from pz (intervals sorted by their near end, one pass each way).
+    In numba because the filter asks every step: p50 14 us for 300 views, 44 us for 1024, where
+    the same loops in Python over numpy arrays took 0.43 ms for 300 (one core, measured with
+    the test suite running on the other)."""
+    n = origins.shape[0]
+    lo = np.empty(2 * n + 1)
+    hi = np.empty(2 * n + 1)
+    m = 0
+    for k in range(n):
+        ox = origins[k, 0]
+        oy = origins[k, 1]
+        oz = origins[k, 2]
+        d = math.sqrt((ox - px) ** 2 + (oy - py) ** 2)
+        reach = math.sqrt(max(range_m[k] ** 2 - d * d, 0.0))
+        a = oz - min(d * tan_down[k], reach)
+        b = oz + min(d * tan_up[k], reach)
+        if b > a:
+            lo[m] = a
+            hi[m] = b
+            m += 1
+        if d < r:
+            h = math.sqrt(r * r - d * d)
+            lo[m] = oz - h
+            hi[m] = oz + h
+            m += 1
+    lo[m] = pz - r
+    hi[m] = pz + r
+    m += 1
+    lo = lo[:m]
+    hi = hi[:m]
+    top = pz
+    for k in np.argsort(lo):
         if lo[k] > top:
             break
         top = max(top, hi[k])
-    order = np.argsort(-hi)
-    bottom = p[2]
-    for k in order:
+    bottom = pz
+    for k in np.argsort(-hi):
         if hi[k] < bottom:
             break
         bottom = min(bottom, lo[k])
-    return min(max_m, top - p[2]), min(max_m, p[2] - bottom)
+    return top - pz, pz - bottom

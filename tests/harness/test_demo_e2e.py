@@ -199,8 +199,15 @@ def _finish(proc: subprocess.Popen, timeout_s: float) -> int:
     try:
         return proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=5.0)
+        # Ctrl-C first: the demo stops its children, each in its own process group, in order
+        # (a SIGKILL of the demo's group alone once left a shim and a daemon running for the
+        # rest of the session); then whatever is left of the demo's group.
+        os.kill(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=30.0)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=5.0)
         raise
 
 

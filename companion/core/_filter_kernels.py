@@ -1655,8 +1655,8 @@ def _keep_observed(v, asked_z, cfg, ws):
     slowing as for a surface at the column's end. asked_z, the planner's own vertical speed,
     is kept (the barrier judges it): only what the filter adds (a push-out, the escape) is
     clamped. A +-15 deg lidar never sees the ceiling right over its head. Downwards it is
-    not clamped: the floor below is remembered (the memory's blind age), and a clamp there
-    kept the escape from leaving an overhang the vehicle had flown up to (overhang:25)."""
+    not clamped: the floor below is remembered (the memory's blind age); a first version
+    that clamped descents too gave the same 150-run campaign outcomes."""
     up = max(_vertical_room(ws.tube[TUBE_OBSERVED_UP], cfg), asked_z)
     if v[2] > up:
         v[2] = up

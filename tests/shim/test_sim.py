@@ -253,14 +253,16 @@ def test_sinking_to_the_floor_in_offboard_is_a_violation_and_landing_is_not(wall
     assert sim.summary()["violations"] == before
 
 
-def _floor_below_z(world, north_east, from_z: float) -> float:
+def _floors_below_z(world, points_ned) -> np.ndarray:
+    """The z (NED) of the world's surface straight below each point (one scene, one cast)."""
     from sitl_shim._o3d import import_open3d
     from sitl_shim.lidar import build_scene
 
     o3d = import_open3d()
-    ray = np.array([[north_east[0], north_east[1], from_z, 0.0, 0.0, 1.0]], dtype=np.float32)
-    hit = build_scene(world).cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0]
-    return from_z + float(hit)
+    p = np.asarray(points_ned, dtype=np.float64)
+    rays = np.column_stack([p, np.tile([0.0, 0.0, 1.0], (len(p), 1))]).astype(np.float32)
+    hit = build_scene(world).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return p[:, 2] + hit
 
 
 @pytest.mark.parametrize("floor", ["higher", "lower"])
@@ -269,7 +271,7 @@ def test_a_landing_touches_down_on_the_cave_floor_under_the_vehicle(floor):
     # hovering 1.2 m over the centre-line point where the floor is highest (or lowest)
     world = load_world("cave-small", seed=1)
     line = world.info["centerline_ned"]
-    floors = np.array([_floor_below_z(world, p[:2], float(p[2])) for p in line])
+    floors = _floors_below_z(world, line)
     k = int(np.argmin(floors) if floor == "higher" else np.argmax(floors))
     floor_z = float(floors[k])
     assert abs(floor_z - world.start_ned[2]) > 0.25  # the case is real: not the start's plane
